@@ -1,0 +1,1 @@
+"""Sub-commands of the vhmpc CLI, one module each."""
