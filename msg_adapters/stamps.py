@@ -1,0 +1,51 @@
+"""Time in float seconds <-> ``builtin_interfaces/Time``."""
+
+from __future__ import annotations
+
+import math
+
+from builtin_interfaces.msg import Time
+
+from msg_adapters.validation import AdapterError
+
+NS_PER_S = 1_000_000_000
+SEC_MAX = 2**31 - 1  # Time.sec is int32
+
+Stamp = Time | float
+"""A stamp argument: a Time message or seconds as a float."""
+
+
+def time_from_seconds(t_s: float) -> Time:
+    """Return the ``Time`` message of ``t_s`` seconds, rounded to the nanosecond.
+
+    Parameters
+    ----------
+    t_s : float
+        Time [s], finite, in ``[0, 2**31)``.
+
+    Returns
+    -------
+    builtin_interfaces.msg.Time
+        ``sec`` and ``nanosec`` with ``0 <= nanosec < 1e9``.
+    """
+    t_s = float(t_s)
+    if not math.isfinite(t_s):
+        raise AdapterError(f"stamp: non-finite time {t_s}")
+    sec, nanosec = divmod(round(t_s * NS_PER_S), NS_PER_S)
+    if not 0 <= sec <= SEC_MAX:
+        raise AdapterError(f"stamp: time {t_s} s is outside [0, {SEC_MAX}] s")
+    return Time(sec=int(sec), nanosec=int(nanosec))
+
+
+def seconds_from_time(stamp: Time) -> float:
+    """Return the stamp as float seconds."""
+    return stamp.sec + stamp.nanosec / NS_PER_S
+
+
+def as_time(stamp: Stamp) -> Time:
+    """Return ``stamp`` as a ``Time`` (a copy if it already is one)."""
+    if isinstance(stamp, Time):
+        if not 0 <= stamp.nanosec < NS_PER_S:
+            raise AdapterError(f"stamp: nanosec {stamp.nanosec} is outside [0, 1e9)")
+        return Time(sec=stamp.sec, nanosec=stamp.nanosec)
+    return time_from_seconds(stamp)

@@ -1,0 +1,48 @@
+"""The QoS profiles of the ROS interface (DESIGN.md topic table), named once.
+
+Every profile states history, depth, reliability, durability and liveliness
+explicitly, so ``qos_check_compatible`` between two of ours gives a definite
+answer rather than a "system default" warning.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    LivelinessPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+
+def _keep_last(depth: int, reliability: ReliabilityPolicy, durability: DurabilityPolicy) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=reliability,
+        durability=durability,
+        liveliness=LivelinessPolicy.AUTOMATIC,
+    )
+
+
+# odom: sensor data, the newest sample matters and a lost one is replaced 10 ms later.
+ODOM = _keep_last(5, ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)
+
+# waypoints: the subscription requests only volatile durability, which every
+# publisher offers (a transient-local request never matches the volatile writer
+# of `ros2 topic pub`); our publishers offer transient local, so a planner
+# started after the publisher still receives the latest mission.
+WAYPOINTS_SUBSCRIPTION = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+WAYPOINTS_PUBLISHER = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
+
+# cmd_wrench: only the latest setpoint is useful, but none may be dropped silently.
+CMD_WRENCH = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+
+PREDICTED_PATH = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+
+# diagnostics and clock: the ROS default profile (keep last 10, reliable, volatile),
+# which the ROS tools that read them match; rclpy's own /clock subscription is
+# best effort, depth 1, and accepts a reliable writer.
+DIAGNOSTICS = _keep_last(10, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+CLOCK = _keep_last(10, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
