@@ -48,7 +48,7 @@ def path_from_plan(
     msg = Path()
     msg.header.stamp = start
     msg.header.frame_id = frame_id
-    for t, x in zip(times, xs):
+    for t, x in zip(times, xs, strict=True):
         pose = PoseStamped()
         pose.header.stamp = time_from_seconds(start_s + t)
         pose.header.frame_id = frame_id

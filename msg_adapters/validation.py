@@ -32,7 +32,7 @@ def as_finite_array(values: object, shape: tuple[int, ...], what: str) -> np.nda
         arr = np.array(values, dtype=float)
     except (TypeError, ValueError) as exc:
         raise AdapterError(f"{what}: not an array of numbers ({exc})") from exc
-    if arr.ndim != len(shape) or any(n != -1 and n != m for n, m in zip(shape, arr.shape)):
+    if arr.ndim != len(shape) or any(n != -1 and n != m for n, m in zip(shape, arr.shape, strict=True)):
         wanted = "x".join("n" if n == -1 else str(n) for n in shape) or "scalar"
         raise AdapterError(f"{what}: expected shape {wanted}, got {arr.shape}")
     require_finite(arr, what)

@@ -21,8 +21,15 @@ from vhmpc_ros.params import Mission
 WAYPOINT_FRAMES = ("", "odom")  # '' is what a bare `ros2 topic pub` sends
 DUPLICATE_TOLERANCE_M = 1e-6
 
-_POSE_FIELDS = ["position.x", "position.y", "position.z", "orientation.x", "orientation.y",
-                "orientation.z", "orientation.w"]
+_POSE_FIELDS = [
+    "position.x",
+    "position.y",
+    "position.z",
+    "orientation.x",
+    "orientation.y",
+    "orientation.z",
+    "orientation.w",
+]
 
 
 def _pose_numbers(pose: Pose) -> list[float]:
