@@ -12,6 +12,7 @@ import math
 import numbers
 from collections.abc import Mapping
 
+import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
@@ -35,7 +36,7 @@ def format_value(value: object) -> str:
     """Return a diagnostics string for a value: 9 significant digits for floats, 'nan'/'inf' as such."""
     if isinstance(value, str):
         return value
-    if isinstance(value, bool):
+    if isinstance(value, (bool, np.bool_)):
         return "true" if value else "false"
     if isinstance(value, numbers.Integral):
         return str(int(value))

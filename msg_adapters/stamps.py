@@ -12,7 +12,7 @@ NS_PER_S = 1_000_000_000
 SEC_MAX = 2**31 - 1  # Time.sec is int32
 
 Stamp = Time | float
-"""A stamp argument: a Time message or seconds as a float."""
+"""A stamp argument: a Time message or seconds as a float (an ``rclpy.time.Time`` also works)."""
 
 
 def time_from_seconds(t_s: float) -> Time:
@@ -28,7 +28,10 @@ def time_from_seconds(t_s: float) -> Time:
     builtin_interfaces.msg.Time
         ``sec`` and ``nanosec`` with ``0 <= nanosec < 1e9``.
     """
-    t_s = float(t_s)
+    try:
+        t_s = float(t_s)
+    except (TypeError, ValueError) as exc:
+        raise AdapterError(f"stamp: {t_s!r} is not a time in seconds") from exc
     if not math.isfinite(t_s):
         raise AdapterError(f"stamp: non-finite time {t_s}")
     sec, nanosec = divmod(round(t_s * NS_PER_S), NS_PER_S)
@@ -44,6 +47,8 @@ def seconds_from_time(stamp: Time) -> float:
 
 def as_time(stamp: Stamp) -> Time:
     """Return ``stamp`` as a ``Time`` (a copy if it already is one)."""
+    if hasattr(stamp, "to_msg"):  # rclpy.time.Time, e.g. node.get_clock().now()
+        stamp = stamp.to_msg()
     if isinstance(stamp, Time):
         if not 0 <= stamp.nanosec < NS_PER_S:
             raise AdapterError(f"stamp: nanosec {stamp.nanosec} is outside [0, 1e9)")

@@ -35,7 +35,7 @@ from msg_adapters import (
 from vhmpc_ros.model import rotation_matrix
 from vhmpc_ros.params import Mission
 
-PROPERTY = settings(derandomize=True, deadline=None, max_examples=150)
+PROPERTY = settings(derandomize=True, database=None, deadline=None, max_examples=150)
 ANGLE_TOL = 1e-9
 NON_FINITE = [math.nan, math.inf, -math.inf]
 
@@ -152,7 +152,14 @@ def test_stamp_rounds_up_into_the_next_second() -> None:
     assert time_from_seconds(2.9999999999) == Time(sec=3, nanosec=0)
 
 
-@pytest.mark.parametrize("t", [-0.5, 2.0**31, *NON_FINITE])
+def test_rclpy_time_accepted_as_stamp() -> None:
+    from rclpy.time import Time as RclpyTime
+
+    msg = wrench_from_control(np.zeros(4), RclpyTime(seconds=7, nanoseconds=5))
+    assert msg.header.stamp == Time(sec=7, nanosec=5)
+
+
+@pytest.mark.parametrize("t", [-0.5, 2.0**31, "soon", None, *NON_FINITE])
 def test_bad_stamp_rejected(t: float) -> None:
     with pytest.raises(AdapterError, match="stamp"):
         time_from_seconds(t)
@@ -476,6 +483,7 @@ def test_diagnostics_report() -> None:
         "cost": math.nan,
         "horizon_s": math.inf,
         "fallback": False,
+        "stale": np.bool_(True),
         "count": np.int64(7),
     }
     msg = diagnostics_from_report("vhmpc_planner: solve", DiagnosticLevel.WARN, "slow", values, 3.5)
@@ -490,6 +498,7 @@ def test_diagnostics_report() -> None:
         "cost": "nan",
         "horizon_s": "inf",
         "fallback": "false",
+        "stale": "true",
         "count": "7",
     }
     assert [kv.key for kv in status.values] == list(values)
