@@ -1,0 +1,461 @@
+"""Process harness for integration tests: an isolated ROS 2 environment, named child processes.
+
+Every integration test uses this module through the fixtures of ``conftest.py``:
+
+- ``ros_env``: a copy of the isolated environment (unique ``ROS_DOMAIN_ID`` held for
+  the whole test session, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, ``ROS_LOG_DIR``
+  in a temp dir, ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` scrubbed).
+- ``procs``: a :class:`ProcessGroup` that starts executables in that environment, each
+  in its own session, with output captured to a file; waits take a deadline; stopping
+  goes by process group (SIGINT, then SIGTERM, then SIGKILL).
+- ``ros_node``: a :class:`ProbeNode`, an rclpy node inside the test process on the same
+  domain, for publishing, subscribing and inspecting the graph.
+
+Example::
+
+    def test_planner_comes_up(procs, ros_node):
+        procs.start("planner", [executable("planner")])
+        ros_node.wait_for_nodes({"planner"}, timeout=20.0)
+        assert procs.stop_all() == {"planner": 0}, procs.report()
+
+The test process adopts the isolated environment itself (``conftest.pytest_configure``
+calls :func:`adopt_isolated_env`), so anything calling ``rclpy.init()`` in a test is on
+the session's domain too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+BOOTSTRAP_GUARD = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
+DOMAIN_ID_MIN = 1  # 0 is everyone's default domain: never use it in tests
+DOMAIN_ID_MAX = 101
+POLL_PERIOD_S = 0.05
+REPORT_TAIL_CHARS = 6000
+
+# Variables that would tie a child to the parent's overlay or interpreter state.
+_SCRUBBED = (BOOTSTRAP_GUARD, "PYTHONHOME", "PYTHONSTARTUP")
+
+
+class HarnessTimeout(AssertionError):
+    """A condition did not hold before its deadline (the message carries the process report)."""
+
+
+class ProcessExited(AssertionError):
+    """A process of the group exited while the test was waiting on it."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Isolated environment
+
+
+@dataclass
+class DomainLease:
+    """A ``ROS_DOMAIN_ID`` held exclusively by this process through a lock file."""
+
+    domain_id: int
+    _lock: IO[str] | None = field(default=None, repr=False)
+
+    def release(self) -> None:
+        """Give the domain back."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+
+def lease_domain_id(pid: int | None = None, lock_dir: Path | None = None) -> DomainLease:
+    """Lease a domain id in ``[DOMAIN_ID_MIN, DOMAIN_ID_MAX]`` no other test run on this machine holds.
+
+    The search starts at an id derived from ``pid`` and takes the first whose lock file
+    can be locked, so concurrent test sessions (other checkouts, other users) never share
+    a domain. The lock lives as long as the returned lease.
+    """
+    pid = os.getpid() if pid is None else pid
+    lock_dir = Path(tempfile.gettempdir()) / "vhmpc_ros_domains" if lock_dir is None else lock_dir
+    lock_dir.mkdir(parents=True, exist_ok=True)
+    span = DOMAIN_ID_MAX - DOMAIN_ID_MIN + 1
+    for k in range(span):
+        domain_id = DOMAIN_ID_MIN + (pid + k) % span
+        handle = open(lock_dir / f"domain_{domain_id}.lock", "w")  # kept open: the lock is the lease
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        return DomainLease(domain_id, handle)
+    raise RuntimeError(f"all ROS domain ids {DOMAIN_ID_MIN}..{DOMAIN_ID_MAX} are leased by other test runs")
+
+
+def isolated_env(
+    domain_id: int, log_dir: Path | str, base: Mapping[str, str] | None = None
+) -> dict[str, str]:
+    """Return ``base`` (default ``os.environ``) made safe for spawning ROS processes in a test.
+
+    Sets the domain, localhost-only discovery, the log directory and unbuffered Python
+    output; removes the wheel-bootstrap guard so every child bootstraps its own libraries.
+    """
+    env = dict(os.environ if base is None else base)
+    for name in _SCRUBBED:
+        env.pop(name, None)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_STATIC_PEERS", None)
+    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated on Jazzy; the range above replaces it
+    env["ROS_LOG_DIR"] = str(log_dir)
+    env["PYTHONUNBUFFERED"] = "1"
+    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
+    return env
+
+
+def adopt_isolated_env(env: Mapping[str, str]) -> None:
+    """Make the test process itself use the isolated ROS settings (before any ``rclpy.init``).
+
+    The bootstrap guard stays in this process's own environment (it has already been
+    bootstrapped); :class:`ProcessGroup` scrubs it for children.
+    """
+    for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR"):
+        os.environ[name] = env[name]
+    for name in ("ROS_STATIC_PEERS", "ROS_LOCALHOST_ONLY"):
+        os.environ.pop(name, None)
+
+
+def executable(name: str) -> str:
+    """Return the path of a console script (``planner``, ``plant``, ``vhmpc``, ``colcon`` ...).
+
+    Looks beside the running interpreter first (the venv's ``bin``), then on ``PATH``.
+    """
+    beside = Path(sys.executable).parent / name
+    if beside.is_file() and os.access(beside, os.X_OK):
+        return str(beside)
+    found = shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f"executable {name!r} is neither beside {sys.executable} nor on PATH")
+    return found
+
+
+# ---------------------------------------------------------------------------------------------
+# Processes
+
+
+@dataclass
+class ManagedProcess:
+    """One child process started by a :class:`ProcessGroup`, output captured to ``log_path``."""
+
+    name: str
+    argv: list[str]
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    escalated: str | None = None  # the signal stop() had to escalate to, if SIGINT was not enough
+    interrupted: bool = False  # SIGINT already sent: a second one would break a clean shutdown
+
+    @property
+    def pid(self) -> int:
+        """Return the process id (also its process-group id)."""
+        return self.popen.pid
+
+    @property
+    def returncode(self) -> int | None:
+        """Return the exit code (negative: killed by that signal), or None while running."""
+        return self.popen.poll()
+
+    def running(self) -> bool:
+        """Return whether the process has not exited yet."""
+        return self.popen.poll() is None
+
+    def output(self) -> str:
+        """Return everything the process wrote to stdout and stderr so far."""
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return ""
+
+    def signal_group(self, sig: int) -> None:
+        """Send ``sig`` to the process's whole group (no error if it is already gone)."""
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.popen.pid, sig)
+
+    def interrupt(self) -> None:
+        """Send SIGINT to the process group once (further calls do nothing)."""
+        if not self.interrupted and self.running():
+            self.interrupted = True
+            self.signal_group(signal.SIGINT)
+
+    def wait(self, timeout: float) -> int:
+        """Wait for the process to exit by itself; return its code or raise :class:`HarnessTimeout`."""
+        __tracebackhide__ = True
+        try:
+            return self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise HarnessTimeout(
+                f"{self.name} still running after {timeout:.1f} s\n{self.describe()}"
+            ) from None
+
+    def stop(self, sigint_timeout: float = 10.0, kill_timeout: float = 5.0) -> int:
+        """Stop the process group: SIGINT, then SIGTERM, then SIGKILL; return the leader's exit code.
+
+        A clean ROS node exits 0 on SIGINT; ``escalated`` records a harder signal if needed.
+        """
+        if self.running():
+            self.interrupt()
+            try:
+                self.popen.wait(timeout=sigint_timeout)
+            except subprocess.TimeoutExpired:
+                for sig in (signal.SIGTERM, signal.SIGKILL):
+                    self.escalated = sig.name
+                    self.signal_group(sig)
+                    try:
+                        self.popen.wait(timeout=kill_timeout)
+                        break
+                    except subprocess.TimeoutExpired:
+                        continue
+        # The leader is gone; take down anything it left behind in its group.
+        self.signal_group(signal.SIGKILL)
+        return self.popen.wait(timeout=kill_timeout)
+
+    def describe(self, tail_chars: int = REPORT_TAIL_CHARS) -> str:
+        """Return a report block: name, argv, state, and the tail of the output."""
+        code = self.returncode
+        state = "running" if code is None else f"exit code {code}"
+        if self.escalated:
+            state += f" (did not stop on SIGINT; escalated to {self.escalated})"
+        text = self.output()
+        if len(text) > tail_chars:
+            text = f"[... {len(text) - tail_chars} chars cut ...]\n" + text[-tail_chars:]
+        rule = "-" * 20
+        command = shlex.join(self.argv)
+        return f"{rule} {self.name}: {state}\n$ {command}\n{text.rstrip()}\n{rule} end {self.name}"
+
+
+class ProcessGroup:
+    """Named child processes in one isolated ROS environment.
+
+    Parameters
+    ----------
+    env
+        Environment for every child (normally the ``ros_env`` fixture).
+    log_dir
+        Directory receiving one ``<name>.log`` per process (stdout and stderr merged).
+    cwd
+        Working directory of the children (default: the log directory).
+    """
+
+    def __init__(self, env: Mapping[str, str], log_dir: Path | str, cwd: Path | str | None = None) -> None:
+        self.env = dict(env)
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.cwd = Path(cwd) if cwd is not None else self.log_dir
+        self._procs: dict[str, ManagedProcess] = {}
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop_all()
+
+    def __getitem__(self, name: str) -> ManagedProcess:
+        return self._procs[name]
+
+    def __iter__(self) -> Iterator[ManagedProcess]:
+        return iter(list(self._procs.values()))
+
+    def start(
+        self,
+        name: str,
+        argv: Sequence[str | os.PathLike[str]],
+        env: Mapping[str, str] | None = None,
+        cwd: Path | str | None = None,
+    ) -> ManagedProcess:
+        """Start ``argv`` as process ``name`` in a new session; return its handle.
+
+        ``env`` holds extra variables laid over the group's environment (the bootstrap
+        guard is scrubbed regardless). ROS arguments go in ``argv`` as usual, e.g.
+        ``[executable("planner"), "--ros-args", "--params-file", path]``.
+        """
+        if name in self._procs:
+            raise ValueError(f"a process named {name!r} was already started in this group")
+        child_env = dict(self.env)
+        child_env.update(env or {})
+        child_env.pop(BOOTSTRAP_GUARD, None)
+        args = [os.fspath(a) for a in argv]
+        log_path = self.log_dir / f"{name}.log"
+        with open(log_path, "wb") as log:
+            popen = subprocess.Popen(
+                args,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=child_env,
+                cwd=os.fspath(cwd if cwd is not None else self.cwd),
+                start_new_session=True,
+            )
+        proc = ManagedProcess(name, args, popen, log_path)
+        self._procs[name] = proc
+        return proc
+
+    def wait_for(
+        self,
+        predicate: Callable[[], Any],
+        timeout: float,
+        what: str = "condition",
+        fail_on_exit: bool | Iterable[str] = True,
+        spin: ProbeNode | None = None,
+    ) -> Any:
+        """Poll ``predicate`` until it returns a truthy value; return that value.
+
+        Raises :class:`HarnessTimeout` after ``timeout`` seconds and :class:`ProcessExited`
+        as soon as a watched process exits (``fail_on_exit``: True watches every process,
+        False none, or give the names to watch). Both carry :meth:`report`. With ``spin``
+        the probe node is spun between polls, so its callbacks run while waiting.
+        """
+        __tracebackhide__ = True
+        watched = self._watched(fail_on_exit)
+        deadline = time.monotonic() + timeout
+        while True:
+            value = predicate()
+            if value:
+                return value
+            gone = [p.name for p in watched if not p.running()]
+            if gone:
+                raise ProcessExited(f"while waiting for {what}: {', '.join(gone)} exited\n{self.report()}")
+            if time.monotonic() >= deadline:
+                raise HarnessTimeout(f"timed out after {timeout:.1f} s waiting for {what}\n{self.report()}")
+            if spin is None:
+                time.sleep(POLL_PERIOD_S)
+            else:
+                spin.spin_once(POLL_PERIOD_S)
+
+    def wait_for_output(
+        self,
+        name: str,
+        pattern: str | re.Pattern[str],
+        timeout: float,
+        fail_on_exit: bool | Iterable[str] = True,
+    ) -> re.Match[str]:
+        """Wait until process ``name``'s output matches the regex ``pattern``; return the match."""
+        __tracebackhide__ = True
+        regex = re.compile(pattern) if isinstance(pattern, str) else pattern
+        proc = self._procs[name]
+        return self.wait_for(
+            lambda: regex.search(proc.output()),
+            timeout,
+            what=f"{name} to print /{regex.pattern}/",
+            fail_on_exit=fail_on_exit,
+        )
+
+    def stop(self, name: str, sigint_timeout: float = 10.0) -> int:
+        """Stop process ``name`` by its process group; return its exit code."""
+        return self._procs[name].stop(sigint_timeout=sigint_timeout)
+
+    def stop_all(self, sigint_timeout: float = 10.0) -> dict[str, int]:
+        """Stop every process (SIGINT to all groups at once, then escalate); return ``{name: code}``."""
+        for proc in self._procs.values():
+            proc.interrupt()
+        return {proc.name: proc.stop(sigint_timeout=sigint_timeout) for proc in self._procs.values()}
+
+    def report(self) -> str:
+        """Return the state and output tail of every process, for assertion messages."""
+        if not self._procs:
+            return "(no processes started)"
+        return "\n".join(proc.describe() for proc in self._procs.values())
+
+    def _watched(self, fail_on_exit: bool | Iterable[str]) -> list[ManagedProcess]:
+        if fail_on_exit is True:
+            return list(self._procs.values())
+        if fail_on_exit is False:
+            return []
+        return [self._procs[name] for name in fail_on_exit]
+
+
+# ---------------------------------------------------------------------------------------------
+# A node inside the test process
+
+
+class ProbeNode:
+    """An rclpy node in the test process, in its own context, on the isolated domain.
+
+    Owns a context (so it never disturbs another test's ``rclpy.init``), a node and a
+    single-threaded executor that only spins inside :meth:`spin_until`. No signal handlers
+    are installed, so Ctrl-C still reaches pytest.
+    """
+
+    def __init__(self, name: str = "test_probe", domain_id: int | None = None) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        if domain_id is None:
+            domain_id = int(os.environ["ROS_DOMAIN_ID"])
+        self.context = rclpy.context.Context()
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            self.node = rclpy.create_node(name, context=self.context)
+            self.executor = SingleThreadedExecutor(context=self.context)
+            self.executor.add_node(self.node)
+        except Exception:
+            rclpy.try_shutdown(context=self.context)
+            raise
+
+    def spin_until(self, predicate: Callable[[], Any], timeout: float, what: str = "condition") -> Any:
+        """Spin the node until ``predicate`` is truthy; return its value or raise :class:`HarnessTimeout`."""
+        __tracebackhide__ = True
+        deadline = time.monotonic() + timeout
+        while True:
+            value = predicate()
+            if value:
+                return value
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise HarnessTimeout(f"timed out after {timeout:.1f} s waiting for {what}")
+            self.spin_once(min(POLL_PERIOD_S, remaining))
+
+    def spin_once(self, timeout: float = POLL_PERIOD_S) -> None:
+        """Run at most one ready callback, waiting up to ``timeout`` seconds for one."""
+        self.executor.spin_once(timeout_sec=timeout)
+
+    def node_names(self) -> set[str]:
+        """Return the names of the nodes currently visible on the domain (without namespaces)."""
+        return set(self.node.get_node_names())
+
+    def wait_for_nodes(self, names: Iterable[str], timeout: float, procs: ProcessGroup | None = None) -> None:
+        """Wait until every node in ``names`` has been discovered.
+
+        With ``procs`` the wait fails early if one of its processes exits, and failures
+        carry the processes' output.
+        """
+        __tracebackhide__ = True
+        wanted = set(names)
+        what = f"nodes {sorted(wanted)} in the graph"
+        if procs is None:
+            self.spin_until(lambda: wanted <= self.node_names(), timeout, what=what)
+        else:
+            procs.wait_for(lambda: wanted <= self.node_names(), timeout, what=what, spin=self)
+
+    def close(self) -> None:
+        """Destroy the node and shut its context down."""
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self) -> ProbeNode:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
