@@ -13,9 +13,12 @@ Every integration test uses this module through the fixtures of ``conftest.py``:
 
 Example::
 
+    from ros_harness import executable
+
     def test_planner_comes_up(procs, ros_node):
-        procs.start("planner", [executable("planner")])
-        ros_node.wait_for_nodes({"planner"}, timeout=20.0)
+        procs.start("planner", [executable("planner"), "--ros-args", "-p", "use_sim_time:=true"])
+        procs.wait_for_output("planner", r"planner node up", timeout=30.0)
+        ros_node.wait_for_nodes({"planner"}, timeout=30.0, procs=procs)
         assert procs.stop_all() == {"planner": 0}, procs.report()
 
 The test process adopts the isolated environment itself (``conftest.pytest_configure``
@@ -87,15 +90,24 @@ def lease_domain_id(pid: int | None = None, lock_dir: Path | None = None) -> Dom
     pid = os.getpid() if pid is None else pid
     lock_dir = Path(tempfile.gettempdir()) / "vhmpc_ros_domains" if lock_dir is None else lock_dir
     lock_dir.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(OSError):
+        lock_dir.chmod(0o1777)  # shared by every user's test runs, like /tmp itself
     span = DOMAIN_ID_MAX - DOMAIN_ID_MIN + 1
     for k in range(span):
         domain_id = DOMAIN_ID_MIN + (pid + k) % span
-        handle = open(lock_dir / f"domain_{domain_id}.lock", "w")  # kept open: the lock is the lease
+        path = lock_dir / f"domain_{domain_id}.lock"
+        try:
+            handle = open(path, "a")  # kept open: the lock is the lease
+        except OSError:
+            continue  # another user's lock file: treat as taken
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             handle.close()
             continue
+        with contextlib.suppress(OSError):
+            path.chmod(0o666)
+        handle.truncate(0)
         handle.write(f"{os.getpid()}\n")
         handle.flush()
         return DomainLease(domain_id, handle)

@@ -8,9 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from ros_harness import ProbeNode, ProcessExited, ProcessGroup, executable
-
-pytestmark = pytest.mark.ros
+from ros_harness import ProbeNode, ProcessExited, ProcessGroup, executable, lease_domain_id
 
 DISCOVERY_TIMEOUT_S = 30.0  # generous: discovery is 0.3-2 s, but a loaded 2-core machine is slow
 
@@ -85,6 +83,7 @@ def _script(tmp_path: Path, name: str, source: str) -> list[str]:
     return [sys.executable, str(path)]
 
 
+@pytest.mark.ros
 def test_two_processes_exchange_a_message_and_exit_cleanly(procs: ProcessGroup, tmp_path: Path) -> None:
     procs.start("talker", _script(tmp_path, "talker", TALKER))
     procs.start("listener", _script(tmp_path, "listener", LISTENER))
@@ -97,6 +96,7 @@ def test_two_processes_exchange_a_message_and_exit_cleanly(procs: ProcessGroup, 
     assert not any(p.escalated for p in procs), procs.report()
 
 
+@pytest.mark.ros
 def test_probe_node_hears_a_child_process(procs: ProcessGroup, ros_node: ProbeNode, tmp_path: Path) -> None:
     from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
     from std_msgs.msg import String
@@ -113,6 +113,7 @@ def test_probe_node_hears_a_child_process(procs: ProcessGroup, ros_node: ProbeNo
     assert procs.stop_all() == {"talker": 0}, procs.report()
 
 
+@pytest.mark.ros
 def test_planner_and_plant_executables_start_and_stop_on_sigint(
     procs: ProcessGroup, ros_node: ProbeNode
 ) -> None:
@@ -124,6 +125,7 @@ def test_planner_and_plant_executables_start_and_stop_on_sigint(
     assert procs.stop_all() == {"planner": 0, "plant": 0}, procs.report()
 
 
+@pytest.mark.ros
 def test_wait_fails_fast_and_reports_when_a_process_dies(procs: ProcessGroup) -> None:
     procs.start("doomed", [sys.executable, "-c", "import sys; print('bye'); sys.exit(3)"])
 
@@ -135,6 +137,7 @@ def test_wait_fails_fast_and_reports_when_a_process_dies(procs: ProcessGroup) ->
     assert "bye" in message
 
 
+@pytest.mark.ros
 def test_children_get_the_isolated_environment(procs: ProcessGroup, ros_env: dict[str, str]) -> None:
     show = "import os; print([os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')])"
     # -S skips site, hence the bootstrapper: this child sees exactly the environment it was given.
@@ -146,3 +149,17 @@ def test_children_get_the_isolated_environment(procs: ProcessGroup, ros_env: dic
     assert proc.output().strip() == str([str(domain_id), "LOCALHOST"])
     assert "_ROS_WHEELS_BOOTSTRAP_COMPLETE" not in ros_env
     assert ros_env["ROS_LOG_DIR"]
+
+
+def test_domain_leases_are_exclusive_until_released(tmp_path: Path) -> None:
+    first = lease_domain_id(pid=41, lock_dir=tmp_path)
+    second = lease_domain_id(pid=41, lock_dir=tmp_path)
+    try:
+        assert first.domain_id == 42
+        assert second.domain_id == 43
+    finally:
+        first.release()
+        second.release()
+    again = lease_domain_id(pid=41, lock_dir=tmp_path)
+    again.release()
+    assert again.domain_id == 42
