@@ -87,9 +87,7 @@ def _rhs(x: Any, u: Any, vp: VehicleParams, drag: Drag, lib: Any) -> Any:
     )
 
 
-def dynamics_numpy(
-    x: np.ndarray, u: np.ndarray, vp: VehicleParams, drag: Drag = Drag()
-) -> np.ndarray:
+def dynamics_numpy(x: np.ndarray, u: np.ndarray, vp: VehicleParams, drag: Drag = Drag()) -> np.ndarray:
     """Return f(x, u).
 
     Parameters

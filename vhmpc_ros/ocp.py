@@ -1,0 +1,396 @@
+"""Multi-phase LGL pseudospectral optimal control through waypoints (thesis Chapter 3).
+
+One phase per segment, N+1 LGL nodes each, joined at knots (double Lobatto points:
+the knot state is shared, controls may jump). Each phase's duration is a decision
+variable. The initial state, the interior waypoint positions and the final state
+are imposed as variable bounds, so one built NLP is re-solved from any measured
+state and mission with the same number of phases without rebuilding.
+
+NLP, for phases k = 1..K with nodes i = 0..N:
+
+    min   sum_k (T_k / 2) sum_i w_i (1 + gamma * sqrt(||u_ki||^2 + eps^2))
+    s.t.  sum_j D_ij x_kj - (T_k / 2) f(x_ki, u_ki) = 0        (collocation, eq. 3.9)
+          x_10 = x0,  p(x_kN) = wp_k (k < K),  x_KN = x_f        (3.3 - 3.5)
+          u_min <= u <= u_max,  |phi|, |theta| <= tilt_max,  T_min <= T_k <= T_max
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import time
+
+import casadi as ca
+import numpy as np
+
+from vhmpc_ros.lgl import lgl_diff_matrix, lgl_nodes, lgl_weights
+from vhmpc_ros.model import dynamics_casadi, hover_input
+from vhmpc_ros.params import NU, NX, Limits, VehicleParams
+from vhmpc_ros.trajectory import Trajectory
+
+NORM_SMOOTHING = 1e-3  # eps in sqrt(||u||^2 + eps^2); changes ||u|| by < 1e-7 N at hover thrust
+
+
+class SolveStatus(enum.Enum):
+    """Outcome of one NLP solve."""
+
+    OPTIMAL = "optimal"
+    ACCEPTABLE = "acceptable"
+    ITERATION_LIMIT = "iteration_limit"
+    TIME_LIMIT = "time_limit"
+    INFEASIBLE = "infeasible"
+    FAILED = "failed"
+
+    @property
+    def usable(self) -> bool:
+        """Return True when the solution satisfies the constraints to tolerance."""
+        return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE)
+
+
+_IPOPT_STATUS = {
+    "Solve_Succeeded": SolveStatus.OPTIMAL,
+    "Solved_To_Acceptable_Level": SolveStatus.ACCEPTABLE,
+    "Maximum_Iterations_Exceeded": SolveStatus.ITERATION_LIMIT,
+    "Maximum_WallTime_Exceeded": SolveStatus.TIME_LIMIT,
+    "Maximum_CpuTime_Exceeded": SolveStatus.TIME_LIMIT,
+    "Infeasible_Problem_Detected": SolveStatus.INFEASIBLE,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class OcpSolution:
+    """What one solve returned; the caller branches on ``status``."""
+
+    status: SolveStatus
+    solver_status: str
+    trajectory: Trajectory | None
+    cost: float
+    iterations: int
+    solve_time_s: float
+    primal: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+    lam_x: np.ndarray | None = None
+    constraint_violation: float = float("nan")
+
+
+@dataclasses.dataclass(frozen=True)
+class OcpSettings:
+    """Structure and solver settings of one NLP (changing any of them rebuilds it)."""
+
+    n_phases: int
+    nodes_per_phase: int = 12
+    terminal: str = "rest"  # "rest": all 12 final states fixed; "position": position only
+    fixed_duration_s: float | None = None  # one fixed horizon for all phases (fixed-horizon MPC)
+    duration_min_s: float = 0.02
+    duration_max_s: float = 30.0
+    warm_start: bool = False
+    tol: float = 1e-8
+    acceptable_tol: float = 1e-5
+    max_iter: int = 3000
+    max_wall_time_s: float | None = None  # IPOPT wall-time limit per solve
+    torque_regularization: float = 0.0  # weight of (T/2) sum w_i ||tau_i / tau_max||^2
+    extra_options: tuple = ()  # further (name, value) solver options
+    solver: str = "ipopt"  # "ipopt" (interior point) or "sqp" (SQP with an active-set QP)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_phases <= 50:
+            raise ValueError(f"n_phases must be in [1, 50], got {self.n_phases}")
+        if not 2 <= self.nodes_per_phase <= 60:
+            raise ValueError(f"nodes_per_phase N must be in [2, 60], got {self.nodes_per_phase}")
+        if self.terminal not in ("rest", "position"):
+            raise ValueError(f"terminal must be 'rest' or 'position', got {self.terminal!r}")
+        if not 0 < self.duration_min_s < self.duration_max_s:
+            raise ValueError("need 0 < duration_min_s < duration_max_s")
+
+
+class WaypointOcp:
+    """The K-phase NLP, built once with CasADi SX and re-solved with new data."""
+
+    def __init__(self, vehicle: VehicleParams, limits: Limits, settings: OcpSettings) -> None:
+        self.vehicle = vehicle
+        self.limits = limits
+        self.settings = settings
+        n, k = settings.nodes_per_phase, settings.n_phases
+        self.tau = lgl_nodes(n)
+        self.weights = lgl_weights(n)
+        self.diff = lgl_diff_matrix(n)
+        self.n_state_cols = k * n + 1
+        self.n_control_cols = k * (n + 1)
+        self._f = dynamics_casadi(vehicle)
+        self._build()
+
+    # ---- layout of the decision vector w = [T (K), vec(X) (12 x K N+1), vec(U) (4 x K (N+1))]
+    def _split(self, w: ca.SX | np.ndarray) -> tuple:
+        k = self.settings.n_phases
+        nx_tot = NX * self.n_state_cols
+        t = w[0:k]
+        x = ca.reshape(w[k : k + nx_tot], NX, self.n_state_cols) if isinstance(w, ca.SX) else None
+        u = ca.reshape(w[k + nx_tot :], NU, self.n_control_cols) if isinstance(w, ca.SX) else None
+        return t, x, u
+
+    @property
+    def n_vars(self) -> int:
+        """Return the length of the decision vector."""
+        return self.settings.n_phases + NX * self.n_state_cols + NU * self.n_control_cols
+
+    def _build(self) -> None:
+        s = self.settings
+        n, k_ph = s.nodes_per_phase, s.n_phases
+        w = ca.SX.sym("w", self.n_vars)
+        gamma = ca.SX.sym("gamma")
+        t, x, u = self._split(w)
+        f_map = self._f.map(n + 1)
+        dmat = ca.DM(self.diff.T)
+        g, cost = [], 0
+        for k in range(k_ph):
+            xk = x[:, k * n : k * n + n + 1]
+            uk = u[:, k * (n + 1) : (k + 1) * (n + 1)]
+            g.append(ca.vec(ca.mtimes(xk, dmat) - 0.5 * t[k] * f_map(xk, uk)))
+            unorm = ca.sqrt(ca.sum1(uk**2) + NORM_SMOOTHING**2)
+            running = 1 + gamma * unorm.T
+            if s.torque_regularization > 0:
+                tau_scale = ca.DM([self.limits.torque_xy_max_nm] * 2 + [self.limits.torque_z_max_nm])
+                tau_n = uk[1:4, :] / ca.repmat(tau_scale, 1, n + 1)
+                running += s.torque_regularization * ca.sum1(tau_n**2).T
+            cost += 0.5 * t[k] * ca.dot(ca.DM(self.weights), running)
+        nlp = {"x": w, "p": gamma, "f": cost, "g": ca.vertcat(*g)}
+        opts = {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.tol": s.tol,
+            "ipopt.acceptable_tol": s.acceptable_tol,
+            "ipopt.acceptable_iter": 5,
+            "ipopt.max_iter": s.max_iter,
+            "ipopt.fixed_variable_treatment": "make_parameter",
+            "ipopt.linear_solver": "mumps",
+        }
+        opts.update(dict(s.extra_options))
+        if s.max_wall_time_s is not None:
+            opts["ipopt.max_wall_time"] = float(s.max_wall_time_s)
+        if s.warm_start:
+            opts.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.warm_start_bound_push": 1e-6,
+                    "ipopt.warm_start_bound_frac": 1e-6,
+                    "ipopt.warm_start_slack_bound_push": 1e-6,
+                    "ipopt.warm_start_slack_bound_frac": 1e-6,
+                    "ipopt.warm_start_mult_bound_push": 1e-6,
+                    "ipopt.mu_init": 1e-4,
+                }
+            )
+        if s.solver == "sqp":
+            sqp_opts = {
+                "print_time": False,
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "max_iter": s.max_iter,
+                "tol_pr": s.tol,
+                "tol_du": s.tol,
+                "error_on_fail": False,
+                "qpsol": "qrqp",
+                "qpsol_options": {
+                    "print_iter": False,
+                    "print_header": False,
+                    "print_info": False,
+                    "error_on_fail": False,
+                },
+            }
+            sqp_opts.update(dict(s.extra_options))
+            self._solver = ca.nlpsol("vhmpc_ocp", "sqpmethod", nlp, sqp_opts)
+        else:
+            self._solver = ca.nlpsol("vhmpc_ocp", "ipopt", nlp, opts)
+        self._n_g = int(nlp["g"].shape[0])
+        # Hamiltonian pieces for the covector mapping (evaluated after a solve).
+        self._f_num = self._f
+
+    # ---- bounds
+    def bounds(
+        self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return (lbx, ubx) pinning x0, the knot positions and the final state."""
+        s, lim = self.settings, self.limits
+        n, k_ph = s.nodes_per_phase, s.n_phases
+        inf = np.inf
+        if s.fixed_duration_s is not None:
+            t_lo = t_hi = np.full(k_ph, s.fixed_duration_s)
+        else:
+            t_lo, t_hi = np.full(k_ph, s.duration_min_s), np.full(k_ph, s.duration_max_s)
+        x_lo = np.full((NX, self.n_state_cols), -inf)
+        x_hi = np.full((NX, self.n_state_cols), inf)
+        x_lo[6:8, :], x_hi[6:8, :] = -lim.tilt_max_rad, lim.tilt_max_rad
+        x_lo[:, 0] = x_hi[:, 0] = x0
+        for k in range(1, k_ph):
+            x_lo[0:3, k * n] = x_hi[0:3, k * n] = interior_targets[k - 1]
+        if s.terminal == "rest":
+            x_lo[:, -1] = x_hi[:, -1] = final_state
+        else:
+            x_lo[0:3, -1] = x_hi[0:3, -1] = final_state[0:3]
+        u_lo, u_hi = lim.input_bounds()
+        u_lo = np.repeat(u_lo[:, None], self.n_control_cols, axis=1)
+        u_hi = np.repeat(u_hi[:, None], self.n_control_cols, axis=1)
+        lbx = np.concatenate([t_lo, x_lo.ravel(order="F"), u_lo.ravel(order="F")])
+        ubx = np.concatenate([t_hi, x_hi.ravel(order="F"), u_hi.ravel(order="F")])
+        return lbx, ubx
+
+    # ---- conversions between the decision vector and a Trajectory
+    def pack(self, traj: Trajectory) -> np.ndarray:
+        """Return the decision vector of a trajectory with this NLP's K and N."""
+        s = self.settings
+        n = s.nodes_per_phase
+        if traj.n_phases != s.n_phases or traj.nodes_per_phase != n:
+            raise ValueError("trajectory shape does not match the NLP")
+        x_cols = [traj.states[0, 0]]
+        for k in range(s.n_phases):
+            x_cols.extend(traj.states[k, 1:])
+        x = np.array(x_cols).T
+        u = traj.controls.reshape(-1, NU).T
+        return np.concatenate([traj.durations_s, x.ravel(order="F"), u.ravel(order="F")])
+
+    def unpack(self, w: np.ndarray, t0_s: float = 0.0) -> Trajectory:
+        """Return the trajectory held in a decision vector."""
+        s = self.settings
+        n, k_ph = s.nodes_per_phase, s.n_phases
+        durations = np.asarray(w[:k_ph], float).copy()
+        nx_tot = NX * self.n_state_cols
+        x = np.asarray(w[k_ph : k_ph + nx_tot]).reshape(self.n_state_cols, NX)
+        u = np.asarray(w[k_ph + nx_tot :]).reshape(self.n_control_cols, NU)
+        states = np.stack([x[k * n : k * n + n + 1] for k in range(k_ph)])
+        controls = u.reshape(k_ph, n + 1, NU)
+        return Trajectory(t0_s, durations, states, controls)
+
+    def initial_guess(
+        self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
+    ) -> Trajectory:
+        """Return a hover-attitude guess moving along straight lines between targets.
+
+        Durations from a bang-bang estimate 2 sqrt(d / a) with a = 4 m/s^2; positions
+        follow a smooth rest-to-rest profile on each segment.
+        """
+        s = self.settings
+        n = s.nodes_per_phase
+        points = np.vstack([x0[0:3], np.asarray(interior_targets).reshape(-1, 3), final_state[0:3]])
+        if s.fixed_duration_s is not None:
+            durations = np.full(s.n_phases, s.fixed_duration_s)
+        else:
+            dist = np.linalg.norm(np.diff(points, axis=0), axis=1)
+            durations = np.clip(2.0 * np.sqrt(dist / 4.0), 0.5, s.duration_max_s)
+        states = np.zeros((s.n_phases, n + 1, NX))
+        sigma = 0.5 * (self.tau + 1.0)
+        shape = sigma**2 * (3 - 2 * sigma)  # smoothstep: zero velocity at both ends
+        dshape = 6 * sigma * (1 - sigma)
+        for k in range(s.n_phases):
+            a, b = points[k], points[k + 1]
+            states[k, :, 0:3] = a + shape[:, None] * (b - a)
+            states[k, :, 3:6] = dshape[:, None] * (b - a) / durations[k]
+            states[k, :, 8] = final_state[8]
+        states[0, 0] = x0
+        states[-1, -1, 0:3] = final_state[0:3]
+        if s.terminal == "rest":
+            states[-1, -1] = final_state
+        controls = np.tile(hover_input(self.vehicle), (s.n_phases, n + 1, 1))
+        return Trajectory(0.0, durations, states, controls)
+
+    # ---- solve
+    def solve(
+        self,
+        x0: np.ndarray,
+        interior_targets: np.ndarray,
+        final_state: np.ndarray,
+        gamma: float,
+        guess: Trajectory | None = None,
+        multipliers: tuple[np.ndarray, np.ndarray] | None = None,
+        t0_s: float = 0.0,
+    ) -> OcpSolution:
+        """Solve from x0 through the targets; never raises on a solver failure.
+
+        Parameters
+        ----------
+        x0 : (12,) initial (measured) state.
+        interior_targets : (K-1, 3) waypoint positions at the interior knots [m].
+        final_state : (12,) state at the end of the last phase (only its position
+            is used when ``settings.terminal == "position"``).
+        gamma : weight of ||u|| in the running cost.
+        guess : a trajectory with this NLP's shape to start from (warm start).
+        multipliers : (lam_g, lam_x) from a previous solve of the same shape.
+        t0_s : absolute time stamp given to the returned trajectory.
+        """
+        interior_targets = np.asarray(interior_targets, float).reshape(-1, 3)
+        lbx, ubx = self.bounds(x0, interior_targets, final_state)
+        if guess is None:
+            guess = self.initial_guess(x0, interior_targets, final_state)
+        w0 = np.clip(self.pack(guess), lbx, ubx)
+        args = {"x0": w0, "lbx": lbx, "ubx": ubx, "lbg": 0.0, "ubg": 0.0, "p": gamma}
+        if multipliers is not None:
+            args["lam_g0"], args["lam_x0"] = multipliers
+        start = time.perf_counter()
+        try:
+            res = self._solver(**args)
+            stats = self._solver.stats()
+        except RuntimeError as exc:  # evaluation errors surface here
+            return OcpSolution(
+                SolveStatus.FAILED, str(exc), None, float("nan"), 0, time.perf_counter() - start
+            )
+        elapsed = time.perf_counter() - start
+        solver_status = str(stats.get("return_status", "unknown"))
+        status = _IPOPT_STATUS.get(solver_status, SolveStatus.FAILED)
+        w = np.asarray(res["x"]).ravel()
+        if not np.all(np.isfinite(w)):
+            status = SolveStatus.FAILED
+        iterations = int(stats.get("iter_count", 0))
+        return OcpSolution(
+            status=status,
+            solver_status=solver_status,
+            trajectory=self.unpack(w, t0_s),
+            cost=float(res["f"]),
+            iterations=iterations,
+            solve_time_s=elapsed,
+            primal=w,
+            lam_g=np.asarray(res["lam_g"]).ravel(),
+            lam_x=np.asarray(res["lam_x"]).ravel(),
+            constraint_violation=float(np.max(np.abs(np.asarray(res["g"])))) if self._n_g else 0.0,
+        )
+
+    # ---- covector mapping
+    def costates(self, sol: OcpSolution, remove_null_mode: bool = True) -> np.ndarray:
+        """Return costate estimates lambda_ki = -nu_ki / w_i, shape (K, N+1, 12).
+
+        nu_ki are the KKT multipliers of the collocation constraints at node i of
+        phase k (CasADi's Lagrangian is f + lam_g' g). Stationarity in u_ki of
+        (T/2) w_i L + nu_ki' (D x - (T/2) f) matches dH/du = 0 with this scaling,
+        independent of the phase duration. With pinned end states, the interior
+        rows of D' leave a second, alternating mode undetermined besides w (the
+        known non-uniqueness of LGL costates); ``remove_null_mode`` projects it out.
+        """
+        n, k_ph = self.settings.nodes_per_phase, self.settings.n_phases
+        nu = sol.lam_g.reshape(k_ph, n + 1, NX)
+        if remove_null_mode:
+            mode = _lgl_costate_null_mode(n)
+            nu = nu - np.einsum("kis,i->ks", nu, mode)[:, None, :] * mode[None, :, None]
+        return -nu / self.weights[None, :, None]
+
+    def hamiltonian(self, sol: OcpSolution, gamma: float) -> np.ndarray:
+        """Return H = L + lambda' f at every node, shape (K, N+1)."""
+        lam = self.costates(sol)
+        traj = sol.trajectory
+        k_ph, n1 = traj.states.shape[0], traj.states.shape[1]
+        xs = traj.states.reshape(-1, NX).T
+        us = traj.controls.reshape(-1, NU).T
+        fx = np.asarray(self._f_num(xs, us)).T.reshape(k_ph, n1, NX)
+        unorm = np.sqrt(np.sum(traj.controls**2, axis=2) + NORM_SMOOTHING**2)
+        running = 1.0 + gamma * unorm
+        return running + np.sum(lam * fx, axis=2)
+
+
+def _lgl_costate_null_mode(n: int) -> np.ndarray:
+    """Return the unit vector spanning null(D'[1:-1]) orthogonal to the weights."""
+    d = lgl_diff_matrix(n)
+    _, _, vt = np.linalg.svd(d.T[1:-1, :])
+    basis = vt[-2:].T  # null space of the interior rows: span{w, mode}
+    w = lgl_weights(n)
+    w = w / np.linalg.norm(w)
+    residual = basis - np.outer(w, w @ basis)
+    mode = residual[:, int(np.argmax(np.linalg.norm(residual, axis=0)))]
+    return mode / np.linalg.norm(mode)
