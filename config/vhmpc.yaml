@@ -26,7 +26,7 @@
       cycle_period_s: 0.1          # delta t
       waypoint_tolerance_m: 0.5    # rho
       gamma: 1.0e-4                # weight on ||u|| in integral(1 + gamma ||u||) dt
-      nodes_per_phase: 12          # N: N+1 LGL nodes per phase
+      nodes_per_phase: 8           # N: N+1 LGL nodes per phase (README: why 8)
       lookahead_phases: 0          # K; 0 = all remaining phases
       horizon_mode: variable       # variable | fixed
       fixed_horizon_s: 3.0         # T_p of the fixed-horizon MPC (Case A)
@@ -36,6 +36,11 @@
       plan_max_age_s: 0.5          # a previous plan is reused while younger than this
       tracking_feedback: true      # LQR on the deviation from the plan's x*(t)
       capture_speed_mps: 0.5       # final state captured within rho and below this speed
+      capture_hold_s: 1.0          # in-process runs keep flying this long after capture
+      # Weight of a small convex term (T/2) sum w_i ||tau_i / tau_max||^2 added to the
+      # running cost. With gamma = 1e-4 the torques are otherwise nearly singular
+      # (chattering arcs) and IPOPT needs 3-10x more iterations (README, Solver).
+      torque_regularization: 0.1
 
 planner:
   ros__parameters:

@@ -77,6 +77,8 @@ class MpcParams:
     plan_max_age_s: float = 0.5
     tracking_feedback: bool = True
     capture_speed_mps: float = 0.5
+    torque_regularization: float = 0.1
+    capture_hold_s: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)

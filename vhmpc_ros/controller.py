@@ -1,0 +1,364 @@
+"""Variable-horizon MPC through waypoints (thesis Chapter 4), with no ROS in it.
+
+Every cycle (``cycle``) the remaining mission is re-solved from the measured
+state with the phase durations free, warm-started from the previous plan shifted
+to the new time and re-interpolated on fresh LGL grids. Between cycles
+``command`` applies the plan's polynomial u*(t), optionally plus an LQR
+correction toward x*(t). ``observe`` watches the continuous path for waypoint
+passage (closest approach of each path segment within rho) and for the capture
+of the final rest state, after which a regulator holds it.
+
+The same class drives the in-process simulation, the benchmark and the ROS node.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import time
+
+import numpy as np
+
+from vhmpc_ros.feedback import TrackingFeedback
+from vhmpc_ros.model import hover_input
+from vhmpc_ros.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.params import NX, Config, Mission
+from vhmpc_ros.trajectory import Trajectory
+
+MUMPS_OPTIONS = (
+    # MUMPS' defaults allocate ten times the estimated workspace and rescale the
+    # matrix on every factorisation; both cost more than the factorisation itself
+    # at this size (measured: 4.5 -> 2.2 ms per IPOPT iteration, bench/README).
+    ("ipopt.mumps_mem_percent", 5),
+    ("ipopt.mumps_permuting_scaling", 0),
+    ("ipopt.mumps_scaling", 0),
+)
+
+
+class Phase(enum.Enum):
+    """Where the controller is in a mission."""
+
+    IDLE = "idle"  # no mission: hold hover where we are
+    FLYING = "flying"
+    CAPTURED = "captured"  # final rest state reached: regulator holds it
+
+
+class CommandSource(enum.Enum):
+    """What produced the last plan in use."""
+
+    NONE = "none"
+    SOLVED = "solved"
+    PREVIOUS_PLAN = "previous_plan"  # solver failed; the last plan is young enough
+    HOVER = "hover"  # no usable plan: brake and hover in place
+    REGULATOR = "regulator"  # holding the captured final state
+
+
+@dataclasses.dataclass(frozen=True)
+class CycleReport:
+    """The outcome of one MPC cycle."""
+
+    time_s: float
+    status: SolveStatus | None
+    source: CommandSource
+    solve_time_s: float
+    iterations: int
+    cost: float  # J* = integral (1 + gamma ||u||) dt of the new plan
+    horizon_s: float  # T* = sum of the phase durations
+    active_waypoint: int  # index into mission.targets()
+    n_phases: int
+    fallback: bool
+    message: str = ""
+
+
+@dataclasses.dataclass
+class WaypointRecord:
+    """Passage bookkeeping of one target (interior waypoint or final point)."""
+
+    position_m: np.ndarray
+    passed: bool = False
+    time_s: float | None = None
+    min_distance_m: float = float("inf")
+
+
+def segment_closest_approach(p0: np.ndarray, p1: np.ndarray, target: np.ndarray) -> tuple[float, float]:
+    """Return (distance [m], fraction in [0, 1]) of the closest point of segment p0-p1 to target."""
+    d = p1 - p0
+    dd = float(d @ d)
+    s = 0.0 if dd <= 0 else float(np.clip((target - p0) @ d / dd, 0.0, 1.0))
+    return float(np.linalg.norm(p0 + s * d - target)), s
+
+
+class VhMpc:
+    """The variable-horizon (or, for comparison, fixed-horizon) MPC."""
+
+    def __init__(self, cfg: Config, mission: Mission | None = None) -> None:
+        self.cfg = cfg
+        self.mpc = cfg.mpc
+        self.feedback = TrackingFeedback(cfg.vehicle, cfg.limits) if cfg.mpc.tracking_feedback else None
+        self._hover_feedback = TrackingFeedback(cfg.vehicle, cfg.limits)
+        self._solvers: dict[tuple[int, str, bool], WaypointOcp] = {}
+        self.mission: Mission | None = None
+        self.phase = Phase.IDLE
+        self.plan: Trajectory | None = None
+        self.plan_time_s = -np.inf
+        self.source = CommandSource.NONE
+        self.hold_state: np.ndarray | None = None
+        self.records: list[WaypointRecord] = []
+        self.active = 0
+        self._last_obs: tuple[float, np.ndarray] | None = None
+        self._multipliers: tuple[np.ndarray, np.ndarray] | None = None
+        self._multiplier_key: tuple | None = None
+        self._warm_ok = False
+        self._plan_first_target = 0
+        self.fallbacks = 0
+        self.solver_failures = 0
+        self.capture_time_s: float | None = None
+        if mission is not None:
+            self.set_mission(mission)
+
+    # ---- mission
+    def set_mission(self, mission: Mission) -> None:
+        """Replace the mission; the next cycle replans from the current state."""
+        self.mission = mission
+        self.records = [WaypointRecord(np.asarray(p, float)) for p in mission.targets()]
+        self.active = 0
+        self.phase = Phase.FLYING
+        self.plan = None
+        self._warm_ok = False
+        self._multipliers = None
+        self.capture_time_s = None
+        self.hold_state = None
+
+    @property
+    def n_targets(self) -> int:
+        """Return the number of interior waypoints plus the final point."""
+        return len(self.records)
+
+    @property
+    def active_target(self) -> np.ndarray | None:
+        """Return the position the vehicle is heading to, if any."""
+        if self.phase is not Phase.FLYING or self.active >= self.n_targets:
+            return None
+        return self.records[self.active].position_m
+
+    @property
+    def done(self) -> bool:
+        """Return True once the final rest state has been captured."""
+        return self.phase is Phase.CAPTURED
+
+    # ---- solvers
+    def _window(self) -> tuple[int, str]:
+        remaining = self.n_targets - self.active
+        if self.mpc.horizon_mode == "fixed":
+            return 1, "rest" if remaining == 1 else "position"
+        k = remaining if self.mpc.lookahead_phases == 0 else min(self.mpc.lookahead_phases, remaining)
+        return k, "rest" if k == remaining else "position"
+
+    def solver(self, n_phases: int, terminal: str, warm: bool = True) -> WaypointOcp:
+        """Return (building once) the NLP for this window."""
+        key = (n_phases, terminal, warm)
+        ocp = self._solvers.get(key)
+        if ocp is None:
+            fixed = self.mpc.fixed_horizon_s if self.mpc.horizon_mode == "fixed" else None
+            budget = self.mpc.solve_budget_s if (warm and self.mpc.solve_budget_s > 0) else None
+            settings = OcpSettings(
+                n_phases=n_phases,
+                nodes_per_phase=self.mpc.nodes_per_phase,
+                terminal=terminal,
+                fixed_duration_s=fixed,
+                duration_min_s=self.mpc.phase_duration_min_s,
+                duration_max_s=self.mpc.phase_duration_max_s,
+                warm_start=warm,
+                tol=1e-6 if warm else 1e-8,
+                max_iter=200 if warm else 3000,
+                max_wall_time_s=budget,
+                torque_regularization=self.mpc.torque_regularization,
+                extra_options=MUMPS_OPTIONS,
+            )
+            ocp = WaypointOcp(self.cfg.vehicle, self.cfg.limits, settings)
+            self._solvers[key] = ocp
+        return ocp
+
+    def prepare(self) -> None:
+        """Build every NLP this mission can need, so no build happens in flight."""
+        if self.mission is None:
+            return
+        saved = self.active
+        for a in range(self.n_targets):
+            self.active = a
+            k, terminal = self._window()
+            self.solver(k, terminal, warm=True)
+            if a == 0:
+                self.solver(k, terminal, warm=False)
+        self.active = saved
+
+    def _targets(self, n_phases: int, terminal: str) -> tuple[np.ndarray, np.ndarray]:
+        pos = [r.position_m for r in self.records[self.active : self.active + n_phases]]
+        interior = np.array(pos[:-1]).reshape(-1, 3)
+        if terminal == "rest":
+            final = self.mission.final_state()
+        else:
+            final = np.zeros(NX)
+            final[0:3] = pos[-1]
+        return interior, final
+
+    def _guess(self, t_s: float, ocp: WaypointOcp, x0: np.ndarray) -> Trajectory | None:
+        """Return the previous plan from the active target on, shifted to t and re-gridded."""
+        if self.plan is None or not self._warm_ok:
+            return None
+        plan = self.plan
+        j = 0 if self.mpc.horizon_mode == "fixed" else self.active - self._plan_first_target
+        k_new = ocp.settings.n_phases
+        if j < 0 or plan.n_phases - j < k_new:
+            return None
+        knots = plan.knot_times_s
+        rest = Trajectory(knots[j], plan.durations_s[j:], plan.states[j:], plan.controls[j:])
+        # A waypoint not yet reached when its knot time has passed keeps a short phase.
+        t_eff = min(max(t_s, knots[j]), knots[j + 1] - 0.5 * self.mpc.cycle_period_s)
+        shifted = rest.shifted(max(t_eff, knots[j]))
+        durations = shifted.durations_s[:k_new].copy()
+        if self.mpc.horizon_mode == "fixed":
+            durations[:] = self.mpc.fixed_horizon_s
+        else:
+            durations = np.maximum(durations, max(self.mpc.phase_duration_min_s, 0.05))
+        states = shifted.states[:k_new].copy()
+        states[0, 0] = x0
+        return Trajectory(t_s, durations, states, shifted.controls[:k_new].copy())
+
+    # ---- one MPC cycle
+    def cycle(self, t_s: float, x: np.ndarray) -> CycleReport:
+        """Re-plan from the measured state x at time t; never raises on solver trouble."""
+        if self.phase is not Phase.FLYING:
+            source = CommandSource.REGULATOR if self.phase is Phase.CAPTURED else CommandSource.HOVER
+            return CycleReport(t_s, None, source, 0.0, 0, 0.0, 0.0, self.active, 0, False, self.phase.value)
+        if not np.all(np.isfinite(x)):
+            return self._fallback(t_s, None, 0.0, 0, "non-finite state: no new plan")
+        k, terminal = self._window()
+        key = (k, terminal)
+        warm_available = self.plan is not None and self._warm_ok
+        ocp = self.solver(k, terminal, warm=warm_available)
+        interior, final = self._targets(k, terminal)
+        guess = self._guess(t_s, ocp, x) if warm_available else None
+        mult = self._multipliers if (guess is not None and self._multiplier_key == key) else None
+        start = time.perf_counter()
+        sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
+        elapsed = time.perf_counter() - start
+        if not sol.status.usable or sol.trajectory is None:
+            self.solver_failures += 1
+            self._warm_ok = False
+            self._multipliers = None
+            return self._fallback(t_s, sol, elapsed, sol.iterations, f"solver: {sol.solver_status}")
+        self.plan = sol.trajectory
+        self.plan_time_s = t_s
+        self._plan_first_target = self.active
+        self.source = CommandSource.SOLVED
+        self._warm_ok = True
+        self._multipliers = (sol.lam_g, sol.lam_x)
+        self._multiplier_key = key
+        return CycleReport(
+            t_s,
+            sol.status,
+            CommandSource.SOLVED,
+            elapsed,
+            sol.iterations,
+            thesis_cost(sol, self.mpc.gamma),
+            float(np.sum(sol.trajectory.durations_s)),
+            self.active,
+            k,
+            False,
+        )
+
+    def _fallback(
+        self, t_s: float, sol: OcpSolution | None, elapsed: float, iterations: int, why: str
+    ) -> CycleReport:
+        self.fallbacks += 1
+        young = self.plan is not None and (t_s - self.plan_time_s) <= self.mpc.plan_max_age_s
+        if young and t_s < self.plan.end_time_s:
+            self.source = CommandSource.PREVIOUS_PLAN
+        else:
+            self.source = CommandSource.HOVER
+            self.plan = None
+        status = sol.status if sol is not None else None
+        return CycleReport(
+            t_s, status, self.source, elapsed, iterations, float("nan"), float("nan"),
+            self.active, 0, True, f"{why}; using {self.source.value}",
+        )  # fmt: skip
+
+    # ---- between cycles
+    def command(self, t_s: float, x: np.ndarray) -> np.ndarray:
+        """Return the input to apply now (always finite and inside the input box)."""
+        hover = hover_input(self.cfg.vehicle)
+        if self.phase is Phase.CAPTURED and self.hold_state is not None:
+            u = self._hover_feedback.command(hover, self.hold_state, x)
+        elif self.phase is Phase.FLYING and self.plan is not None and self.source is not CommandSource.HOVER:
+            u_ff = self.plan.control_at(t_s)
+            if self.feedback is not None:
+                u = self.feedback.command(u_ff, self.plan.state_at(t_s), x)
+            else:
+                u = self.cfg.limits.clip_input(u_ff)
+        else:
+            if self.hold_state is None or self.phase is Phase.FLYING:
+                self.hold_state = _brake_state(x)
+            u = self._hover_feedback.command(hover, self.hold_state, x)
+        if not np.all(np.isfinite(u)):
+            u = hover
+        return u
+
+    def observe(self, t_s: float, x: np.ndarray) -> None:
+        """Feed one measured state; detects passages along the path since the last one."""
+        if not np.all(np.isfinite(x)):
+            return
+        prev = self._last_obs
+        self._last_obs = (t_s, x.copy())
+        if self.phase is not Phase.FLYING:
+            return
+        p0 = prev[1][0:3] if prev is not None else x[0:3]
+        t0 = prev[0] if prev is not None else t_s
+        p1 = x[0:3]
+        final_index = self.n_targets - 1
+        # Several waypoints may be passed within one segment: check in order.
+        while self.active < self.n_targets:
+            rec = self.records[self.active]
+            dist, frac = segment_closest_approach(p0, p1, rec.position_m)
+            rec.min_distance_m = min(rec.min_distance_m, dist)
+            if self.active < final_index:
+                if dist <= self.mpc.waypoint_tolerance_m:
+                    rec.passed, rec.time_s = True, t0 + frac * (t_s - t0)
+                    self.active += 1
+                    p0 = p0 + frac * (p1 - p0)
+                    t0 = rec.time_s
+                    continue
+                break
+            speed = float(np.linalg.norm(x[3:6]))
+            if np.linalg.norm(p1 - rec.position_m) <= self.mpc.waypoint_tolerance_m and (
+                speed <= self.mpc.capture_speed_mps
+            ):
+                rec.passed, rec.time_s = True, t_s
+                self.phase = Phase.CAPTURED
+                self.capture_time_s = t_s
+                self.hold_state = self.mission.final_state()
+                self.source = CommandSource.REGULATOR
+            break
+
+    def observe_path(self, times_s: np.ndarray, states: np.ndarray) -> None:
+        """Feed a densely sampled stretch of path (e.g. the plant's fine steps)."""
+        for t, x in zip(times_s, states, strict=True):
+            self.observe(float(t), x)
+
+
+def _brake_state(x: np.ndarray) -> np.ndarray:
+    """Return the level, motionless state at the current position and heading."""
+    ref = np.zeros(NX)
+    ref[0:3] = x[0:3]
+    ref[8] = x[8]
+    return ref
+
+
+def thesis_cost(sol: OcpSolution, gamma: float) -> float:
+    """Return J = integral (1 + gamma ||u||) dt of a solution by its LGL quadrature."""
+    from vhmpc_ros.lgl import lgl_weights
+
+    traj = sol.trajectory
+    w = lgl_weights(traj.nodes_per_phase)
+    unorm = np.sqrt(np.sum(traj.controls**2, axis=2) + NORM_SMOOTHING**2)
+    return float(np.sum(0.5 * traj.durations_s[:, None] * w[None, :] * (1.0 + gamma * unorm)))

@@ -1,0 +1,64 @@
+"""High-rate stabilising feedback: LQR on the linearisation at hover.
+
+The thesis (end of Chapter 2) applies the MPC's plan between updates through
+"high-frequency stabilising controllers". Here that is u = u*(t) + K (x*(t) - x)
+with K the continuous-time LQR gain of the model linearised at level hover,
+with the yaw of the error taken out so the gain holds at any heading.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import solve_continuous_are
+
+from vhmpc_ros.model import dynamics_casadi, hover_input
+from vhmpc_ros.params import NX, Limits, VehicleParams
+
+# Bryson's rule: the largest acceptable deviation of each state and input.
+STATE_SCALE = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 0.3, 0.3, 0.5, 2.0, 2.0, 2.0])
+INPUT_FRACTION = 0.5  # of each input's range
+
+
+def hover_lqr_gain(vehicle: VehicleParams, limits: Limits) -> np.ndarray:
+    """Return the (4, 12) LQR gain K at level hover, for u = u_h + K (x_ref - x).
+
+    Parameters
+    ----------
+    vehicle, limits : model constants and input bounds (input weights from the bounds).
+    """
+    f = dynamics_casadi(vehicle)
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", 4)
+    jac = ca.Function("hover_linearisation", [x, u], [ca.jacobian(f(x, u), x), ca.jacobian(f(x, u), u)])
+    a, b = (np.asarray(m) for m in jac(np.zeros(NX), hover_input(vehicle)))
+    lower, upper = limits.input_bounds()
+    u_scale = INPUT_FRACTION * (upper - lower) / 2.0
+    q = np.diag(1.0 / STATE_SCALE**2)
+    r = np.diag(1.0 / u_scale**2)
+    p = solve_continuous_are(a, b, q, r)
+    return np.linalg.solve(r, b.T @ p)
+
+
+def yaw_frame_error(x_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Return x_ref - x with positions and velocities rotated into the current yaw frame."""
+    err = x_ref - x
+    psi = x[8]
+    c, s = np.cos(psi), np.sin(psi)
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world -> yaw frame
+    err[0:3] = rot @ err[0:3]
+    err[3:6] = rot @ err[3:6]
+    err[8] = (err[8] + np.pi) % (2 * np.pi) - np.pi
+    return err
+
+
+class TrackingFeedback:
+    """u = u_ff + K (x_ref - x), saturated; K from the hover LQR."""
+
+    def __init__(self, vehicle: VehicleParams, limits: Limits) -> None:
+        self.gain = hover_lqr_gain(vehicle, limits)
+        self.limits = limits
+
+    def command(self, u_ff: np.ndarray, x_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Return the saturated feedback command."""
+        return self.limits.clip_input(u_ff + self.gain @ yaw_frame_error(x_ref, x))
