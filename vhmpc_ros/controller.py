@@ -150,7 +150,8 @@ class VhMpc:
     def _window(self) -> tuple[int, str]:
         remaining = self.n_targets - self.active
         if self.mpc.horizon_mode == "fixed":
-            return 1, "rest" if remaining == 1 else "position"
+            # The conventional scheme: reach the active target at rest, x(t + T_p) = x_f.
+            return 1, "rest"
         k = remaining if self.mpc.lookahead_phases == 0 else min(self.mpc.lookahead_phases, remaining)
         return k, "rest" if k == remaining else "position"
 
@@ -195,7 +196,7 @@ class VhMpc:
     def _targets(self, n_phases: int, terminal: str) -> tuple[np.ndarray, np.ndarray]:
         pos = [r.position_m for r in self.records[self.active : self.active + n_phases]]
         interior = np.array(pos[:-1]).reshape(-1, 3)
-        if terminal == "rest":
+        if terminal == "rest" and self.active + n_phases == self.n_targets:
             final = self.mission.final_state()
         else:
             final = np.zeros(NX)
