@@ -1,0 +1,192 @@
+"""Closed-loop VH-MPC against the simulated plant, in process (thesis Chapter 4)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sim_plant import make_disturbance
+from vhmpc_ros.controller import CommandSource, Phase, VhMpc, segment_closest_approach
+from vhmpc_ros.ocp import OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.params import Mission, load_config
+from vhmpc_ros.simulation import run_closed_loop
+from vhmpc_ros.trajectory import Trajectory
+
+# An admissible disturbance for our parameters: the thesis mission succeeded for
+# every seed tried at this level (README, "Closed loop"), all 12 components.
+ADMISSIBLE_W = 1.0
+
+
+def deterministic_config(**mpc):
+    """Return the default config with the wall-time budget off (results independent of load)."""
+    cfg = load_config()
+    return dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0, **mpc))
+
+
+@pytest.fixture(scope="module")
+def nominal_run():
+    cfg = deterministic_config()
+    return run_closed_loop(cfg, cfg.mission, make_disturbance("none", 0.0), max_time_s=20.0)
+
+
+@pytest.fixture(scope="module")
+def disturbed_run():
+    cfg = deterministic_config()
+    w = make_disturbance("random", ADMISSIBLE_W, "all", seed=1, resample_period_s=0.5)
+    return run_closed_loop(cfg, cfg.mission, w, max_time_s=20.0)
+
+
+def test_thesis_mission_succeeds_without_disturbance(nominal_run):
+    s = nominal_run.summary()
+    assert s["success"], s
+    rho = load_config().mpc.waypoint_tolerance_m
+    assert all(w["passed"] and w["min_distance_m"] <= rho for w in s["waypoints"])
+    times = [w["time_s"] for w in s["waypoints"]]
+    assert times == sorted(times)
+    assert s["final_error_m"] <= rho and s["final_speed_mps"] <= 0.5
+    # Offline optimum of the same OCP is 9.93 s at N=8; passing within rho is a bit quicker.
+    assert 8.5 < s["flight_time_s"] < 11.0
+    assert s["max_disturbance_norm"] == 0.0
+
+
+def test_thesis_mission_succeeds_under_admissible_random_disturbance(disturbed_run):
+    s = disturbed_run.summary()
+    assert s["success"], s
+    assert 0.5 * ADMISSIBLE_W < s["max_disturbance_norm"] <= ADMISSIBLE_W * (1 + 1e-12)
+    assert all(np.isfinite(disturbed_run.commands).ravel())
+
+
+def test_fixed_horizon_mpc_does_not_reach_first_waypoint_in_vhmpc_mission_time(nominal_run):
+    """Case A: VH-MPC finishes the whole mission before fixed-horizon MPC reaches waypoint 1."""
+    vh_time = nominal_run.summary()["flight_time_s"]
+    cfg = deterministic_config(horizon_mode="fixed", fixed_horizon_s=3.0)
+    fixed = run_closed_loop(cfg, cfg.mission, make_disturbance("none", 0.0), max_time_s=vh_time)
+    first = fixed.summary()["waypoints"][0]
+    assert not first["passed"]
+    assert first["min_distance_m"] > cfg.mpc.waypoint_tolerance_m
+    # It is not stuck: it made most of the way and slows down near the target (Fig. 4.2).
+    assert first["min_distance_m"] < 5.0
+
+
+def test_optimal_cost_decreases_every_cycle_on_first_segment(disturbed_run):
+    """Theorem 2's Lyapunov argument, gamma = 1e-4 under the admissible disturbance."""
+    first = [r for r in disturbed_run.reports if r.active_waypoint == 0 and not r.fallback]
+    costs = np.array([r.cost for r in first])
+    assert len(costs) >= 15
+    steps = np.diff(costs)
+    # Measured: every step negative, mean -0.10 (= -delta t: time-to-go shrinks by one cycle).
+    assert np.all(steps < 0), steps
+    assert -0.13 < steps.mean() < -0.07
+
+
+def test_passage_is_detected_between_samples():
+    cfg = deterministic_config()
+    ctrl = VhMpc(cfg, Mission(np.array([[5.0, 0.0, 0.0]]), np.array([10.0, 0.0, 0.0])))
+    x0, x1 = np.zeros(12), np.zeros(12)
+    x0[1] = 0.3
+    x1[0], x1[1] = 8.0, 0.3  # samples 5 m and 3 m from the waypoint; the segment passes 0.3 m away
+    ctrl.observe(0.0, x0)
+    ctrl.observe(0.1, x1)
+    rec = ctrl.records[0]
+    assert rec.passed and rec.min_distance_m == pytest.approx(0.3)
+    assert rec.time_s == pytest.approx(0.1 * 5.0 / 8.0)
+    assert ctrl.active == 1
+
+
+def test_missed_waypoint_is_pursued_not_skipped():
+    cfg = deterministic_config()
+    ctrl = VhMpc(cfg, Mission(np.array([[5.0, 0.0, 0.0]]), np.array([10.0, 0.0, 0.0])))
+    x0, x1 = np.zeros(12), np.zeros(12)
+    x0[1] = x1[1] = 0.6
+    x1[0] = 10.0  # flies past the waypoint 0.6 m beside it
+    ctrl.observe(0.0, x0)
+    ctrl.observe(0.1, x1)
+    assert not ctrl.records[0].passed and ctrl.active == 0
+    assert ctrl.records[0].min_distance_m == pytest.approx(0.6)
+    assert np.allclose(ctrl.active_target, [5.0, 0.0, 0.0])
+
+
+def test_segment_closest_approach_endpoints():
+    d, s = segment_closest_approach(np.zeros(3), np.array([1.0, 0, 0]), np.array([2.0, 0, 0]))
+    assert (d, s) == (pytest.approx(1.0), 1.0)
+    d, s = segment_closest_approach(np.zeros(3), np.zeros(3), np.array([0.0, 3.0, 4.0]))
+    assert (d, s) == (pytest.approx(5.0), 0.0)
+
+
+def test_collapsing_phase_is_never_evaluated_outside_its_interval():
+    n = 4
+    tau = np.linspace(-1, 1, n + 1)
+    states = np.zeros((2, n + 1, 12))
+    states[0, :, 0] = 1.0 + tau  # phase 0: x from 0 to 2 over 0.05 s
+    states[1, :, 0] = 2.0
+    controls = np.zeros((2, n + 1, 4))
+    traj = Trajectory(0.0, np.array([0.05, 1.0]), states, controls)
+    shifted = traj.shifted(0.04)  # active phase has 0.01 s left: shorter than a cycle
+    assert shifted.durations_s[0] == pytest.approx(0.01)
+    # Past every phase: clamp to the last node instead of extrapolating the polynomial.
+    assert traj.state_at(5.0)[0] == pytest.approx(2.0)
+    assert traj.state_at(-1.0)[0] == pytest.approx(0.0)
+
+
+def _failed(*_args, **_kwargs) -> OcpSolution:
+    return OcpSolution(SolveStatus.INFEASIBLE, "Infeasible_Problem_Detected", None, float("nan"), 7, 0.001)
+
+
+def test_solver_failure_falls_back_to_previous_plan_then_hover(monkeypatch):
+    cfg = deterministic_config(plan_max_age_s=0.25)
+    mission = Mission(np.zeros((0, 3)), np.array([3.0, 0.0, 2.0]))
+    ctrl = VhMpc(cfg, mission)
+    x = np.zeros(12)
+    ok = ctrl.cycle(0.0, x)
+    assert ok.source is CommandSource.SOLVED and ok.status.usable
+    monkeypatch.setattr(WaypointOcp, "solve", _failed)
+    lower, upper = cfg.limits.input_bounds()
+    sources = []
+    for k in range(1, 5):
+        report = ctrl.cycle(0.1 * k, x)
+        assert report.fallback and "Infeasible" in report.message
+        sources.append(report.source)
+        u = ctrl.command(0.1 * k, x)
+        assert np.all(np.isfinite(u)) and np.all(u >= lower) and np.all(u <= upper)
+    assert sources == [CommandSource.PREVIOUS_PLAN] * 2 + [CommandSource.HOVER] * 2
+    assert ctrl.fallbacks == 4 and ctrl.solver_failures == 4
+    # Hover holds the current position with hover thrust at rest.
+    assert ctrl.command(0.5, x) == pytest.approx([cfg.vehicle.hover_thrust_n, 0, 0, 0])
+
+
+def test_non_finite_state_yields_no_plan_and_a_finite_command():
+    cfg = deterministic_config()
+    ctrl = VhMpc(cfg, Mission(np.zeros((0, 3)), np.array([1.0, 0.0, 1.0])))
+    x = np.zeros(12)
+    x[4] = np.nan
+    report = ctrl.cycle(0.0, x)
+    assert report.fallback and report.source is CommandSource.HOVER
+    assert np.all(np.isfinite(ctrl.command(0.0, np.zeros(12))))
+
+
+def test_capture_then_regulator_holds_final_state():
+    cfg = deterministic_config(capture_hold_s=2.0)
+    mission = Mission(np.zeros((0, 3)), np.array([2.0, -1.0, 1.5]))
+    result = run_closed_loop(cfg, mission, make_disturbance("none", 0.0), max_time_s=15.0)
+    s = result.summary()
+    assert s["success"] and result.captured
+    after = result.times_s >= result.capture_time_s + 1.0
+    err = np.linalg.norm(result.states[after, 0:3] - mission.final_position_m, axis=1)
+    assert err.max() < 0.2
+    assert result.reports[-1].source is CommandSource.REGULATOR
+
+
+def test_new_mission_replans_from_current_state():
+    cfg = deterministic_config()
+    ctrl = VhMpc(cfg, Mission(np.zeros((0, 3)), np.array([5.0, 0.0, 2.0])))
+    x = np.zeros(12)
+    x[0:3] = [1.0, 1.0, 1.0]
+    ctrl.cycle(0.0, x)
+    ctrl.set_mission(Mission(np.array([[0.0, 4.0, 3.0]]), np.array([0.0, 6.0, 1.0])))
+    assert ctrl.phase is Phase.FLYING and ctrl.active == 0
+    report = ctrl.cycle(0.1, x)
+    assert report.status.usable and report.n_phases == 2
+    assert ctrl.plan.states[0, 0, 0:3] == pytest.approx([1.0, 1.0, 1.0])
+    assert ctrl.plan.states[0, -1, 0:3] == pytest.approx([0.0, 4.0, 3.0], abs=1e-6)
