@@ -381,6 +381,11 @@ class WaypointOcp:
         fx = np.asarray(self._f_num(xs, us)).T.reshape(k_ph, n1, NX)
         unorm = np.sqrt(np.sum(traj.controls**2, axis=2) + NORM_SMOOTHING**2)
         running = 1.0 + gamma * unorm
+        reg = self.settings.torque_regularization
+        if reg > 0:  # L is the running cost the NLP minimised, torque term included
+            lim = self.limits
+            tau_scale = np.array([lim.torque_xy_max_nm, lim.torque_xy_max_nm, lim.torque_z_max_nm])
+            running = running + reg * np.sum((traj.controls[:, :, 1:4] / tau_scale) ** 2, axis=2)
         return running + np.sum(lam * fx, axis=2)
 
 
