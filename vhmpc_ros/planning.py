@@ -1,0 +1,391 @@
+"""The offline optimal trajectory through a mission (thesis Chapter 3), with its checks.
+
+``plan_mission`` builds the K-phase LGL problem, solves it once from rest and
+verifies the result three ways: the waypoints and the final state are met, the
+Hamiltonian from the covector mapping is constant within each phase, and each
+phase's polynomial is a real trajectory of the model (integrated open loop
+under the interpolated control). ``PlanResult.summary()`` is the content of
+``plan.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Protocol
+
+import casadi as ca
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from vhmpc_ros.controller import MUMPS_OPTIONS
+from vhmpc_ros.lgl import barycentric_weights, interpolate
+from vhmpc_ros.model import dynamics_numpy
+from vhmpc_ros.ocp import OcpSettings, OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.params import NX, Config, Mission, VehicleParams
+from vhmpc_ros.trajectory import Trajectory
+
+DEFAULT_PLAN_NODES = 20  # N of the offline plan (README, "Offline plan": why 20)
+NODES_RANGE = (2, 60)  # what OcpSettings accepts
+MAX_WAYPOINTS = 49  # OcpSettings allows 50 phases: the waypoints plus the final point
+OPEN_LOOP_RTOL = 1e-10
+OPEN_LOOP_ATOL = 1e-10
+OPEN_LOOP_STEPS_PER_SPACING = 2  # max_step = (smallest node spacing of the phase) / this
+DUPLICATE_DISTANCE_M = 1e-6  # consecutive points closer than this make a zero-length phase
+
+
+class PlanProgress(Protocol):
+    """What ``plan_mission`` reports to while it works."""
+
+    def stage(self, name: str) -> None:
+        """Announce a stage: "build", "solve", "verify"."""
+
+    def step(self, count: int, **info: float) -> None:
+        """Report solver iteration ``count`` (objective, infeasibility)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanResult:
+    """The solved plan, its checks and the numbers behind ``plan.json``."""
+
+    status: SolveStatus
+    solver_status: str
+    solution: OcpSolution
+    mission: Mission
+    initial_state: np.ndarray  # (12,)
+    nodes_per_phase: int
+    gamma: float
+    torque_regularization: float
+    build_time_s: float
+    waypoint_errors_m: np.ndarray  # (K-1,) ||p(t_k) - wp_k||
+    final_state_error: float  # max abs over the 12 states at t_f
+    hamiltonian: np.ndarray  # (K, N+1) H at every node
+    hamiltonian_rel_spread: np.ndarray  # (K,) (max - min) / max(|mean|, 1)
+    phase_open_loop_errors_m: np.ndarray  # (K,)
+
+    @property
+    def trajectory(self) -> Trajectory | None:
+        """Return the optimal trajectory (None when the solver returned none)."""
+        return self.solution.trajectory
+
+    @property
+    def total_time_s(self) -> float:
+        """Return the mission time, the sum of the phase durations [s]."""
+        traj = self.trajectory
+        return float(np.sum(traj.durations_s)) if traj is not None else float("nan")
+
+    def summary(self) -> dict[str, Any]:
+        """Return the JSON-ready summary (the ``plan.json`` contract plus extras)."""
+        traj = self.trajectory
+        sol = self.solution
+        durations = traj.durations_s if traj is not None else np.array([])
+        return {
+            "status": self.status.value if self.status is SolveStatus.OPTIMAL else self.solver_status,
+            "phase_durations_s": _floats(durations),
+            "total_time_s": _float(self.total_time_s),
+            "waypoint_errors_m": _floats(self.waypoint_errors_m),
+            "final_state_error": _float(self.final_state_error),
+            "hamiltonian_rel_spread": _floats(self.hamiltonian_rel_spread),
+            "phase_open_loop_errors_m": _floats(self.phase_open_loop_errors_m),
+            "solve_time_s": _float(sol.solve_time_s),
+            "iterations": int(sol.iterations),
+            "nodes_per_phase": int(self.nodes_per_phase),
+            # Beyond the contract.
+            "solver_status": self.solver_status,
+            "gamma": float(self.gamma),
+            "torque_regularization": float(self.torque_regularization),
+            "cost": _float(sol.cost),
+            "constraint_violation": _float(sol.constraint_violation),
+            "build_time_s": _float(self.build_time_s),
+            "hamiltonian_mean": _floats(np.mean(self.hamiltonian, axis=1)) if self.hamiltonian.size else [],
+            "hamiltonian": [_floats(row) for row in self.hamiltonian],
+            "knot_times_s": _floats(traj.knot_times_s) if traj is not None else [],
+            "waypoints_m": [_floats(p) for p in self.mission.waypoints_m],
+            "final_state": _floats(self.mission.final_state()),
+            "initial_state": _floats(self.initial_state),
+        }
+
+
+def plan_mission(
+    cfg: Config,
+    mission: Mission | None = None,
+    nodes: int = DEFAULT_PLAN_NODES,
+    gamma: float | None = None,
+    torque_regularization: float = 0.0,
+    initial_state: np.ndarray | None = None,
+    progress: PlanProgress | None = None,
+) -> PlanResult:
+    """Solve the optimal trajectory through a mission and verify it.
+
+    Parameters
+    ----------
+    cfg : Config
+        Vehicle, limits and method parameters.
+    mission : Mission, optional
+        Waypoints and final rest point; ``cfg.mission`` (the thesis mission) by default.
+    nodes : int
+        N, the polynomial degree of each phase (N+1 LGL nodes).
+    gamma : float, optional
+        Weight of ||u|| in the cost; ``cfg.mpc.gamma`` by default.
+    torque_regularization : float
+        Weight of the convex torque term (``OcpSettings``); 0 is the thesis' cost.
+    initial_state : (12,) array, optional
+        Start state; at rest at the origin by default.
+    progress : PlanProgress, optional
+        Receives the stages and every solver iteration.
+
+    Returns
+    -------
+    PlanResult
+        Never raises on a solver failure: ``status`` says what happened.
+
+    Raises
+    ------
+    ValueError
+        On a malformed mission, N out of range or a negative or non-finite gamma.
+    """
+    mission = cfg.mission if mission is None else mission
+    gamma = cfg.mpc.gamma if gamma is None else float(gamma)
+    x0 = np.zeros(NX) if initial_state is None else np.asarray(initial_state, float).reshape(NX)
+    _check_inputs(mission, nodes, gamma, torque_regularization, x0)
+    n_phases = mission.waypoints_m.shape[0] + 1
+
+    _stage(progress, "build")
+    start = time.perf_counter()
+    monitor = _IterationMonitor(n_phases, nodes)
+    settings = OcpSettings(
+        n_phases=n_phases,
+        nodes_per_phase=nodes,
+        terminal="rest",
+        duration_min_s=cfg.mpc.phase_duration_min_s,
+        duration_max_s=cfg.mpc.phase_duration_max_s,
+        torque_regularization=torque_regularization,
+        extra_options=MUMPS_OPTIONS + ((("iteration_callback", monitor),) if progress is not None else ()),
+    )
+    ocp = WaypointOcp(cfg.vehicle, cfg.limits, settings)
+    build_time_s = time.perf_counter() - start
+
+    _stage(progress, "solve")
+    monitor.listener = progress
+    sol = ocp.solve(x0, mission.waypoints_m, mission.final_state(), gamma)
+    monitor.listener = None
+
+    _stage(progress, "verify")
+    return _verify(ocp, sol, cfg, mission, x0, nodes, gamma, torque_regularization, build_time_s)
+
+
+def waypoint_errors(traj: Trajectory, mission: Mission) -> np.ndarray:
+    """Return ||p(t_k) - wp_k|| at the end of each interior phase, shape (K-1,) [m]."""
+    ends = traj.states[:-1, -1, 0:3]
+    return np.linalg.norm(ends - mission.waypoints_m.reshape(-1, 3), axis=1)
+
+
+def final_state_error(traj: Trajectory, mission: Mission) -> float:
+    """Return max_i |x_i(t_f) - x_f,i| over the 12 states."""
+    return float(np.max(np.abs(traj.states[-1, -1] - mission.final_state())))
+
+
+def relative_spread(values: np.ndarray) -> np.ndarray:
+    """Return (max - min) / max(|mean|, 1) along the last axis (per phase for (K, N+1))."""
+    values = np.asarray(values, float)
+    scale = np.maximum(np.abs(np.mean(values, axis=-1)), 1.0)
+    return (np.max(values, axis=-1) - np.min(values, axis=-1)) / scale
+
+
+def integrate_phase(
+    traj: Trajectory,
+    phase: int,
+    vehicle: VehicleParams,
+    rtol: float = OPEN_LOOP_RTOL,
+    atol: float = OPEN_LOOP_ATOL,
+    dense_output: bool = False,
+) -> Any:
+    """Integrate the model over one phase from its first node under its interpolated control.
+
+    Parameters
+    ----------
+    traj : Trajectory
+    phase : int
+        Phase index k.
+    vehicle : VehicleParams
+    rtol, atol : float
+        Tolerances of scipy's DOP853.
+    dense_output : bool
+        Ask solve_ivp for a continuous solution.
+
+    Returns
+    -------
+    scipy.integrate OdeResult
+        ``y[:, -1]`` is the state at the end of the phase. The step is capped at half
+        the smallest node spacing so no feature of u*(t) between nodes is stepped over.
+    """
+    t_start, t_end = traj.knot_times_s[phase], traj.knot_times_s[phase + 1]
+    duration = t_end - t_start
+    tau = traj.tau
+    bary = barycentric_weights(tau)
+    controls = traj.controls[phase]
+
+    def rhs(t: float, x: np.ndarray) -> np.ndarray:
+        tau_q = np.clip(2.0 * (t - t_start) / duration - 1.0, -1.0, 1.0)
+        return dynamics_numpy(x, interpolate(tau, controls, tau_q, weights=bary), vehicle)
+
+    max_step = 0.5 * duration * float(np.min(np.diff(tau))) / OPEN_LOOP_STEPS_PER_SPACING
+    return solve_ivp(
+        rhs,
+        (t_start, t_end),
+        traj.states[phase, 0],
+        method="DOP853",
+        rtol=rtol,
+        atol=atol,
+        max_step=max_step,
+        dense_output=dense_output,
+    )
+
+
+def phase_open_loop_errors(traj: Trajectory, vehicle: VehicleParams) -> np.ndarray:
+    """Return ||p_model(t_k+1) - p_node(t_k+1)|| per phase, shape (K,) [m].
+
+    Each phase starts from its own first node state, so the numbers measure how far
+    each polynomial is from a trajectory of the model, not the open-loop drift of the
+    whole mission.
+    """
+    errors = np.empty(traj.n_phases)
+    for k in range(traj.n_phases):
+        res = integrate_phase(traj, k, vehicle)
+        errors[k] = np.linalg.norm(res.y[0:3, -1] - traj.states[k, -1, 0:3]) if res.success else np.nan
+    return errors
+
+
+def check_mission(mission: Mission, initial_position_m: np.ndarray | None = None) -> None:
+    """Raise ValueError unless the mission's points are finite and no two consecutive coincide."""
+    wps = np.asarray(mission.waypoints_m, float)
+    final = np.asarray(mission.final_position_m, float)
+    if wps.ndim != 2 or wps.shape[1] != 3 or wps.shape[0] < 1:
+        raise ValueError("the mission needs at least one waypoint (x,y,z)")
+    if wps.shape[0] > MAX_WAYPOINTS:
+        raise ValueError(f"at most {MAX_WAYPOINTS} waypoints, got {wps.shape[0]}")
+    if final.shape != (3,):
+        raise ValueError("the final point must be x,y,z")
+    if not (np.all(np.isfinite(wps)) and np.all(np.isfinite(final)) and np.isfinite(mission.final_yaw_rad)):
+        raise ValueError("mission coordinates must be finite")
+    start = np.zeros(3) if initial_position_m is None else np.asarray(initial_position_m, float)
+    chain = np.vstack([start, wps, final])
+    names = ["the start"] + [f"waypoint {i + 1}" for i in range(wps.shape[0])] + ["the final point"]
+    gaps = np.linalg.norm(np.diff(chain, axis=0), axis=1)
+    for i, gap in enumerate(gaps):
+        if gap < DUPLICATE_DISTANCE_M:
+            raise ValueError(f"{names[i + 1]} coincides with {names[i]} at {_point_text(chain[i])}")
+
+
+def _check_inputs(mission: Mission, nodes: int, gamma: float, reg: float, x0: np.ndarray) -> None:
+    if isinstance(nodes, bool) or not isinstance(nodes, (int, np.integer)):
+        raise ValueError(f"nodes per phase N must be an integer, got {nodes!r}")
+    lo, hi = NODES_RANGE
+    if not lo <= nodes <= hi:
+        raise ValueError(f"nodes per phase N must be in [{lo}, {hi}], got {nodes}")
+    if not np.isfinite(gamma) or gamma < 0:
+        raise ValueError(f"gamma must be finite and >= 0, got {gamma}")
+    if not np.isfinite(reg) or reg < 0:
+        raise ValueError(f"torque regularization must be finite and >= 0, got {reg}")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("the initial state must be finite")
+    check_mission(mission, x0[0:3])
+
+
+def _verify(
+    ocp: WaypointOcp,
+    sol: OcpSolution,
+    cfg: Config,
+    mission: Mission,
+    x0: np.ndarray,
+    nodes: int,
+    gamma: float,
+    reg: float,
+    build_time_s: float,
+) -> PlanResult:
+    traj = sol.trajectory
+    n_phases = ocp.settings.n_phases
+    if traj is None or sol.lam_g is None:
+        wp_err, final_err, ham = np.full(n_phases - 1, np.nan), np.nan, np.zeros((0, 0))
+        spread = ol_err = np.full(n_phases, np.nan)
+    else:
+        wp_err = waypoint_errors(traj, mission)
+        final_err = final_state_error(traj, mission)
+        ham = ocp.hamiltonian(sol, gamma)
+        spread = relative_spread(ham)
+        ol_err = phase_open_loop_errors(traj, cfg.vehicle)
+    return PlanResult(
+        status=sol.status,
+        solver_status=sol.solver_status,
+        solution=sol,
+        mission=mission,
+        initial_state=x0,
+        nodes_per_phase=nodes,
+        gamma=gamma,
+        torque_regularization=reg,
+        build_time_s=build_time_s,
+        waypoint_errors_m=wp_err,
+        final_state_error=final_err,
+        hamiltonian=ham,
+        hamiltonian_rel_spread=spread,
+        phase_open_loop_errors_m=ol_err,
+    )
+
+
+class _IterationMonitor(ca.Callback):
+    """CasADi iteration callback forwarding (iteration, objective, infeasibility)."""
+
+    def __init__(self, n_phases: int, nodes: int) -> None:
+        ca.Callback.__init__(self)
+        n_state_cols = n_phases * nodes + 1
+        self._nx = n_phases + NX * n_state_cols + 4 * n_phases * (nodes + 1)
+        self._ng = n_phases * (nodes + 1) * NX
+        self.count = 0
+        self.listener: PlanProgress | None = None
+        self.construct("vhmpc_plan_progress", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        name = ca.nlpsol_out(i)
+        sizes = {"f": 1, "x": self._nx, "lam_x": self._nx, "g": self._ng, "lam_g": self._ng, "lam_p": 1}
+        return ca.Sparsity.dense(sizes.get(name, 0), 1)
+
+    def eval(self, arg: list[Any]) -> list[Any]:
+        listener = self.listener
+        if listener is not None:
+            names = [ca.nlpsol_out(i) for i in range(ca.nlpsol_n_out())]
+            values = dict(zip(names, arg))
+            infeasibility = float(np.max(np.abs(np.asarray(values["g"])))) if self._ng else 0.0
+            listener.step(self.count, objective=float(values["f"]), infeasibility=infeasibility)
+        self.count += 1
+        return [0]
+
+
+def _stage(progress: PlanProgress | None, name: str) -> None:
+    if progress is not None:
+        progress.stage(name)
+
+
+def _float(value: float) -> float | None:
+    """Return a JSON-safe float (None for NaN/inf, which JSON cannot hold)."""
+    value = float(value)
+    return value if np.isfinite(value) else None
+
+
+def _floats(values: np.ndarray) -> list[float | None]:
+    return [_float(v) for v in np.asarray(values, float).ravel()]
+
+
+def _point_text(p: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in p) + ")"
