@@ -22,7 +22,7 @@ from vhmpc_ros.controller import MUMPS_OPTIONS
 from vhmpc_ros.lgl import barycentric_weights, interpolate
 from vhmpc_ros.model import dynamics_numpy
 from vhmpc_ros.ocp import OcpSettings, OcpSolution, SolveStatus, WaypointOcp
-from vhmpc_ros.params import NX, Config, Mission, VehicleParams
+from vhmpc_ros.params import NX, Config, Limits, Mission, VehicleParams
 from vhmpc_ros.trajectory import Trajectory
 
 DEFAULT_PLAN_NODES = 20  # N of the offline plan (README, "Offline plan": why 20)
@@ -62,6 +62,8 @@ class PlanResult:
     hamiltonian: np.ndarray  # (K, N+1) H at every node
     hamiltonian_rel_spread: np.ndarray  # (K,) (max - min) / max(|mean|, 1)
     phase_open_loop_errors_m: np.ndarray  # (K,)
+    phase_open_loop_errors_saturated_m: np.ndarray  # (K,) the same with u*(t) clipped to its bounds
+    input_bound_overshoot: np.ndarray  # (4,) largest excess of u*(t) over its bounds between nodes
 
     @property
     def trajectory(self) -> Trajectory | None:
@@ -80,7 +82,7 @@ class PlanResult:
         sol = self.solution
         durations = traj.durations_s if traj is not None else np.array([])
         return {
-            "status": self.status.value if self.status is SolveStatus.OPTIMAL else self.solver_status,
+            "status": self.status.value,
             "phase_durations_s": _floats(durations),
             "total_time_s": _float(self.total_time_s),
             "waypoint_errors_m": _floats(self.waypoint_errors_m),
@@ -97,6 +99,8 @@ class PlanResult:
             "cost": _float(sol.cost),
             "constraint_violation": _float(sol.constraint_violation),
             "build_time_s": _float(self.build_time_s),
+            "phase_open_loop_errors_saturated_m": _floats(self.phase_open_loop_errors_saturated_m),
+            "input_bound_overshoot": _floats(self.input_bound_overshoot),
             "hamiltonian_mean": _floats(np.mean(self.hamiltonian, axis=1)) if self.hamiltonian.size else [],
             "hamiltonian": [_floats(row) for row in self.hamiltonian],
             "knot_times_s": _floats(traj.knot_times_s) if traj is not None else [],
@@ -199,6 +203,7 @@ def integrate_phase(
     rtol: float = OPEN_LOOP_RTOL,
     atol: float = OPEN_LOOP_ATOL,
     dense_output: bool = False,
+    saturate: Limits | None = None,
 ) -> Any:
     """Integrate the model over one phase from its first node under its interpolated control.
 
@@ -212,6 +217,9 @@ def integrate_phase(
         Tolerances of scipy's DOP853.
     dense_output : bool
         Ask solve_ivp for a continuous solution.
+    saturate : Limits, optional
+        Clip the interpolated control to these input bounds, as the actuators would
+        (between nodes the polynomial of a bang-bang thrust overshoots its bounds).
 
     Returns
     -------
@@ -227,7 +235,8 @@ def integrate_phase(
 
     def rhs(t: float, x: np.ndarray) -> np.ndarray:
         tau_q = np.clip(2.0 * (t - t_start) / duration - 1.0, -1.0, 1.0)
-        return dynamics_numpy(x, interpolate(tau, controls, tau_q, weights=bary), vehicle)
+        u = interpolate(tau, controls, tau_q, weights=bary)
+        return dynamics_numpy(x, u if saturate is None else saturate.clip_input(u), vehicle)
 
     max_step = 0.5 * duration * float(np.min(np.diff(tau))) / OPEN_LOOP_STEPS_PER_SPACING
     return solve_ivp(
@@ -242,7 +251,9 @@ def integrate_phase(
     )
 
 
-def phase_open_loop_errors(traj: Trajectory, vehicle: VehicleParams) -> np.ndarray:
+def phase_open_loop_errors(
+    traj: Trajectory, vehicle: VehicleParams, saturate: Limits | None = None
+) -> np.ndarray:
     """Return ||p_model(t_k+1) - p_node(t_k+1)|| per phase, shape (K,) [m].
 
     Each phase starts from its own first node state, so the numbers measure how far
@@ -251,9 +262,20 @@ def phase_open_loop_errors(traj: Trajectory, vehicle: VehicleParams) -> np.ndarr
     """
     errors = np.empty(traj.n_phases)
     for k in range(traj.n_phases):
-        res = integrate_phase(traj, k, vehicle)
+        res = integrate_phase(traj, k, vehicle, saturate=saturate)
         errors[k] = np.linalg.norm(res.y[0:3, -1] - traj.states[k, -1, 0:3]) if res.success else np.nan
     return errors
+
+
+def input_bound_overshoot(traj: Trajectory, limits: Limits, per_phase: int = 200) -> np.ndarray:
+    """Return how far u*(t) leaves its bounds between the nodes, per input, shape (4,) [N, N m].
+
+    The bounds hold at the nodes only; a polynomial through a bang-bang thrust rings
+    past them in between. Zero means the interpolated control stays inside everywhere.
+    """
+    _, _, us = traj.sample(per_phase)
+    lower, upper = limits.input_bounds()
+    return np.maximum(np.max(np.maximum(us - upper, lower - us), axis=0), 0.0)
 
 
 def check_mission(mission: Mission, initial_position_m: np.ndarray | None = None) -> None:
@@ -307,13 +329,16 @@ def _verify(
     n_phases = ocp.settings.n_phases
     if traj is None or sol.lam_g is None:
         wp_err, final_err, ham = np.full(n_phases - 1, np.nan), np.nan, np.zeros((0, 0))
-        spread = ol_err = np.full(n_phases, np.nan)
+        spread = ol_err = ol_sat = np.full(n_phases, np.nan)
+        overshoot = np.full(4, np.nan)
     else:
         wp_err = waypoint_errors(traj, mission)
         final_err = final_state_error(traj, mission)
         ham = ocp.hamiltonian(sol, gamma)
         spread = relative_spread(ham)
         ol_err = phase_open_loop_errors(traj, cfg.vehicle)
+        ol_sat = phase_open_loop_errors(traj, cfg.vehicle, saturate=cfg.limits)
+        overshoot = input_bound_overshoot(traj, cfg.limits)
     return PlanResult(
         status=sol.status,
         solver_status=sol.solver_status,
@@ -329,6 +354,8 @@ def _verify(
         hamiltonian=ham,
         hamiltonian_rel_spread=spread,
         phase_open_loop_errors_m=ol_err,
+        phase_open_loop_errors_saturated_m=ol_sat,
+        input_bound_overshoot=overshoot,
     )
 
 

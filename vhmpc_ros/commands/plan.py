@@ -1,0 +1,127 @@
+"""``vhmpc plan``: the offline optimal trajectory through the waypoints (thesis Chapter 3).
+
+Solves the multi-phase LGL problem once from rest at the origin, verifies it,
+prints a summary and writes ``plan.json`` and the figures of thesis Fig. 3.1-3.6
+to ``--out``. Exit status: 0 when the solve is optimal, 1 when the solver
+returned anything else (plan.json says what), 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from vhmpc_ros.cli_common import (
+    ProgressDisplay,
+    add_config_argument,
+    add_mission_arguments,
+    add_out_argument,
+    command_parser,
+    int_in_range,
+    load_config_arg,
+    mission_from_args,
+    nonnegative_float,
+    output_dir,
+    run_command,
+    write_json,
+)
+from vhmpc_ros.ocp import SolveStatus
+from vhmpc_ros.planning import DEFAULT_PLAN_NODES, NODES_RANGE, PlanResult, plan_mission
+from vhmpc_ros.plotting import write_plan_figures
+
+COMMAND = "plan"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the parser of ``vhmpc plan``."""
+    parser = command_parser(COMMAND, "Offline optimal trajectory through the waypoints (thesis Chapter 3).")
+    add_config_argument(parser)
+    add_mission_arguments(parser)
+    parser.add_argument(
+        "--nodes",
+        type=int_in_range(*NODES_RANGE),
+        default=DEFAULT_PLAN_NODES,
+        metavar="N",
+        help=f"polynomial degree per phase, N+1 LGL nodes (default {DEFAULT_PLAN_NODES})",
+    )
+    parser.add_argument(
+        "--gamma", type=nonnegative_float, metavar="G", help="weight of ||u|| in the cost (default: config)"
+    )
+    parser.add_argument(
+        "--torque-regularization",
+        type=nonnegative_float,
+        metavar="R",
+        help="weight of the convex torque term (default: config mpc.torque_regularization; 0 = thesis cost)",
+    )
+    add_out_argument(parser, COMMAND)
+    parser.add_argument("--no-figures", action="store_true", help="write plan.json only")
+    parser.add_argument("--quiet", action="store_true", help="no progress display")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``vhmpc plan``; return the exit status."""
+    return run_command(COMMAND, _run, argv)
+
+
+def _run(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = load_config_arg(args.config)
+    mission = mission_from_args(cfg.mission, args.waypoints, args.final)
+    reg = cfg.mpc.torque_regularization if args.torque_regularization is None else args.torque_regularization
+    out = output_dir(args.out, COMMAND)
+    with ProgressDisplay(f"vhmpc {COMMAND}", enabled=not args.quiet) as progress:
+        result = plan_mission(
+            cfg, mission, nodes=args.nodes, gamma=args.gamma, torque_regularization=reg, progress=progress
+        )
+        figures: dict[str, Path] = {}
+        if result.trajectory is not None and not args.no_figures:
+            progress.stage("figures")
+            figures = write_plan_figures(
+                result.trajectory,
+                result.hamiltonian,
+                mission.waypoints_m,
+                mission.final_position_m,
+                out,
+                tolerance_m=cfg.mpc.waypoint_tolerance_m,
+                input_bounds=cfg.limits.input_bounds(),
+                tilt_max_rad=cfg.limits.tilt_max_rad,
+            )
+    summary = result.summary()
+    summary["figures"] = sorted(p.name for p in figures.values())
+    path = write_json(out / "plan.json", summary)
+    print(format_summary(result, summary, path))
+    return 0 if result.status is SolveStatus.OPTIMAL else 1
+
+
+def format_summary(result: PlanResult, summary: dict[str, Any], path: Path) -> str:
+    """Return the human-readable summary printed after a plan."""
+
+    def nums(values: list[float | None], fmt: str) -> str:
+        return " ".join("nan" if v is None else format(v, fmt) for v in values)
+
+    k = len(summary["phase_open_loop_errors_m"])
+    lines = [
+        f"vhmpc {COMMAND}: {summary['status']} ({result.solver_status}), "
+        f"{k} phases x N={summary['nodes_per_phase']}, gamma={summary['gamma']:g}, "
+        f"torque regularization={summary['torque_regularization']:g}",
+    ]
+    if result.trajectory is not None:
+        wp = [v for v in summary["waypoint_errors_m"] if v is not None]
+        lines += [
+            f"  total time {summary['total_time_s']:.4f} s; "
+            f"phases [s]: {nums(summary['phase_durations_s'], '.4f')}",
+            f"  solve {summary['solve_time_s']:.2f} s, {summary['iterations']} iterations, "
+            f"cost {summary['cost']:.5f}",
+            f"  waypoint error max {max(wp, default=0.0):.1e} m, final state error "
+            f"{summary['final_state_error']:.1e}",
+            f"  open-loop position error per phase [m]: {nums(summary['phase_open_loop_errors_m'], '.1e')}",
+            f"    with u*(t) saturated to its bounds [m]: "
+            f"{nums(summary['phase_open_loop_errors_saturated_m'], '.1e')} "
+            f"(u*(t) overshoot between nodes: {nums(summary['input_bound_overshoot'], '.2g')})",
+            f"  Hamiltonian spread per phase: {nums(summary['hamiltonian_rel_spread'], '.2f')}",
+        ]
+    figures = f" and {len(summary['figures'])} figures" if summary["figures"] else ""
+    lines.append(f"  wrote {path}{figures}")
+    return "\n".join(lines)
