@@ -1,0 +1,193 @@
+"""The multi-phase pseudospectral OCP on the thesis mission, checked through ``plan_mission``.
+
+Three solves (N = 12, 16, 20; about 10 s together) are shared by the module: the thesis
+mission must solve to optimal with its waypoints and final state met, each phase's
+polynomial must be a trajectory of the model to within a tolerance (README, "Offline
+plan"), that error must shrink and the mission time converge as N grows.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vhmpc_ros.lgl import lgl_nodes
+from vhmpc_ros.ocp import SolveStatus
+from vhmpc_ros.params import NX, Config, Mission, load_config
+from vhmpc_ros.planning import (
+    DEFAULT_PLAN_NODES,
+    PlanResult,
+    check_mission,
+    input_bound_overshoot,
+    phase_open_loop_errors,
+    plan_mission,
+    relative_spread,
+)
+from vhmpc_ros.trajectory import Trajectory
+
+SWEEP = (12, 16, DEFAULT_PLAN_NODES)
+# Pinned rather than read from config, so the test keeps meaning what the README measured.
+TORQUE_REGULARIZATION = 0.1
+# Per-phase open-loop position error allowed at the default N: a tenth of the waypoint
+# tolerance rho = 0.5 m, so the plan's own error is small beside the passage tolerance
+# (measured 2.7e-3 m; README, "Offline plan").
+OPEN_LOOP_TOLERANCE_M = 0.05
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.stages: list[str] = []
+        self.steps: list[tuple[int, dict[str, float]]] = []
+
+    def stage(self, name: str) -> None:
+        self.stages.append(name)
+
+    def step(self, count: int, **info: float) -> None:
+        self.steps.append((count, info))
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Config:
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def recorder() -> _Recorder:
+    return _Recorder()
+
+
+@pytest.fixture(scope="module")
+def plans(cfg: Config, recorder: _Recorder) -> dict[int, PlanResult]:
+    out = {}
+    for n in SWEEP:
+        progress = recorder if n == SWEEP[0] else None
+        out[n] = plan_mission(cfg, nodes=n, torque_regularization=TORQUE_REGULARIZATION, progress=progress)
+    return out
+
+
+@pytest.mark.parametrize("n", SWEEP)
+def test_thesis_mission_solves_to_optimal_with_targets_met(plans: dict[int, PlanResult], n: int) -> None:
+    res = plans[n]
+    assert res.status is SolveStatus.OPTIMAL, res.solver_status
+    traj = res.trajectory
+    assert traj is not None and traj.n_phases == 5 and traj.nodes_per_phase == n
+    assert np.max(res.waypoint_errors_m) < 1e-6
+    assert res.final_state_error < 1e-6
+    assert res.solution.constraint_violation < 1e-8  # collocation residual
+    # The plan starts at rest at the origin and its polynomials pass the waypoints at the knots.
+    np.testing.assert_array_equal(traj.states[0, 0], np.zeros(NX))
+    for k, wp in enumerate(res.mission.waypoints_m):
+        np.testing.assert_allclose(traj.state_at(traj.knot_times_s[k + 1])[0:3], wp, atol=1e-6)
+    assert np.all(traj.durations_s > 0.02) and np.all(traj.durations_s < 30.0)
+    assert res.total_time_s == pytest.approx(float(np.sum(traj.durations_s)))
+    assert np.all(np.isfinite(traj.states)) and np.all(np.isfinite(traj.controls))
+
+
+def test_open_loop_error_is_within_tolerance_at_the_default_n(plans: dict[int, PlanResult]) -> None:
+    errors = plans[DEFAULT_PLAN_NODES].phase_open_loop_errors_m
+    assert errors.shape == (5,)
+    assert np.max(errors) < OPEN_LOOP_TOLERANCE_M, errors
+
+
+def test_open_loop_error_shrinks_as_n_grows(plans: dict[int, PlanResult]) -> None:
+    worst = [float(np.max(plans[n].phase_open_loop_errors_m)) for n in SWEEP]
+    assert all(b < a for a, b in zip(worst[:-1], worst[1:])), worst
+    assert worst[-1] < worst[0] / 10, worst  # measured: 0.47 -> 8.6e-3 -> 2.7e-3 m
+
+
+def test_total_time_converges_as_n_grows(plans: dict[int, PlanResult]) -> None:
+    totals = np.array([plans[n].total_time_s for n in SWEEP])
+    steps = np.abs(np.diff(totals))
+    assert np.all(steps[1:] < steps[:-1]), totals  # measured 9.798, 9.751, 9.740 s
+    assert steps[-1] < 0.02, totals
+    assert 9.0 < totals[-1] < 10.5, totals  # the thesis mission takes about 10 s
+
+
+def test_hamiltonian_is_reported_per_phase_and_near_zero_on_average(plans: dict[int, PlanResult]) -> None:
+    """Free final time, autonomous dynamics, time-free interior constraints: H = 0 in theory.
+
+    The LGL covector estimate oscillates from node to node (README), so only its phase
+    mean is held to that value; the spread is reported, not bounded.
+    """
+    res = plans[DEFAULT_PLAN_NODES]
+    assert res.hamiltonian.shape == (5, DEFAULT_PLAN_NODES + 1)
+    assert np.all(np.isfinite(res.hamiltonian))
+    np.testing.assert_allclose(res.hamiltonian_rel_spread, relative_spread(res.hamiltonian))
+    assert np.all(res.hamiltonian_rel_spread >= 0)
+    assert np.max(np.abs(np.mean(res.hamiltonian, axis=1))) < 0.1
+
+
+def test_progress_receives_stages_and_every_iteration(
+    plans: dict[int, PlanResult], recorder: _Recorder
+) -> None:
+    res = plans[SWEEP[0]]
+    assert recorder.stages == ["build", "solve", "verify"]
+    counts = [c for c, _ in recorder.steps]
+    assert counts == list(range(len(counts))) and len(counts) >= res.solution.iterations
+    last = recorder.steps[-1][1]
+    assert last["objective"] == pytest.approx(res.solution.cost, rel=1e-6)
+    assert last["infeasibility"] < 1e-6
+
+
+def test_summary_is_strict_json_with_the_contract_fields(plans: dict[int, PlanResult]) -> None:
+    summary = plans[DEFAULT_PLAN_NODES].summary()
+    text = json.dumps(summary, allow_nan=False)
+    back = json.loads(text)
+    assert back["status"] == "optimal"
+    assert back["nodes_per_phase"] == DEFAULT_PLAN_NODES
+    assert len(back["phase_durations_s"]) == 5 and len(back["waypoint_errors_m"]) == 4
+    assert back["torque_regularization"] == TORQUE_REGULARIZATION
+
+
+def test_the_thesis_cost_alone_also_solves(cfg: Config) -> None:
+    """Without the torque term (the thesis' cost) the plan is still feasible, only harder (README)."""
+    res = plan_mission(cfg, nodes=6, torque_regularization=0.0)
+    assert res.status.usable, res.solver_status
+    assert np.max(res.waypoint_errors_m) < 1e-6 and res.final_state_error < 1e-6
+
+
+# ---- the checks themselves, on hand-built trajectories
+
+
+def _spin_up(n: int, duration_s: float, tau_z: float, cfg: Config) -> Trajectory:
+    """Level hover with a constant yaw torque: psi = a t^2 / 2, a polynomial the nodes hold exactly."""
+    a = tau_z / cfg.vehicle.inertia_zz_kgm2
+    t = 0.5 * duration_s * (lgl_nodes(n) + 1.0)
+    states = np.zeros((1, n + 1, NX))
+    states[0, :, 2] = 5.0
+    states[0, :, 8] = 0.5 * a * t**2
+    states[0, :, 11] = a * t
+    controls = np.tile([cfg.vehicle.hover_thrust_n, 0.0, 0.0, tau_z], (1, n + 1, 1))
+    return Trajectory(0.0, np.array([duration_s]), states, controls)
+
+
+def test_open_loop_check_is_zero_on_an_exact_trajectory_and_sees_an_offset(cfg: Config) -> None:
+    traj = _spin_up(6, 1.5, 0.02, cfg)
+    assert phase_open_loop_errors(traj, cfg.vehicle)[0] < 1e-9
+    moved = traj.states.copy()
+    moved[0, -1, 0:3] += [0.03, -0.04, 0.0]  # the plan claims to end 5 cm away
+    bad = Trajectory(0.0, traj.durations_s, moved, traj.controls)
+    assert phase_open_loop_errors(bad, cfg.vehicle)[0] == pytest.approx(0.05, rel=1e-6)
+    np.testing.assert_array_equal(input_bound_overshoot(traj, cfg.limits), 0.0)
+
+
+def test_relative_spread_by_hand() -> None:
+    values = np.array([[0.1, -0.1, 0.3], [10.0, 12.0, 14.0]])
+    np.testing.assert_allclose(relative_spread(values), [0.4, 4.0 / 12.0])
+
+
+def test_bad_library_input_is_refused(cfg: Config) -> None:
+    with pytest.raises(ValueError, match="N must be in"):
+        plan_mission(cfg, nodes=1)
+    with pytest.raises(ValueError, match="gamma"):
+        plan_mission(cfg, nodes=4, gamma=-1.0)
+    with pytest.raises(ValueError, match="gamma"):
+        plan_mission(cfg, nodes=4, gamma=float("nan"))
+    with pytest.raises(ValueError, match="coincides"):
+        check_mission(Mission(np.array([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]), np.array([0.0, 0.0, 1.0])))
+    with pytest.raises(ValueError, match="finite"):
+        check_mission(Mission(np.array([[1.0, np.inf, 3.0]]), np.array([0.0, 0.0, 1.0])))
+    with pytest.raises(ValueError, match="at least one waypoint"):
+        check_mission(Mission(np.zeros((0, 3)), np.array([0.0, 0.0, 1.0])))
