@@ -44,24 +44,45 @@
 
 planner:
   ros__parameters:
-    control_rate_hz: 100.0
-    odom_timeout_s: 0.3
+    clock_mode: realtime           # realtime | lockstep (lockstep: also use_sim_time:=true)
+    control_rate_hz: 100.0         # cmd_wrench rate between solves (realtime mode)
+    odom_timeout_s: 0.3            # older odometry is stale: no new plan, hover fallback
+    latency_compensation: true     # solve from the state predicted over the expected solve time
+    latency_window: 20             # recent solves whose median is that expected solve time
+    initial_latency_s: 0.05        # expected solve time before any solve was timed
+    path_samples_per_phase: 10     # poses per phase in vhmpc/predicted_path
     odom_topic: odom
     waypoints_topic: waypoints
     cmd_topic: cmd_wrench
     path_topic: vhmpc/predicted_path
+    target_topic: vhmpc/active_target
 
 plant:
   ros__parameters:
+    clock_mode: realtime           # realtime | lockstep (lockstep: plant publishes /clock)
     integration_step_s: 0.005
-    odom_rate_hz: 100.0
-    setpoint_timeout_s: 0.5
+    odom_rate_hz: 100.0            # odometry rate = setpoint sampling rate (lockstep step 10 ms)
+    setpoint_timeout_s: 0.5        # realtime: older cmd_wrench engages the level-hover failsafe
+    lockstep_timeout_s: 5.0        # lockstep: wall time without an answer before the failsafe
+    lockstep_resend_s: 0.1         # lockstep: resend an unanswered step's odom and clock
+    diagnostics_period_s: 0.5      # wall time between plant diagnostics
+    initial_position_m: [0.0, 0.0, 0.0]   # at rest here at t = 0 (the thesis starts at the origin)
+    initial_yaw_rad: 0.0
+    odom_topic: odom
+    cmd_topic: cmd_wrench
+    target_topic: vhmpc/active_target
+    disturbance_topic: plant/disturbance
     disturbance:
       bound: 0.0                   # W: ||w(t)||_2 <= W at every instant
       profile: none                # none | constant | random | sinusoid | gust | adversarial
       components: all              # all | translational
       seed: 0
-      resample_period_s: 0.5
+      resample_period_s: 0.5       # random profile
+      frequency_hz: 0.5            # sinusoid profile
+      phase_rad: 0.0               # sinusoid profile
+      rotating: false              # sinusoid profile
+      gust_duration_s: 1.0         # gust profile
+      mean_gap_s: 2.0              # gust profile
     mismatch:
       mass_scale: 1.0
       inertia_scale: 1.0
