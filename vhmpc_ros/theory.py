@@ -1,0 +1,1025 @@
+"""The constants and bounds of thesis Chapter 4 (Lemmas 1-3, Theorems 1-2), estimated numerically.
+
+Theorem 1 (eq. 4.9): the VH-MPC stays feasible, every re-plan landing within rho of
+the target, when the disturbance bound satisfies
+
+    W <= (L_f / L_H) (exp(L_f dt) - 1)^-1 rho,
+
+and Theorem 2: the optimal cost J* decreases between cycles (completion in finite
+time) when
+
+    gamma <= (L_t / L_H rho + L_t M dt) / (sup||u|| t*_max).
+
+The thesis gives neither the constants nor how to obtain them. Here:
+
+- ``L_f``, ``M``: sup of ||df/dx||_2 and of ||f||_2 over an explicit admissible box
+  of states and inputs, by a dense seeded sample, the box's corners and a local
+  maximisation from the best candidates (a lower estimate of the true sup that
+  converges to it as the sample grows).
+- ``L_H`` (Lemma 1): the sensitivity of the position reached at the active target's
+  knot to the state at a sampled point of the optimal plan, when the plan's control
+  u*(t) is applied open loop over the remaining time: ||S Phi(t_k, t_j)||_2 with
+  Phi the state-transition matrix of the variational equation along the model's
+  trajectory and S the position rows; the maximum over the sampled plan states.
+- ``L_t`` (Lemma 3): the gradient norm of the optimal final time t_f*(x), from
+  central differences of warm-started re-solves at the same sampled plan states.
+- ``sup_u``: the largest ||u|| over the input box (a vertex: the norm is convex).
+- ``t_max_s``: the largest optimal final time met (the nominal plan and every
+  re-solve).
+
+The generic estimators take any dynamics ``f(x, u)`` (a CasADi Function or a numpy
+function of (nx, n) and (nu, n) arrays), so they are tested on systems whose
+constants are known in closed form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import minimize
+
+from vhmpc_ros.model import dynamics_casadi
+from vhmpc_ros.params import NX, Config, Limits, Mission
+from vhmpc_ros.planning import PlanProgress as Progress  # stage(name), step(count)
+
+DEFAULT_SAMPLES = 100_000  # dense sample of the admissible box
+DEFAULT_REFINE = 8  # local maximisations started from the best sampled points
+MAX_CORNERS = 1 << 14  # corners enumerated exactly up to this count, else sampled
+DEFAULT_SPEED_MAX_MPS = 15.0  # |v_i| of the admissible box (the thesis plan peaks at 12.5)
+DEFAULT_RATE_MAX_RADPS = 10.0  # |p|, |q|, |r| of the box (the nominal first-segment flight peaks at 9.1)
+DEFAULT_FD_STEP = 1e-2  # central-difference step of t_f*(x) [SI units of each state]
+VARIATIONAL_STEP_S = 0.005  # RK4 step of the variational equation [s]
+
+Dynamics = Any  # ca.Function f(x, u) -> xdot, or a numpy callable on column batches
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """One estimated constant: its value, how it was obtained, and supporting numbers."""
+
+    value: float
+    method: str
+    details: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """Return {"value", "method", "details"} (the bounds.json entry)."""
+        return {"value": _json_float(self.value), "method": self.method, "details": _jsonable(self.details)}
+
+
+@dataclasses.dataclass(frozen=True)
+class AdmissibleSet:
+    """A box of states X and inputs U over which Assumption 1's L_f and M are taken."""
+
+    state_lower: np.ndarray  # (nx,)
+    state_upper: np.ndarray
+    input_lower: np.ndarray  # (nu,)
+    input_upper: np.ndarray
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        for lo, hi, name in (
+            (self.state_lower, self.state_upper, "state"),
+            (self.input_lower, self.input_upper, "input"),
+        ):
+            if lo.shape != hi.shape or lo.ndim != 1:
+                raise ValueError(f"{name} bounds must be 1-D arrays of one shape")
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+                raise ValueError(f"{name} bounds must be finite (use [0, 0] where f does not depend)")
+            if np.any(lo > hi):
+                raise ValueError(f"{name} bounds need lower <= upper")
+
+    @property
+    def nx(self) -> int:
+        """Return the state dimension."""
+        return int(self.state_lower.shape[0])
+
+    @property
+    def nu(self) -> int:
+        """Return the input dimension."""
+        return int(self.input_lower.shape[0])
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Return the lower corner of the joint box z = [x; u]."""
+        return np.concatenate([self.state_lower, self.input_lower])
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Return the upper corner of the joint box z = [x; u]."""
+        return np.concatenate([self.state_upper, self.input_upper])
+
+    def describe(self) -> dict[str, Any]:
+        """Return the box as JSON-ready lists."""
+        return {
+            "state_lower": self.state_lower.tolist(),
+            "state_upper": self.state_upper.tolist(),
+            "input_lower": self.input_lower.tolist(),
+            "input_upper": self.input_upper.tolist(),
+            "note": self.note,
+        }
+
+
+def quadrotor_admissible_set(
+    limits: Limits,
+    speed_max_mps: float = DEFAULT_SPEED_MAX_MPS,
+    rate_max_radps: float = DEFAULT_RATE_MAX_RADPS,
+) -> AdmissibleSet:
+    """Return the admissible box of the quadrotor model (eq. 2.6).
+
+    Positions are pinned at 0 (f does not depend on them); |v_i| <= speed_max,
+    |phi|, |theta| <= tilt_max (the OCP's bound), psi in [-pi, pi], |p|, |q|, |r| <=
+    rate_max; the input in its box. The rate bound is not a constraint of the OCP:
+    it is the stated range of body rates the plans are expected to stay within.
+    """
+    if not (speed_max_mps > 0 and rate_max_radps > 0):
+        raise ValueError("speed_max_mps and rate_max_radps must be > 0")
+    tilt = limits.tilt_max_rad
+    upper = np.array([0, 0, 0] + [speed_max_mps] * 3 + [tilt, tilt, math.pi] + [rate_max_radps] * 3, float)
+    lower = -upper
+    u_lo, u_hi = limits.input_bounds()
+    note = (
+        f"positions irrelevant to f (pinned at 0); |v_i| <= {speed_max_mps:g} m/s; |phi|,|theta| <= "
+        f"{tilt:g} rad; psi in [-pi, pi]; |p|,|q|,|r| <= {rate_max_radps:g} rad/s; u in the input box"
+    )
+    return AdmissibleSet(lower, upper, u_lo, u_hi, note)
+
+
+# ---- batch evaluation of f and df/dx
+
+
+class _BatchModel:
+    """f(x, u) and df/dx(x, u) evaluated on batches of points (rows)."""
+
+    def __init__(self, f: Dynamics, nx: int, nu: int) -> None:
+        self.nx, self.nu = nx, nu
+        if isinstance(f, ca.Function):
+            x = ca.SX.sym("x", nx)
+            u = ca.SX.sym("u", nu)
+            fx = f(x, u)
+            self._f = ca.Function("f", [x, u], [fx])
+            self._jac = ca.Function("dfdx", [x, u], [ca.jacobian(fx, x)])
+            self._numpy = None
+        else:
+            self._f = self._jac = None
+            self._numpy = f
+        self._maps: dict[tuple[str, int], ca.Function] = {}
+
+    def _mapped(self, name: str, n: int) -> ca.Function:
+        key = (name, n)
+        fn = self._maps.get(key)
+        if fn is None:
+            fn = (self._f if name == "f" else self._jac).map(n)
+            self._maps[key] = fn
+        return fn
+
+    def rhs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Return f at every row of x (n, nx), u (n, nu): shape (n, nx)."""
+        if self._numpy is not None:
+            return np.asarray(self._numpy(x.T, u.T), float).reshape(self.nx, -1).T
+        return np.asarray(self._mapped("f", x.shape[0])(x.T, u.T)).T
+
+    def jacobian(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Return df/dx at every row: shape (n, nx, nx)."""
+        n = x.shape[0]
+        if self._numpy is not None:
+            eps = 1e-6 * np.maximum(1.0, np.abs(x))
+            jac = np.empty((n, self.nx, self.nx))
+            for i in range(self.nx):
+                dx = np.zeros_like(x)
+                dx[:, i] = eps[:, i]
+                jac[:, :, i] = (self.rhs(x + dx, u) - self.rhs(x - dx, u)) / (2 * eps[:, i : i + 1])
+            return jac
+        out = np.asarray(self._mapped("jac", n)(x.T, u.T))  # (nx, nx * n): the blocks side by side
+        return out.reshape(self.nx, n, self.nx).transpose(1, 0, 2)
+
+
+def box_corners(
+    lower: np.ndarray, upper: np.ndarray, rng: np.random.Generator, max_corners: int = MAX_CORNERS
+) -> np.ndarray:
+    """Return the vertices of a box (all of them, or a random subset when too many).
+
+    Dimensions of zero width count once. Shape (m, d).
+    """
+    free = np.flatnonzero(upper > lower)
+    if 2**free.size <= max_corners:
+        bits = np.array(list(itertools.product((0, 1), repeat=free.size)), float).reshape(-1, free.size)
+    else:
+        bits = rng.integers(0, 2, size=(max_corners, free.size)).astype(float)
+    corners = np.tile(lower, (bits.shape[0], 1))
+    corners[:, free] = lower[free] + bits * (upper[free] - lower[free])
+    return corners
+
+
+def _sup_over_box(
+    objective: Callable[[np.ndarray], np.ndarray],
+    lower: np.ndarray,
+    upper: np.ndarray,
+    samples: int,
+    seed: int,
+    refine: int,
+    chunk: int = 20_000,
+) -> tuple[float, np.ndarray, dict[str, Any]]:
+    """Maximise a batch objective over a box: corners, uniform sample, then local ascent."""
+    rng = np.random.default_rng(seed)
+    corners = box_corners(lower, upper, rng)
+    best_vals: list[np.ndarray] = []
+    best_pts: list[np.ndarray] = []
+
+    def scan(points: np.ndarray) -> float:
+        vals = objective(points)
+        order = np.argsort(vals)[::-1][: max(refine, 1)]
+        best_vals.append(vals[order])
+        best_pts.append(points[order])
+        return float(np.max(vals))
+
+    corner_max = max(scan(corners[i : i + chunk]) for i in range(0, corners.shape[0], chunk))
+    sample_max = -math.inf
+    for start in range(0, samples, chunk):
+        n = min(chunk, samples - start)
+        sample_max = max(sample_max, scan(lower + rng.random((n, lower.size)) * (upper - lower)))
+    vals = np.concatenate(best_vals)
+    pts = np.vstack(best_pts)
+    order = np.argsort(vals)[::-1]
+    best, arg = float(vals[order[0]]), pts[order[0]].copy()
+    free = np.flatnonzero(upper > lower)
+    refined = best
+    if refine > 0 and free.size > 0:
+        for idx in order[:refine]:
+            z0 = pts[idx]
+
+            def neg(zf: np.ndarray, z0: np.ndarray = z0) -> float:
+                z = z0.copy()
+                z[free] = zf
+                return -float(objective(z[None, :])[0])
+
+            res = minimize(neg, z0[free], method="L-BFGS-B", bounds=list(zip(lower[free], upper[free])))
+            if -res.fun > refined:
+                refined = -float(res.fun)
+                arg = z0.copy()
+                arg[free] = res.x
+    info = {
+        "samples": int(samples),
+        "corners": int(corners.shape[0]),
+        "seed": int(seed),
+        "local_refinements": int(refine if free.size else 0),
+        "max_at_corners": corner_max,
+        "max_in_sample": sample_max if samples else None,
+        "max_after_refinement": refined,
+    }
+    return max(best, refined), arg, info
+
+
+def _box_supremum(
+    aset: AdmissibleSet,
+    pointwise: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    samples: int,
+    seed: int,
+    refine: int,
+) -> tuple[float, dict[str, Any]]:
+    """Maximise pointwise(x (n, nx), u (n, nu)) -> (n,) over the box; return (value, details)."""
+
+    def objective(z: np.ndarray) -> np.ndarray:
+        return pointwise(z[:, : aset.nx], z[:, aset.nx :])
+
+    value, arg, info = _sup_over_box(objective, aset.lower, aset.upper, samples, seed, refine)
+    info.update(argmax_x=arg[: aset.nx].tolist(), argmax_u=arg[aset.nx :].tolist())
+    return value, info
+
+
+def _sampling_text(info: dict[str, Any]) -> str:
+    return (
+        f"over {info['corners']} box corners, {info['samples']} uniform samples (seed {info['seed']}) "
+        f"and {info['local_refinements']} L-BFGS-B refinements of the best points"
+    )
+
+
+def lipschitz_constant(
+    f: Dynamics,
+    aset: AdmissibleSet,
+    samples: int = DEFAULT_SAMPLES,
+    seed: int = 0,
+    refine: int = DEFAULT_REFINE,
+) -> Estimate:
+    """Estimate L_f = sup ||df/dx(x, u)||_2 over the admissible box (Assumption 1).
+
+    Parameters
+    ----------
+    f : CasADi Function f(x, u) or numpy callable on (nx, n), (nu, n) column batches.
+    aset : the box of states and inputs.
+    samples : size of the uniform sample (besides the box's corners).
+    seed : seed of the sample.
+    refine : local maximisations (L-BFGS-B) started from the best points found.
+
+    Returns
+    -------
+    Estimate
+        ``details`` holds the sampling and the maximiser ``argmax_x``, ``argmax_u``.
+        The value is a lower estimate of the supremum (exact when it sits at a corner).
+    """
+    model = _BatchModel(f, aset.nx, aset.nu)
+    value, info = _box_supremum(
+        aset, lambda x, u: np.linalg.norm(model.jacobian(x, u), ord=2, axis=(1, 2)), samples, seed, refine
+    )
+    info["box"] = aset.describe()
+    return Estimate(value, f"max of the spectral norm ||df/dx||_2 {_sampling_text(info)}", info)
+
+
+def sup_norm(
+    f: Dynamics,
+    aset: AdmissibleSet,
+    samples: int = DEFAULT_SAMPLES,
+    seed: int = 0,
+    refine: int = DEFAULT_REFINE,
+) -> Estimate:
+    """Estimate M = sup ||f(x, u)||_2 over the admissible box (Assumption 1); as ``lipschitz_constant``."""
+    model = _BatchModel(f, aset.nx, aset.nu)
+    value, info = _box_supremum(
+        aset, lambda x, u: np.linalg.norm(model.rhs(x, u), axis=1), samples, seed, refine
+    )
+    return Estimate(value, f"max of ||f(x,u)||_2 {_sampling_text(info)}", info)
+
+
+def sup_input_norm(input_lower: np.ndarray, input_upper: np.ndarray) -> Estimate:
+    """Return sup ||u||_2 over the input box: the farthest vertex, coordinate by coordinate."""
+    far = np.maximum(np.abs(np.asarray(input_lower, float)), np.abs(np.asarray(input_upper, float)))
+    return Estimate(
+        float(np.linalg.norm(far)),
+        "exact: ||u||_2 is convex, so its max over the input box is at the vertex max_i |u_i|",
+        {"vertex": far.tolist()},
+    )
+
+
+# ---- Lemma 1: sensitivity of the reached target to the initial state
+
+
+def transition_matrix(
+    f: Dynamics,
+    control: Callable[[float], np.ndarray],
+    x_start: np.ndarray,
+    t_start_s: float,
+    t_end_s: float,
+    nu: int,
+    step_s: float = VARIATIONAL_STEP_S,
+    sensitivity: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Integrate x' = f(x, u(t)) and Phi' = df/dx Phi from t_start to t_end (RK4).
+
+    Parameters
+    ----------
+    f : dynamics (CasADi Function or numpy callable on column batches).
+    control : u(t), the open-loop input [SI], shape (nu,).
+    x_start : (nx,) or (m, nx) start state(s) at t_start, integrated together.
+    t_start_s, t_end_s : interval [s].
+    nu : input dimension.
+    step_s : largest RK4 step [s].
+    sensitivity : also integrate the variational equation.
+
+    Returns
+    -------
+    (x_end, Phi)
+        The model's state(s) at t_end, shape of x_start, and the sensitivities
+        d x(t_end) / d x(t_start), (nx, nx) or (m, nx, nx) (None without sensitivity).
+    """
+    x0 = np.asarray(x_start, float)
+    x = np.atleast_2d(x0).copy()
+    m, nx = x.shape
+    model = _BatchModel(f, nx, nu)
+    span = float(t_end_s - t_start_s)
+    n_steps = max(1, math.ceil(abs(span) / step_s))
+    h = span / n_steps
+    phi = np.tile(np.eye(nx), (m, 1, 1)) if sensitivity else None
+
+    def deriv(t: float, x: np.ndarray, phi: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        u = np.tile(np.asarray(control(t), float).reshape(1, nu), (m, 1))
+        dphi = model.jacobian(x, u) @ phi if phi is not None else None
+        return model.rhs(x, u), dphi
+
+    def axpy(a: np.ndarray | None, b: np.ndarray | None, c: float) -> np.ndarray | None:
+        return None if a is None else a + c * b
+
+    t = float(t_start_s)
+    for _ in range(n_steps):
+        k1x, k1p = deriv(t, x, phi)
+        k2x, k2p = deriv(t + h / 2, x + h / 2 * k1x, axpy(phi, k1p, h / 2))
+        k3x, k3p = deriv(t + h / 2, x + h / 2 * k2x, axpy(phi, k2p, h / 2))
+        k4x, k4p = deriv(t + h, x + h * k3x, axpy(phi, k3p, h))
+        x = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
+        if phi is not None:
+            phi = phi + h / 6 * (k1p + 2 * k2p + 2 * k3p + k4p)
+        t += h
+    if x0.ndim == 1:
+        return x[0], (phi[0] if phi is not None else None)
+    return x, phi
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanSample:
+    """A state on an optimal plan and what remains of the plan from it."""
+
+    state: np.ndarray  # (nx,) x_j
+    time_s: float  # t_j
+    target_time_s: float  # t_k: when the plan reaches the active target (end of its first phase)
+    control: Callable[[float], np.ndarray]  # u*(t) of the plan
+    target: int = 0  # index of the active target in the mission's targets
+    plan: Any = None  # the plan from x_j (a Trajectory), if any
+
+
+def reachable_set_lipschitz(
+    f: Dynamics,
+    samples: Sequence[PlanSample],
+    nu: int,
+    rows: slice | Sequence[int] = slice(0, 3),
+    step_s: float = VARIATIONAL_STEP_S,
+    check_radius: float = 1e-4,
+    check_directions: int = 4,
+    seed: int = 0,
+) -> Estimate:
+    """Estimate L_H of Lemma 1 as the open-loop sensitivity of the reached target.
+
+    For each sample, Phi = d x(t_k) / d x(t_j) under the plan's control held open
+    loop over the remaining time t_k - t_j; the sample's constant is
+    ||Phi[rows]||_2 (the rows measure the distance to the target: positions, since
+    rho is a position tolerance). L_H is the maximum over the samples. Finite
+    perturbations of size ``check_radius`` along the maximising direction and random
+    ones check the linearisation.
+
+    Assumptions: the target set is reached through the nominal input (no re-planning
+    within the interval), so the estimate bounds how far a perturbed start lands from
+    the target, which is the reading of Lemma 1 that the reachable-set Lipschitz
+    result for fixed controls gives; re-planning can only shrink the distance.
+    """
+    rng = np.random.default_rng(seed)
+    per_sample, ratios = [], []
+    best = -1.0
+    for s in samples:
+        x_end, phi = transition_matrix(f, s.control, s.state, s.time_s, s.target_time_s, nu, step_s)
+        _, sv, vt = np.linalg.svd(phi[rows, :])
+        per_sample.append(
+            {"target": s.target, "time_s": s.time_s, "remaining_s": s.target_time_s - s.time_s,
+             "sensitivity": float(sv[0])}
+        )  # fmt: skip
+        best = max(best, float(sv[0]))
+        if check_radius > 0:
+            dirs = np.vstack([vt[0], rng.standard_normal((check_directions, s.state.size))])
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            starts = s.state + check_radius * dirs
+            ends, _ = transition_matrix(f, s.control, starts, s.time_s, s.target_time_s, nu, step_s, False)
+            ratios.extend((np.linalg.norm((ends - x_end)[:, rows], axis=1) / check_radius).tolist())
+    method = (
+        "open-loop terminal sensitivity: max over the sampled plan states x_j of ||S Phi(t_k, t_j)||_2, "
+        "Phi the state-transition matrix of the variational equation along the model trajectory under "
+        "the plan's u*(t) held over the remaining time to the active target t_k, S the position rows"
+    )
+    details = {
+        "samples": len(samples),
+        "per_sample": per_sample,
+        "finite_perturbation_radius": check_radius,
+        "finite_perturbation_max_ratio": max(ratios) if ratios else None,
+    }
+    return Estimate(best, method, details)
+
+
+# ---- Lemma 3: Lipschitz constant of the optimal final time
+
+
+def final_time_lipschitz(
+    final_time: Callable[[np.ndarray], float],
+    points: np.ndarray,
+    step: float | np.ndarray = DEFAULT_FD_STEP,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+) -> Estimate:
+    """Estimate L_t = sup ||grad t_f*(x)||_2 over a domain by finite differences at given points.
+
+    Parameters
+    ----------
+    final_time : t_f*(x) [s]; returns NaN when the solve behind it fails.
+    points : (m, nx) states at which the gradient is taken.
+    step : difference step, scalar or (nx,) [units of each state].
+    lower, upper : (nx,) the domain X (+-inf where unbounded). A central difference
+        whose step would leave X is replaced by the one-sided difference inside it.
+
+    Returns
+    -------
+    Estimate
+        ``details["gradients"]`` holds every gradient; coordinates whose solves did
+        not succeed are left out of that point's norm and counted in ``failed``.
+    """
+    points = np.atleast_2d(np.asarray(points, float))
+    m, nx = points.shape
+    steps = np.broadcast_to(np.asarray(step, float), (nx,))
+    lo = np.full(nx, -np.inf) if lower is None else np.asarray(lower, float)
+    hi = np.full(nx, np.inf) if upper is None else np.asarray(upper, float)
+    grads = np.full((m, nx), np.nan)
+    evaluations, failed, one_sided = 0, 0, 0
+    for j, x in enumerate(points):
+        centre: float | None = None
+        for i in range(nx):
+            e = np.zeros(nx)
+            e[i] = steps[i]
+            up_ok, down_ok = x[i] + steps[i] <= hi[i], x[i] - steps[i] >= lo[i]
+            if up_ok == down_ok:  # both inside (or both outside: nothing better to do)
+                a, b, width = final_time(x + e), final_time(x - e), 2 * steps[i]
+                evaluations += 2
+            else:
+                if centre is None:
+                    centre = final_time(x)
+                    evaluations += 1
+                a, b = (final_time(x + e), centre) if up_ok else (centre, final_time(x - e))
+                width = steps[i]
+                evaluations += 1
+                one_sided += 1
+            if math.isfinite(a) and math.isfinite(b):
+                grads[j, i] = (a - b) / width
+            else:
+                failed += 1
+    norms = np.sqrt(np.nansum(grads**2, axis=1))
+    value = float(np.max(norms)) if m else float("nan")
+    method = (
+        f"max over {m} states of the 2-norm of the finite-difference gradient of t_f*(x) "
+        f"(step {float(np.max(steps)):g}, {evaluations} evaluations)"
+    )
+    details = {
+        "points": m,
+        "failed_coordinates": failed,
+        "one_sided_coordinates": one_sided,
+        "gradient_norms": norms.tolist(),
+        "gradients": np.where(np.isfinite(grads), grads, None).tolist(),
+    }
+    return Estimate(value, method, details)
+
+
+# ---- the bounds of the two theorems
+
+
+def lemma2_deviation(disturbance_bound: float, lipschitz_f: float, dt_s: float) -> float:
+    """Return (W / L_f)(exp(L_f dt) - 1), the one-cycle deviation bound of Lemma 2 (eq. 4.8)."""
+    if lipschitz_f <= 0:
+        return disturbance_bound * dt_s
+    return disturbance_bound / lipschitz_f * math.expm1(lipschitz_f * dt_s)
+
+
+def disturbance_bound(lipschitz_f: float, lipschitz_h: float, rho_m: float, dt_s: float) -> float:
+    """Return W_max = (L_f / L_H)(exp(L_f dt) - 1)^-1 rho of Theorem 1 (eq. 4.9)."""
+    if lipschitz_h <= 0:
+        return math.inf
+    if lipschitz_f <= 0:
+        return rho_m / (lipschitz_h * dt_s)  # the limit L_f -> 0
+    return lipschitz_f / lipschitz_h / math.expm1(lipschitz_f * dt_s) * rho_m
+
+
+def gamma_bound(
+    lipschitz_t: float,
+    lipschitz_h: float,
+    sup_f: float,
+    sup_u: float,
+    t_max_s: float,
+    rho_m: float,
+    dt_s: float,
+) -> float:
+    """Return gamma_max = (L_t / L_H rho + L_t M dt) / (sup||u|| t*_max) of Theorem 2."""
+    return (lipschitz_t / lipschitz_h * rho_m + lipschitz_t * sup_f * dt_s) / (sup_u * t_max_s)
+
+
+def gamma_bound_sufficient(
+    lipschitz_t: float, deviation: float, sup_u: float, t_max_s: float, dt_s: float
+) -> float:
+    """Return (dt - L_t dev) / (sup||u|| t*_max): gamma below it makes J* decrease.
+
+    The thesis' proof of Theorem 2 bounds J*(t_k+1) - J*(t_k) by (4.11) after dropping
+    the cost of the elapsed cycle, then bounds the needed decrease of t_f* from above
+    with Lemma 3, which turns the sufficient condition into a necessary one. Keeping
+    the elapsed cost (at least dt) and using Lemma 3 in the direction that bounds the
+    growth of t_f* over the nominal, t_f*(x_k+1) - t_f*(x_k) <= L_t ||x_k+1 - x^_k+1||
+    <= L_t dev (the principle of optimality gives t_f*(x^_k+1) = t_f*(x_k)), gives
+
+        J*(t_k+1) - J*(t_k) <= L_t dev + gamma sup||u|| t*_max - dt,
+
+    negative when gamma is below the returned value; dev is the Lemma 2 deviation
+    (rho / L_H at W = W_max). Negative when no gamma >= 0 suffices.
+    """
+    return (dt_s - lipschitz_t * deviation) / (sup_u * t_max_s)
+
+
+# ---- the quadrotor: scenarios, samples along the flight, re-solves
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """The problem the constants are taken for: a start state and a mission."""
+
+    name: str
+    mission: Mission
+    initial_state: np.ndarray
+
+    def describe(self) -> dict[str, Any]:
+        """Return the scenario as JSON-ready data."""
+        return {
+            "name": self.name,
+            "waypoints_m": self.mission.waypoints_m.tolist(),
+            "final_position_m": self.mission.final_position_m.tolist(),
+            "initial_state": self.initial_state.tolist(),
+        }
+
+
+def first_segment_scenario(cfg: Config) -> Scenario:
+    """Return the mission's first segment as a 1-phase problem: from rest at the origin to rest there."""
+    wps = cfg.mission.waypoints_m
+    target = wps[0] if wps.shape[0] else cfg.mission.final_position_m
+    mission = Mission(np.zeros((0, 3)), np.asarray(target, float), cfg.mission.final_yaw_rad)
+    return Scenario("first-segment", mission, np.zeros(NX))
+
+
+def mission_scenario(cfg: Config) -> Scenario:
+    """Return the config's whole mission from rest at the origin."""
+    return Scenario("mission", cfg.mission, np.zeros(NX))
+
+
+SCENARIOS = {"mission": mission_scenario, "first-segment": first_segment_scenario}
+
+
+class PlanSolver:
+    """Optimal plans of the remaining mission from any state (one NLP per phase count).
+
+    Same cost (gamma, torque regularisation), N and bounds as the controller; every
+    target from ``first_target`` on, ending at the final rest state.
+    """
+
+    def __init__(self, cfg: Config, mission: Mission, gamma: float | None = None) -> None:
+        self.cfg, self.mission = cfg, mission
+        self.gamma = cfg.mpc.gamma if gamma is None else float(gamma)
+        self._ocps: dict[tuple[int, bool], Any] = {}
+
+    def _ocp(self, n_phases: int, warm: bool) -> Any:
+        from vhmpc_ros.controller import MUMPS_OPTIONS
+        from vhmpc_ros.ocp import OcpSettings, WaypointOcp
+
+        key = (n_phases, warm)
+        if key not in self._ocps:
+            mpc = self.cfg.mpc
+            settings = OcpSettings(
+                n_phases=n_phases,
+                nodes_per_phase=mpc.nodes_per_phase,
+                terminal="rest",
+                duration_min_s=mpc.phase_duration_min_s,
+                duration_max_s=mpc.phase_duration_max_s,
+                warm_start=warm,
+                tol=1e-9 if warm else 1e-8,
+                max_iter=500 if warm else 3000,
+                torque_regularization=mpc.torque_regularization,
+                extra_options=MUMPS_OPTIONS,
+            )
+            self._ocps[key] = WaypointOcp(self.cfg.vehicle, self.cfg.limits, settings)
+        return self._ocps[key]
+
+    def solve(self, x0: np.ndarray, first_target: int, guess: Any = None, warm_from: Any = None) -> Any:
+        """Solve from x0 through targets first_target.. (warm_from: a solution to warm-start from)."""
+        targets = self.mission.targets()
+        n_phases = targets.shape[0] - first_target
+        interior = targets[first_target:-1]
+        final = self.mission.final_state()
+        if warm_from is not None:
+            mult = (warm_from.lam_g, warm_from.lam_x)
+            return self._ocp(n_phases, True).solve(
+                x0, interior, final, self.gamma, warm_from.trajectory, mult
+            )
+        if guess is not None and guess.n_phases != n_phases:
+            guess = None
+        return self._ocp(n_phases, False).solve(x0, interior, final, self.gamma, guess)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightSamples:
+    """States where the nominal VH-MPC re-solved, with the plan it solved there."""
+
+    samples: list[PlanSample]
+    cycles: int
+    flight_time_s: float
+    path_extent: dict[str, float]
+
+
+def nominal_flight_samples(
+    cfg: Config, scenario: Scenario, count: int, min_remaining_s: float, max_time_s: float = 60.0
+) -> FlightSamples:
+    """Fly the scenario without disturbance and return ``count`` of its cycle states.
+
+    The states are those the MPC measured and solved from (the first node of each
+    cycle's plan), evenly spread over the cycles whose plan has at least
+    ``min_remaining_s`` to go; near a rest target t_f* behaves like a square root
+    of the distance and has no finite Lipschitz constant.
+    """
+    from vhmpc_ros.controller import CommandSource
+    from vhmpc_ros.simulation import run_closed_loop
+
+    nominal_cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
+    plans: list[tuple[float, int, Any]] = []
+
+    def record(_t: float, ctrl: Any, report: Any) -> None:
+        if report.source is CommandSource.SOLVED and ctrl.plan is not None:
+            plans.append((report.time_s, report.active_waypoint, ctrl.plan))
+
+    sim = run_closed_loop(
+        nominal_cfg, scenario.mission, disturbance=None, max_time_s=max_time_s,
+        x0=scenario.initial_state, progress=record,
+    )  # fmt: skip
+    eligible = [p for p in plans if float(np.sum(p[2].durations_s)) >= min_remaining_s]
+    if not eligible:
+        raise RuntimeError("the nominal flight produced no plan to sample")
+    pick = np.unique(np.round(np.linspace(0, len(eligible) - 1, max(1, count))).astype(int))
+    samples = []
+    for i in pick:
+        t, target, plan = eligible[i]
+        samples.append(
+            PlanSample(plan.states[0, 0].copy(), float(t), float(plan.knot_times_s[1]), plan.control_at,
+                       int(target), plan)
+        )  # fmt: skip
+    x = sim.states
+    extent = {
+        "speed_component_max_mps": float(np.max(np.abs(x[:, 3:6]))),
+        "tilt_max_rad": float(np.max(np.abs(x[:, 6:8]))),
+        "rate_max_radps": float(np.max(np.abs(x[:, 9:12]))),
+    }
+    flight = sim.capture_time_s if sim.captured else float(sim.times_s[-1])
+    return FlightSamples(samples, len(plans), float(flight), extent)
+
+
+@dataclasses.dataclass
+class BoundsResult:
+    """All constants and the two bounds, with the data behind them (``bounds.json``)."""
+
+    estimates: dict[str, Estimate]
+    scenario: Scenario
+    rho_m: float
+    dt_s: float
+    extras: dict[str, Any]
+
+    def value(self, name: str) -> float:
+        """Return the value of one estimate."""
+        return self.estimates[name].value
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the bounds.json document."""
+        doc: dict[str, Any] = {name: est.to_json() for name, est in self.estimates.items()}
+        doc["rho_m"] = self.rho_m
+        doc["dt_s"] = self.dt_s
+        doc["scenario"] = self.scenario.describe()
+        doc["extras"] = _jsonable(self.extras)
+        return doc
+
+
+@dataclasses.dataclass(frozen=True)
+class BoundsSettings:
+    """How ``compute_bounds`` samples (the defaults take about a minute on the mission)."""
+
+    samples: int = DEFAULT_SAMPLES  # uniform sample of the admissible box (L_f, M)
+    refine: int = DEFAULT_REFINE  # local maximisations from the best points
+    flight_samples: int = 8  # cycle states of the nominal flight (L_H, L_t)
+    min_remaining_s: float = 0.5  # sampled cycles have at least this much plan left
+    speed_max_mps: float = DEFAULT_SPEED_MAX_MPS
+    rate_max_radps: float = DEFAULT_RATE_MAX_RADPS
+    fd_step: float = DEFAULT_FD_STEP
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.samples < 0 or self.refine < 0 or self.flight_samples < 1:
+            raise ValueError("samples, refine >= 0 and flight_samples >= 1 required")
+        if not (self.fd_step > 0 and self.min_remaining_s >= 0):
+            raise ValueError("fd_step must be > 0 and min_remaining_s >= 0")
+
+
+def compute_bounds(
+    cfg: Config,
+    scenario: Scenario | None = None,
+    rho_m: float | None = None,
+    dt_s: float | None = None,
+    settings: BoundsSettings = BoundsSettings(),
+    progress: Progress | None = None,
+) -> BoundsResult:
+    """Estimate L_f, M, L_H, L_t, sup||u||, t*_max and the bounds W_max, gamma_max.
+
+    Parameters
+    ----------
+    cfg : vehicle, limits and method (gamma, N, torque regularisation as the controller).
+    scenario : start state and mission; the config's whole mission from rest by default.
+    rho_m, dt_s : tolerance rho [m] and cycle dt [s]; the config's by default.
+    settings : sampling (``BoundsSettings``).
+    progress : receives stages and steps.
+
+    Returns
+    -------
+    BoundsResult
+        ``estimates`` has L_f, M, L_H, L_t, sup_u, t_max_s, w_max, gamma_max;
+        ``extras`` the admissible box, the sampled flight and less conservative variants.
+
+    Raises
+    ------
+    ValueError
+        On rho or dt not finite and positive.
+    RuntimeError
+        When the nominal flight yields no plan.
+    """
+    st = settings
+    scenario = mission_scenario(cfg) if scenario is None else scenario
+    rho = cfg.mpc.waypoint_tolerance_m if rho_m is None else float(rho_m)
+    dt = cfg.mpc.cycle_period_s if dt_s is None else float(dt_s)
+    if not (math.isfinite(rho) and math.isfinite(dt) and rho > 0 and dt > 0):
+        raise ValueError("rho and dt must be finite and > 0")
+    f = dynamics_casadi(cfg.vehicle)
+    aset = quadrotor_admissible_set(cfg.limits, st.speed_max_mps, st.rate_max_radps)
+
+    _stage(progress, "L_f and M over the admissible box")
+    l_f = lipschitz_constant(f, aset, st.samples, st.seed, st.refine)
+    _step(progress, 1)
+    m_f = sup_norm(f, aset, st.samples, st.seed + 1, st.refine)
+    _step(progress, 2)
+    sup_u = sup_input_norm(aset.input_lower, aset.input_upper)
+
+    _stage(progress, "nominal flight (W = 0)")
+    flight = nominal_flight_samples(cfg, scenario, st.flight_samples, st.min_remaining_s)
+
+    _stage(progress, "L_H: open-loop sensitivity at the sampled cycles")
+    l_h = reachable_set_lipschitz(f, flight.samples, nu=4, seed=st.seed)
+
+    _stage(progress, "L_t: re-solves around the sampled cycles")
+    counter = [0]
+
+    def tick() -> None:
+        counter[0] += 1
+        _step(progress, counter[0])
+
+    planner = PlanSolver(cfg, scenario.mission)
+    l_t, t_max, l_h_replan = _final_time_estimates(planner, flight.samples, st.fd_step, tick)
+
+    w_max = disturbance_bound(l_f.value, l_h.value, rho, dt)
+    gamma_max = gamma_bound(l_t.value, l_h.value, m_f.value, sup_u.value, t_max.value, rho, dt)
+    gamma = cfg.mpc.gamma
+    estimates = {
+        "L_f": l_f,
+        "M": m_f,
+        "L_H": l_h,
+        "L_t": l_t,
+        "sup_u": sup_u,
+        "t_max_s": t_max,
+        "w_max": Estimate(
+            w_max,
+            f"Theorem 1 (eq. 4.9): (L_f / L_H) (exp(L_f dt) - 1)^-1 rho with rho = {rho:g} m, dt = {dt:g} s",
+            {"lemma2_deviation_at_w_max": lemma2_deviation(w_max, l_f.value, dt)},
+        ),
+        "gamma_max": Estimate(
+            gamma_max,
+            f"Theorem 2: (L_t / L_H rho + L_t M dt) / (sup||u|| t*_max) with rho = {rho:g} m, dt = {dt:g} s",
+            {"gamma_config": gamma, "config_within_bound": bool(gamma <= gamma_max)},
+        ),
+    }
+    l_f_plan = _lipschitz_along_plans(f, flight.samples)
+    deviation = rho / l_h.value if l_h.value > 0 else 0.0
+    extras = {
+        "admissible_set": aset.describe(),
+        "nominal_flight": {
+            "flight_time_s": flight.flight_time_s,
+            "cycles_solved": flight.cycles,
+            "sampled_cycle_times_s": [s.time_s for s in flight.samples],
+            "path_extent": flight.path_extent,
+            "path_inside_admissible_set": _inside(flight.path_extent, aset),
+        },
+        "gamma_config": gamma,
+        # Less conservative variants of the same formulas, for the discussion (README).
+        "L_f_along_plans": l_f_plan,
+        "w_max_with_L_f_along_plans": disturbance_bound(l_f_plan, l_h.value, rho, dt),
+        "L_H_replanned": l_h_replan.to_json(),
+        "w_max_with_L_H_replanned": disturbance_bound(l_f.value, l_h_replan.value, rho, dt),
+        "w_max_with_both": disturbance_bound(l_f_plan, l_h_replan.value, rho, dt),
+        "w_max_limit_L_f_to_0": rho / (l_h.value * dt) if l_h.value > 0 else None,
+        "gamma_sufficient_at_w_max": gamma_bound_sufficient(
+            l_t.value, deviation, sup_u.value, t_max.value, dt
+        ),
+        "gamma_sufficient_at_w_0": gamma_bound_sufficient(l_t.value, 0.0, sup_u.value, t_max.value, dt),
+    }
+    return BoundsResult(estimates, scenario, rho, dt, extras)
+
+
+def _final_time_estimates(
+    planner: PlanSolver, samples: Sequence[PlanSample], fd_step: float, tick: Callable[[], None]
+) -> tuple[Estimate, Estimate, Estimate]:
+    """Return (L_t, t*_max, L_H re-planned) from re-solves at and around the sampled states."""
+    final_times: list[float] = []
+    grads: list[float] = []
+    replan_ratios: list[float] = []
+    per_point: list[dict[str, Any]] = []
+    failed = one_sided = 0
+    targets = planner.mission.targets()
+    tilt = planner.cfg.limits.tilt_max_rad
+    upper = np.full(NX, np.inf)
+    upper[6:8] = tilt  # X: the OCP's tilt bound; steps beyond it are taken one-sided
+    lower = -upper
+    for s in samples:
+        base = planner.solve(s.state, s.target, guess=s.plan)
+        tick()
+        if not base.status.usable:
+            failed += 1
+            continue
+        base_traj = base.trajectory
+        final_times.append(float(np.sum(base_traj.durations_s)))
+        t_rem = float(base_traj.durations_s[0])  # time to the active target from x_j
+
+        def final_time(x: np.ndarray, s: PlanSample = s, base: Any = base, t_rem: float = t_rem) -> float:
+            sol = planner.solve(x, s.target, warm_from=base)
+            tick()
+            if not sol.status.usable:
+                return math.nan
+            tr = sol.trajectory
+            final_times.append(float(np.sum(tr.durations_s)))
+            # Lemma 1 with re-planning: where the re-planned path is after the nominal
+            # remaining time (on the target when it arrives no later).
+            if np.array_equal(x, s.state):
+                return final_times[-1]
+            late = float(tr.durations_s[0]) > t_rem
+            miss = np.linalg.norm(tr.state_at(tr.t0_s + t_rem)[0:3] - targets[s.target]) if late else 0.0
+            replan_ratios.append(float(miss) / fd_step)
+            return final_times[-1]
+
+        est = final_time_lipschitz(final_time, s.state[None, :], fd_step, lower, upper)
+        failed += est.details["failed_coordinates"]
+        one_sided += est.details["one_sided_coordinates"]
+        grads.append(est.value)
+        per_point.append({"time_s": s.time_s, "target": s.target, "t_f_s": final_times[-1],
+                          "remaining_s": float(np.sum(base_traj.durations_s)), "gradient_norm": est.value,
+                          "gradient": est.details["gradients"][0]})  # fmt: skip
+    l_t = Estimate(
+        float(np.nanmax(grads)) if grads else math.nan,
+        f"max over {len(per_point)} cycle states of the nominal flight of the 2-norm of the finite-"
+        f"difference gradient of t_f*(x) (central; one-sided where a step would leave |phi|,|theta| <= "
+        f"{tilt:g}), from warm-started re-solves of the remaining mission (step {fd_step:g} in every "
+        "state coordinate; the controller's cost, N and bounds; tol 1e-9)",
+        {
+            "per_point": per_point,
+            "failed_solves": failed,
+            "median_gradient_norm": float(np.nanmedian(grads)) if grads else None,
+            "one_sided_coordinates": one_sided,
+        },
+    )
+    t_max = Estimate(
+        float(max(final_times)) if final_times else math.nan,
+        "largest optimal time-to-go t_f* met over the sampled cycle states and every re-solve around them",
+        {"solves": len(final_times)},
+    )
+    l_h_replan = Estimate(
+        float(max(replan_ratios)) if replan_ratios else math.nan,
+        "re-planned: distance of the re-solved path from the active target after the nominal remaining "
+        "time (0 when it arrives no later), divided by the perturbation, over the same re-solves",
+        {"evaluations": len(replan_ratios)},
+    )
+    return l_t, t_max, l_h_replan
+
+
+def _lipschitz_along_plans(f: Dynamics, samples: Sequence[PlanSample]) -> float:
+    """Return max ||df/dx||_2 at the nodes of the sampled plans (a local, not uniform, constant)."""
+    model = _BatchModel(f, NX, 4)
+    x = np.vstack([s.plan.states.reshape(-1, NX) for s in samples if s.plan is not None])
+    u = np.vstack([s.plan.controls.reshape(-1, 4) for s in samples if s.plan is not None])
+    return float(np.max(np.linalg.norm(model.jacobian(x, u), ord=2, axis=(1, 2))))
+
+
+def _inside(extent: dict[str, float], aset: AdmissibleSet) -> bool:
+    return bool(
+        extent["speed_component_max_mps"] <= aset.state_upper[3]
+        and extent["tilt_max_rad"] <= aset.state_upper[6] + 1e-9
+        and extent["rate_max_radps"] <= aset.state_upper[9]
+    )
+
+
+def _stage(progress: Progress | None, name: str) -> None:
+    if progress is not None:
+        progress.stage(name)
+
+
+def _step(progress: Progress | None, count: int) -> None:
+    if progress is not None:
+        progress.step(count)
+
+
+def _json_float(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def _jsonable(obj: Any) -> Any:
+    """Return obj with numpy values as Python ones and non-finite floats as None."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return _json_float(float(obj))
+    return obj
