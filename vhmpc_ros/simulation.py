@@ -65,7 +65,8 @@ class SimResult:
             "final_error_m": self.final_error_m,
             "final_speed_mps": self.final_speed_mps,
             "flight_time_s": self.capture_time_s if self.captured else float(self.times_s[-1]),
-            "cycles": len(self.reports),
+            "cycles": len(solve_ms),  # MPC cycles that ran a solve (flying, not yet captured)
+            "cycles_total": len(self.reports),
             "solve_ms": percentiles(solve_ms),
             "iterations_median": float(np.median([r.iterations for r in solved])) if solved else 0.0,
             "deadline_misses": int(np.sum(solve_ms > self.cycle_period_s * 1e3)),
@@ -171,12 +172,18 @@ def run_closed_loop(
             progress(plant.time_s, ctrl, report)
     x_end = plant.state
     final_pos = mission.final_position_m
+    path_m = np.asarray(states)[:, 0:3]
     records = [
         {
             "position_m": [float(v) for v in r.position_m],
             "passed": bool(r.passed),
             "time_s": None if r.time_s is None else float(r.time_s),
-            "min_distance_m": float(r.min_distance_m),
+            # A target never made active: its closest approach over the whole path.
+            "min_distance_m": float(
+                r.min_distance_m
+                if math.isfinite(r.min_distance_m)
+                else np.min(np.linalg.norm(path_m - r.position_m, axis=1))
+            ),
         }
         for r in ctrl.records
     ]
