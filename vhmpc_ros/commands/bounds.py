@@ -1,0 +1,214 @@
+"""``vhmpc bounds``: the constants of thesis Chapter 4 and the bounds of Theorems 1-2 for our model.
+
+Estimates L_f and M over the admissible box, L_H and L_t along a nominal VH-MPC
+flight of the scenario, sup||u|| and t*_max, then W_max (Theorem 1, eq. 4.9) and
+gamma_max (Theorem 2). Writes ``bounds.json`` (each constant as {value, method,
+details}) and ``bounds.png`` to ``--out``. Exit status: 0 on success, 1 when the
+nominal flight gives nothing to sample, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vhmpc_ros import theory
+from vhmpc_ros.cli_common import (
+    ProgressDisplay,
+    add_config_argument,
+    add_out_argument,
+    command_parser,
+    int_in_range,
+    load_config_arg,
+    nonnegative_float,
+    output_dir,
+    run_command,
+    write_json,
+)
+from vhmpc_ros.plotting import new_figure, save_figure
+
+COMMAND = "bounds"
+CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")
+
+
+def positive_float(text: str) -> float:
+    """Parse a finite number > 0 (an argparse type)."""
+    value = nonnegative_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def add_sampling_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``theory.BoundsSettings`` (shared with ``vhmpc experiments``)."""
+    d = theory.BoundsSettings()
+    parser.add_argument("--rho", type=positive_float, metavar="M", help="tolerance rho [m] (default: config)")
+    parser.add_argument(
+        "--dt", type=positive_float, metavar="S", help="cycle period dt [s] (default: config)"
+    )
+    parser.add_argument(
+        "--samples",
+        type=int_in_range(0, 10_000_000),
+        default=d.samples,
+        metavar="N",
+        help=f"uniform samples of the admissible box for L_f and M (default {d.samples})",
+    )
+    parser.add_argument(
+        "--refine",
+        type=int_in_range(0, 100),
+        default=d.refine,
+        metavar="K",
+        help=f"local maximisations from the best sampled points (default {d.refine})",
+    )
+    parser.add_argument(
+        "--flight-samples",
+        type=int_in_range(1, 200),
+        default=d.flight_samples,
+        metavar="K",
+        help=f"cycle states of the nominal flight for L_H and L_t (default {d.flight_samples})",
+    )
+    parser.add_argument(
+        "--min-remaining",
+        type=nonnegative_float,
+        default=d.min_remaining_s,
+        metavar="S",
+        help=f"sample only cycles with at least this time-to-go [s] (default {d.min_remaining_s:g})",
+    )
+    parser.add_argument(
+        "--speed-max",
+        type=positive_float,
+        default=d.speed_max_mps,
+        metavar="V",
+        help=f"|v_i| bound of the admissible box [m/s] (default {d.speed_max_mps:g})",
+    )
+    parser.add_argument(
+        "--rate-max",
+        type=positive_float,
+        default=d.rate_max_radps,
+        metavar="R",
+        help=f"|p|,|q|,|r| bound of the admissible box [rad/s] (default {d.rate_max_radps:g})",
+    )
+    parser.add_argument(
+        "--fd-step",
+        type=positive_float,
+        default=d.fd_step,
+        metavar="H",
+        help=f"finite-difference step of t_f*(x) (default {d.fd_step:g})",
+    )
+    parser.add_argument("--seed", type=int_in_range(0, 2**31 - 1), default=0, help="seed (default 0)")
+
+
+def settings_from_args(args: argparse.Namespace) -> theory.BoundsSettings:
+    """Return the sampling settings of the parsed options."""
+    return theory.BoundsSettings(
+        samples=args.samples,
+        refine=args.refine,
+        flight_samples=args.flight_samples,
+        min_remaining_s=args.min_remaining,
+        speed_max_mps=args.speed_max,
+        rate_max_radps=args.rate_max,
+        fd_step=args.fd_step,
+        seed=args.seed,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the parser of ``vhmpc bounds``."""
+    parser = command_parser(COMMAND, "Constants and bounds of Theorems 1-2 (thesis Chapter 4) for our model.")
+    add_config_argument(parser)
+    parser.add_argument(
+        "--scenario",
+        choices=sorted(theory.SCENARIOS),
+        default="mission",
+        help="the config's whole mission, or its first segment as a 1-phase rest-to-rest problem "
+        "(the one vhmpc experiments flies); default mission",
+    )
+    add_sampling_arguments(parser)
+    add_out_argument(parser, COMMAND)
+    parser.add_argument("--quiet", action="store_true", help="no progress display")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``vhmpc bounds``; return the exit status."""
+    return run_command(COMMAND, _run, argv)
+
+
+def _run(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = load_config_arg(args.config)
+    settings = settings_from_args(args)
+    scenario = theory.SCENARIOS[args.scenario](cfg)
+    out = output_dir(args.out, COMMAND)
+    with ProgressDisplay(f"vhmpc {COMMAND}", enabled=not args.quiet, every=25) as progress:
+        try:
+            result = theory.compute_bounds(cfg, scenario, args.rho, args.dt, settings, progress)
+        except RuntimeError as exc:
+            print(f"vhmpc {COMMAND}: {exc}")
+            return 1
+    doc = result.to_json()
+    doc["figures"] = [write_bounds_figure(doc, out / "bounds.png").name]
+    path = write_json(out / "bounds.json", doc)
+    print(format_summary(doc, path))
+    return 0
+
+
+def write_bounds_figure(doc: dict[str, Any], path: Path) -> Path:
+    """Write L_H's per-sample sensitivity and L_t's per-state gradient against the time to go."""
+    fig = new_figure(10.0, 4.0)
+    ax_h, ax_t = fig.subplots(1, 2)
+    per_h = doc["L_H"]["details"]["per_sample"]
+    ax_h.plot([p["remaining_s"] for p in per_h], [p["sensitivity"] for p in per_h], "o-")
+    ax_h.axhline(
+        doc["L_H"]["value"], color="tab:red", linestyle="--", label=f"L_H = {doc['L_H']['value']:.3g}"
+    )
+    ax_h.set_xlabel("time to the active target [s]")
+    ax_h.set_ylabel("||S Phi(t_k, t_j)||_2 [m per unit state]")
+    ax_h.set_title("Lemma 1: open-loop terminal sensitivity")
+    ax_h.legend()
+    per_t = doc["L_t"]["details"]["per_point"]
+    ax_t.semilogy([p["remaining_s"] for p in per_t], [max(p["gradient_norm"], 1e-6) for p in per_t], "o-")
+    ax_t.axhline(
+        doc["L_t"]["value"], color="tab:red", linestyle="--", label=f"L_t = {doc['L_t']['value']:.3g}"
+    )
+    ax_t.set_xlabel("optimal time to go t_f* [s]")
+    ax_t.set_ylabel("||grad t_f*(x)||_2")
+    ax_t.set_title("Lemma 3: gradient of the optimal final time")
+    ax_t.legend()
+    return save_figure(fig, path)
+
+
+def _fmt(value: float | None) -> str:
+    if value is None or not math.isfinite(value):
+        return "nan"
+    return f"{value:.4g}"
+
+
+def format_summary(doc: dict[str, Any], path: Path) -> str:
+    """Return the table printed after the estimates."""
+    ex = doc["extras"]
+    head = f"vhmpc {COMMAND}: scenario {doc['scenario']['name']}"
+    lines = [f"{head}, rho = {doc['rho_m']:g} m, dt = {doc['dt_s']:g} s"]
+    for name in CONTRACT:
+        lines.append(f"  {name:9s} = {_fmt(doc[name]['value']):>10s}   {doc[name]['method']}")
+    flight = ex["nominal_flight"]
+    lines += [
+        f"  nominal flight {flight['flight_time_s']:.2f} s; path extent "
+        + ", ".join(f"{k} {v:.3g}" for k, v in flight["path_extent"].items()),
+        f"  less conservative: L_f along the plans {_fmt(ex['L_f_along_plans'])} -> W_max "
+        f"{_fmt(ex['w_max_with_L_f_along_plans'])}; L_H re-planned {_fmt(ex['L_H_replanned']['value'])} "
+        f"-> W_max {_fmt(ex['w_max_with_L_H_replanned'])}; both -> {_fmt(ex['w_max_with_both'])}",
+        f"  gamma sufficient for a J* decrease: {_fmt(ex['gamma_sufficient_at_w_0'])} at W = 0, "
+        f"{_fmt(ex['gamma_sufficient_at_w_max'])} at W_max (config gamma {ex['gamma_config']:g})",
+        f"  wrote {path}",
+    ]
+    return "\n".join(lines)
+
+
+def contract_values(doc: dict[str, Any]) -> dict[str, float]:
+    """Return {name: value} of the bounds.json contract fields."""
+    return {name: float(np.nan if doc[name]["value"] is None else doc[name]["value"]) for name in CONTRACT}
