@@ -1,0 +1,138 @@
+"""``vhmpc demo``: the two-process ROS 2 flight of the thesis mission (what ``make demo`` runs).
+
+Starts the ``plant`` and ``planner`` nodes as two processes in a ROS domain of
+their own, publishes the mission on ``waypoints``, shows progress, stops both
+nodes, prints a summary table and writes ``sim.json`` (the ``vhmpc sim``
+fields plus the demo's own) and figures to ``--out``. Exit status 0 only when
+every waypoint was passed and the final state captured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from vhmpc_ros import cli_common
+
+PROFILES = ("none", "constant", "random", "sinusoid", "gust", "adversarial")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of ``vhmpc demo``."""
+    p = cli_common.command_parser("demo", __doc__.splitlines()[0])
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument(
+        "--realtime", dest="lockstep", action="store_false", help="integrate against the wall clock (default)"
+    )
+    clock.add_argument(
+        "--lockstep",
+        dest="lockstep",
+        action="store_true",
+        help="the plant steps only when the planner has answered (/clock, use_sim_time): reproducible",
+    )
+    p.add_argument(
+        "--disturbance",
+        type=cli_common.nonnegative_float,
+        metavar="W",
+        help="bound W of ||w(t)|| (default: config)",
+    )
+    p.add_argument(
+        "--profile",
+        choices=PROFILES,
+        help="disturbance profile (default: config; random when only W is given)",
+    )
+    p.add_argument(
+        "--seed", type=cli_common.int_in_range(0, 2**31 - 1), help="disturbance seed (default: config)"
+    )
+    p.add_argument(
+        "--timeout-s",
+        type=cli_common.nonnegative_float,
+        default=120.0,
+        metavar="T",
+        help="wall time allowed for the flight [s] (default 120)",
+    )
+    cli_common.add_config_argument(p)
+    cli_common.add_out_argument(p, "demo")
+    return p
+
+
+def _json_safe(value: Any) -> Any:
+    """Return value with non-finite floats as None (sim.json is strict JSON)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """Return the summary table: per target pass time and closest approach, then the totals."""
+    targets = [*summary["waypoints"], summary["final"]]
+    lines = [f"{'target':>8} {'position [m]':>22} {'passed':>7} {'time [s]':>9} {'closest [m]':>12}"]
+    for k, rec in enumerate(targets):
+        name = "final" if k == len(targets) - 1 else str(k + 1)
+        pos = "(" + ", ".join(f"{v:g}" for v in rec["position_m"]) + ")"
+        when = "-" if rec["time_s"] is None else f"{rec['time_s']:.2f}"
+        closest = "-" if rec["min_distance_m"] is None else f"{rec['min_distance_m']:.3f}"
+        lines.append(f"{name:>8} {pos:>22} {'yes' if rec['passed'] else 'NO':>7} {when:>9} {closest:>12}")
+    ms = summary["solve_ms"]
+    flight = summary["flight_time_s"]
+    lines += [
+        f"mission {'succeeded' if summary['success'] else 'FAILED'} ({summary['clock_mode']} clock): "
+        f"flight time {'-' if flight is None else f'{flight:.2f}'} s, "
+        f"final error {summary['final_error_m']:.3f} m, final speed {summary['final_speed_mps']:.3f} m/s",
+        f"solves: {summary['cycles']}, median {ms['median']:.1f} ms, p95 {ms['p95']:.1f}, "
+        f"p99 {ms['p99']:.1f}, max {ms['max']:.1f}; deadline misses {summary['deadline_misses']}, "
+        f"fallbacks {summary['fallbacks']}, solver failures {summary['solver_failures']}",
+        f"max ||w|| {summary['max_disturbance_norm']:.3f}, plant failsafe engagements "
+        f"{summary['plant_failsafe_engagements']}, node exit codes {summary['exit_codes']}",
+    ]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Fly the demo described by parsed arguments; return the exit status."""
+    from vhmpc_ros.demo import DemoError, DemoOptions, run_demo, write_figures
+
+    cfg = cli_common.load_config_arg(args.config)
+    out = cli_common.output_dir(args.out, "demo")
+    options = DemoOptions(
+        lockstep=args.lockstep,
+        disturbance_bound=args.disturbance,
+        profile=args.profile,
+        seed=args.seed,
+        config_path=Path(args.config).resolve() if args.config else None,
+        timeout_s=args.timeout_s,
+    )
+    try:
+        record = run_demo(options, cfg, out)
+    except DemoError as exc:
+        print(f"vhmpc demo: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("vhmpc demo: interrupted; both nodes stopped", file=sys.stderr)
+        return 130
+    summary = record.result.summary()
+    summary.update(record.extra)
+    summary["success"] = record.success
+    figures = write_figures(record.result, cfg.mpc.waypoint_tolerance_m, out)
+    summary["figures"] = [f.name for f in figures]
+    summary = _json_safe(summary)
+    path = cli_common.write_json(out / "sim.json", summary)
+    print(format_summary(summary))
+    print(f"wrote {path}, {len(figures)} figures and the nodes' logs (planner.log, plant.log) to {out}")
+    return 0 if record.success else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``vhmpc demo``."""
+    return cli_common.run_command("demo", lambda rest: run(build_parser().parse_args(rest)), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,625 @@
+"""The two-process ROS 2 flight behind ``vhmpc demo``: start the nodes, fly a mission, judge it.
+
+:func:`run_demo` starts ``plant`` and ``planner`` as two processes in a ROS
+domain of their own (localhost discovery only, a temporary log directory, each
+child in its own session), publishes the mission on ``waypoints`` from a
+watcher node in this process, shows progress, stops both nodes with SIGINT and
+returns the record of the flight as a :class:`vhmpc_ros.simulation.SimResult`,
+so the summary has the same fields as ``vhmpc sim``'s ``sim.json``.
+
+The watcher judges passage itself, from the plant's 100 Hz odometry: each
+waypoint's closest approach is taken along the straight segments between
+consecutive samples (``VhMpc.observe``), not at the samples alone. Solve
+statistics, costs and horizons come from the planner's per-cycle diagnostics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from vhmpc_ros.controller import CommandSource, CycleReport, VhMpc
+from vhmpc_ros.ocp import SolveStatus
+from vhmpc_ros.params import Config, Mission
+from vhmpc_ros.simulation import SimResult
+
+BOOTSTRAP_GUARD = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"  # inherited, it stops a child bootstrapping rclpy
+DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "vhmpc_ros_domains"  # shared with the test harness
+DOMAIN_IDS = range(1, 102)  # ids whose DDS ports stay below the Linux ephemeral range
+SIGINT_WAIT_S = 10.0
+SPIN_PERIOD_S = 0.01
+PROGRESS_PERIOD_S = 1.0
+
+
+class DemoError(RuntimeError):
+    """The demo could not run the flight (a node died or never came up)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoOptions:
+    """What ``vhmpc demo`` was asked to do."""
+
+    lockstep: bool = False
+    disturbance_bound: float | None = None  # W; None: the config's
+    profile: str | None = None  # None: the config's (random when only W is given)
+    seed: int | None = None
+    config_path: Path | None = None  # None: the package's config/vhmpc.yaml
+    timeout_s: float = 120.0  # wall time allowed from the mission's publication to the end
+    startup_timeout_s: float = 60.0  # wall time allowed for both nodes to come up
+
+
+# ---- processes
+
+
+@dataclasses.dataclass
+class DomainLease:
+    """A ROS_DOMAIN_ID held through an exclusive lock file until released."""
+
+    domain_id: int
+    handle: IO[str]
+
+    def release(self) -> None:
+        """Give the domain back."""
+        self.handle.close()
+
+
+def lease_domain(lock_dir: Path = DOMAIN_LOCK_DIR) -> DomainLease:
+    """Take a domain id no other demo or test run on this machine holds."""
+    lock_dir.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(OSError):
+        lock_dir.chmod(0o1777)
+    ids = list(DOMAIN_IDS)
+    start = os.getpid() % len(ids)
+    for domain_id in ids[start:] + ids[:start]:
+        try:
+            handle = open(lock_dir / f"domain_{domain_id}.lock", "a")
+        except OSError:
+            continue
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        return DomainLease(domain_id, handle)
+    raise DemoError(f"every ROS domain id in {DOMAIN_IDS.start}..{DOMAIN_IDS.stop - 1} is in use")
+
+
+def child_environment(domain_id: int, log_dir: Path, base: dict[str, str] | None = None) -> dict[str, str]:
+    """Return the environment of the node processes: their own domain, localhost only, own logs."""
+    env = dict(os.environ if base is None else base)
+    env.pop(BOOTSTRAP_GUARD, None)
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env.pop("ROS_STATIC_PEERS", None)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_LOG_DIR"] = str(log_dir)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def node_executable(name: str) -> list[str]:
+    """Return the command of a node executable: the console script beside Python, else its module."""
+    script = Path(sys.executable).parent / name
+    if script.is_file() and os.access(script, os.X_OK):
+        return [str(script)]
+    module = {"planner": "vhmpc_ros.planner_node", "plant": "sim_plant.plant_node"}[name]
+    return [sys.executable, "-m", module]
+
+
+def _float_arg(value: float) -> str:
+    return repr(float(value))  # always with a decimal point: ROS would type "1" as an integer
+
+
+def node_arguments(name: str, options: DemoOptions, cfg: Config) -> list[str]:
+    """Return the ``--ros-args`` of one node for these options."""
+    args = ["--ros-args"]
+    if options.config_path is not None:
+        args += ["--params-file", str(options.config_path)]
+    mode = "lockstep" if options.lockstep else "realtime"
+    args += ["-p", f"clock_mode:={mode}"]
+    if options.lockstep:
+        args += ["-p", "use_sim_time:=true"]
+    if name == "plant":
+        bound, profile = disturbance_choice(options, cfg)
+        args += ["-p", f"disturbance.bound:={_float_arg(bound)}", "-p", f"disturbance.profile:={profile}"]
+        if options.seed is not None:
+            args += ["-p", f"disturbance.seed:={int(options.seed)}"]
+    return args
+
+
+def disturbance_choice(options: DemoOptions, cfg: Config) -> tuple[float, str]:
+    """Return (W, profile): the options over the config's; a bound alone means the random profile."""
+    raw = dict(cfg.plant.get("disturbance", {}) or {})
+    bound = float(raw.get("bound", 0.0)) if options.disturbance_bound is None else options.disturbance_bound
+    profile = options.profile or str(raw.get("profile", "none"))
+    if options.profile is None and profile == "none" and bound > 0:
+        profile = "random"
+    return bound, profile
+
+
+@dataclasses.dataclass
+class NodeProcess:
+    """One node started in its own session, its output going to a log file."""
+
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    interrupted: bool = False
+
+    def running(self) -> bool:
+        """Return whether the process is still running."""
+        return self.popen.poll() is None
+
+    def interrupt(self) -> None:
+        """Send SIGINT to the process group, once (a second one would break a clean shutdown)."""
+        if not self.interrupted and self.running():
+            self.interrupted = True
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.popen.pid, signal.SIGINT)
+
+    def stop(self) -> int:
+        """SIGINT the process group, escalate if it does not exit; return the exit code."""
+        self.interrupt()
+        for sig, wait_s in ((None, SIGINT_WAIT_S), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            if not self.running():
+                break
+            if sig is not None:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(self.popen.pid, sig)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.popen.wait(timeout=wait_s)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.popen.pid, signal.SIGKILL)  # anything the node left behind in its group
+        return self.popen.wait()
+
+    def tail(self, chars: int = 2000) -> str:
+        """Return the end of the node's output."""
+        with contextlib.suppress(OSError):
+            return self.log_path.read_text(errors="replace")[-chars:]
+        return ""
+
+
+def start_node(
+    name: str, options: DemoOptions, cfg: Config, env: dict[str, str], log_dir: Path
+) -> NodeProcess:
+    """Start one node process in a new session."""
+    log_path = log_dir / f"{name}.log"
+    with open(log_path, "wb") as log:
+        popen = subprocess.Popen(
+            [*node_executable(name), *node_arguments(name, options, cfg)],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
+    return NodeProcess(name, popen, log_path)
+
+
+# ---- reading the planner's diagnostics
+
+
+def diagnostic_values(status: Any) -> dict[str, str]:
+    """Return a DiagnosticStatus's key/value pairs as a dict."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+def _number(values: dict[str, str], key: str) -> float:
+    try:
+        return float(values.get(key, "nan"))
+    except ValueError:
+        return math.nan
+
+
+def cycle_report(values: dict[str, str], t0_s: float) -> CycleReport | None:
+    """Return the CycleReport of one planner diagnostics status (None if no solve ran in it)."""
+    status = values.get("status", "none")
+    if status == "none":
+        return None
+    return CycleReport(
+        time_s=_number(values, "time_s") - t0_s,
+        status=SolveStatus(status),
+        source=CommandSource(values.get("source", "none")),
+        solve_time_s=_number(values, "solve_ms") * 1e-3,
+        iterations=int(_number(values, "iterations")),
+        cost=_number(values, "cost_J"),
+        horizon_s=_number(values, "horizon_T_s"),
+        active_waypoint=int(_number(values, "active_waypoint")),
+        n_phases=int(_number(values, "n_phases")),
+        fallback=values.get("fallback") == "true",
+    )
+
+
+# ---- the watcher node
+
+
+class Watcher:
+    """An rclpy node in this process: publishes the mission, records odometry, setpoints, diagnostics."""
+
+    def __init__(self, domain_id: int, cfg: Config, mission: Mission) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray, WrenchStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        from vhmpc_ros import qos
+
+        self.cfg = cfg
+        self.mission = mission
+        self.context = rclpy.context.Context()
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("vhmpc_demo", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.odom: list[tuple[float, np.ndarray]] = []
+        self.commands: list[tuple[float, np.ndarray]] = []
+        self.planner: list[dict[str, str]] = []  # every planner: mpc status, in order
+        self.plant: dict[str, str] = {}  # the latest plant status
+        self.rejections: list[str] = []
+        self.waypoints_pub = self.node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
+        self.node.create_subscription(Odometry, "odom", self._on_odom, qos.ODOM)
+        self.node.create_subscription(WrenchStamped, "cmd_wrench", self._on_command, qos.CMD_WRENCH)
+        self.node.create_subscription(DiagnosticArray, "diagnostics", self._on_diagnostics, qos.DIAGNOSTICS)
+
+    def _on_odom(self, msg: Any) -> None:
+        from msg_adapters import AdapterError, seconds_from_time, state_from_odometry
+
+        with contextlib.suppress(AdapterError):
+            self.odom.append((seconds_from_time(msg.header.stamp), state_from_odometry(msg)))
+
+    def _on_command(self, msg: Any) -> None:
+        from msg_adapters import AdapterError, control_from_wrench, seconds_from_time
+
+        with contextlib.suppress(AdapterError):
+            self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
+
+    def _on_diagnostics(self, msg: Any) -> None:
+        for status in msg.status:
+            if status.name == "planner: mpc":
+                self.planner.append(diagnostic_values(status))
+            elif status.name == "planner: waypoints":
+                self.rejections.append(status.message)
+            elif status.name.startswith("plant:"):
+                self.plant = diagnostic_values(status)
+
+    def spin_for(self, seconds: float) -> None:
+        """Run callbacks for about ``seconds`` of wall time."""
+        deadline = time.monotonic() + seconds
+        while True:
+            self.executor.spin_once(timeout_sec=min(SPIN_PERIOD_S, max(deadline - time.monotonic(), 0.0)))
+            if time.monotonic() >= deadline:
+                return
+
+    def node_names(self) -> set[str]:
+        """Return the names of the nodes visible on the domain."""
+        return set(self.node.get_node_names())
+
+    def publish_mission(self) -> None:
+        """Publish the mission (transient local: a planner restarted later still gets it)."""
+        from msg_adapters import pose_array_from_mission
+
+        self.waypoints_pub.publish(pose_array_from_mission(self.mission, self.node.get_clock().now()))
+
+    def mission_report(self, mission_id: int = 1) -> dict[str, str] | None:
+        """Return the planner's latest status of the given mission."""
+        for values in reversed(self.planner):
+            if values.get("mission_id") == str(mission_id):
+                return values
+        return None
+
+    def close(self) -> None:
+        """Destroy the node and its context."""
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+# ---- the flight
+
+
+@dataclasses.dataclass
+class DemoRecord:
+    """What a demo produced: the flight record, the nodes' exit codes, and extra fields for the JSON."""
+
+    result: SimResult
+    exit_codes: dict[str, int]
+    extra: dict[str, Any]
+
+    @property
+    def success(self) -> bool:
+        """Return True when every waypoint was passed, the final state captured and both nodes exited 0."""
+        ok = self.result.captured and all(r["passed"] for r in self.result.records[:-1])
+        return bool(ok and all(code == 0 for code in self.exit_codes.values()))
+
+
+class Flight:
+    """Judges one mission from the watcher's odometry, incrementally, in the mission's own time."""
+
+    def __init__(self, cfg: Config, mission: Mission) -> None:
+        self.cfg = cfg
+        self.judge = VhMpc(cfg, mission)  # only observe() is used: passage along the path, capture
+        self.t0_s: float | None = None  # mission start (ROS time of the planner's first plan)
+        self._fed = 0
+
+    def feed(self, odom: list[tuple[float, np.ndarray]]) -> None:
+        """Feed the odometry samples not seen yet (from the mission's start on)."""
+        if self.t0_s is None:
+            return
+        while self._fed < len(odom):
+            t, x = odom[self._fed]
+            self._fed += 1
+            if t >= self.t0_s - 1e-9:
+                self.judge.observe(t - self.t0_s, x)
+
+    def finished(self, latest_t_s: float) -> bool:
+        """Return True once the final state was captured and held for capture_hold_s."""
+        j = self.judge
+        if not j.done or self.t0_s is None:
+            return False
+        return latest_t_s - self.t0_s >= j.capture_time_s + self.cfg.mpc.capture_hold_s
+
+    def progress_line(self, odom: list[tuple[float, np.ndarray]], report: dict[str, str] | None) -> str:
+        """Return one line: time, active target and distance to it, T*, last solve time."""
+        if not odom or self.t0_s is None:
+            return "waiting for the mission to start"
+        t, x = odom[-1]
+        j = self.judge
+        n = j.n_targets
+        if j.done:
+            target = "final state captured"
+            dist = float(np.linalg.norm(x[0:3] - j.records[-1].position_m))
+        else:
+            p = j.records[j.active].position_m
+            name = "final" if j.active == n - 1 else f"waypoint {j.active + 1}/{n - 1}"
+            target = f"{name} ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f})"
+            dist = float(np.linalg.norm(x[0:3] - p))
+        horizon = solve = "-"
+        if report is not None:
+            horizon = f"{_number(report, 'horizon_T_s'):.2f} s"
+            solve = f"{_number(report, 'solve_ms'):.0f} ms"
+        return f"t = {t - self.t0_s:6.2f} s  {target:34s} distance {dist:7.2f} m  T* {horizon}  solve {solve}"
+
+    def records(self) -> list[dict[str, Any]]:
+        """Return the per-target records (times relative to the mission start)."""
+        return [
+            {
+                "position_m": [float(v) for v in r.position_m],
+                "passed": bool(r.passed),
+                "time_s": None if r.time_s is None else float(r.time_s),
+                "min_distance_m": float(r.min_distance_m) if math.isfinite(r.min_distance_m) else None,
+            }
+            for r in self.judge.records
+        ]
+
+
+def run_demo(
+    options: DemoOptions, cfg: Config, out_dir: Path, say: Callable[[str], None] = print
+) -> DemoRecord:
+    """Fly the config's mission with the two node processes; return the record.
+
+    Raises
+    ------
+    DemoError
+        A node exited early or the nodes did not come up within the startup timeout.
+    """
+    wall_start = time.perf_counter()
+    mission = cfg.mission
+    lease = lease_domain()
+    ros_log_dir = Path(tempfile.mkdtemp(prefix="vhmpc_demo_roslog_"))
+    env = child_environment(lease.domain_id, ros_log_dir)
+    nodes: list[NodeProcess] = []
+    watcher: Watcher | None = None
+    codes: dict[str, int] = {}
+    try:
+        bound, profile = disturbance_choice(options, cfg)
+        mode = "lockstep" if options.lockstep else "realtime"
+        say(f"vhmpc demo: {mode} clock, disturbance {profile} W = {bound:g}, ROS_DOMAIN_ID {lease.domain_id}")
+        watcher = Watcher(lease.domain_id, cfg, mission)
+        nodes = [start_node(name, options, cfg, env, out_dir) for name in ("plant", "planner")]
+        _wait(watcher, nodes, options.startup_timeout_s, "the plant and planner to come up", lambda: (
+            {"planner", "plant"} <= watcher.node_names()
+            and watcher.waypoints_pub.get_subscription_count() > 0
+            and bool(watcher.odom)
+        ))  # fmt: skip
+        n = mission.waypoints_m.reshape(-1, 3).shape[0]
+        say(
+            f"nodes up; publishing the mission: {n} waypoints, "
+            f"then rest at {mission.final_position_m.tolist()} m"
+        )
+        watcher.publish_mission()
+        flight = Flight(cfg, mission)
+        deadline = time.monotonic() + options.timeout_s
+        next_progress = time.monotonic()
+        timed_out = False
+        while True:
+            watcher.spin_for(SPIN_PERIOD_S * 5)
+            _check_alive(nodes)
+            report = watcher.mission_report()
+            if flight.t0_s is None and report is not None:
+                flight.t0_s = _number(report, "mission_start_s")
+            if watcher.rejections:
+                raise DemoError(f"the planner rejected the mission: {watcher.rejections[-1]}")
+            flight.feed(watcher.odom)
+            if watcher.odom and flight.finished(watcher.odom[-1][0]):
+                break
+            if time.monotonic() >= next_progress:
+                say(flight.progress_line(watcher.odom, report))
+                next_progress += PROGRESS_PERIOD_S
+            if time.monotonic() >= deadline:
+                say(f"timed out after {options.timeout_s:g} s of wall time")
+                timed_out = True
+                break
+        say(flight.progress_line(watcher.odom, watcher.mission_report()))
+        watcher.spin_for(0.2)  # the plant's latest diagnostics
+    finally:
+        for node in nodes:
+            node.interrupt()  # both at once: neither waits for the other
+        codes = {node.name: node.stop() for node in nodes}
+        if watcher is not None:
+            watcher.close()
+        lease.release()
+        with contextlib.suppress(OSError):
+            for path in ros_log_dir.rglob("*"):
+                if path.is_file():
+                    path.unlink()
+    return _record(flight, watcher, codes, cfg, mission, options, timed_out, time.perf_counter() - wall_start)
+
+
+def _wait(
+    watcher: Watcher, nodes: list[NodeProcess], timeout_s: float, what: str, ready: Callable[[], bool]
+) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not ready():
+        _check_alive(nodes)
+        if time.monotonic() >= deadline:
+            raise DemoError(f"timed out after {timeout_s:g} s waiting for {what}")
+        watcher.spin_for(SPIN_PERIOD_S * 5)
+
+
+def _check_alive(nodes: list[NodeProcess]) -> None:
+    for node in nodes:
+        if not node.running():
+            raise DemoError(
+                f"the {node.name} node exited with code {node.popen.returncode}; "
+                f"its output ends:\n{node.tail()}"
+            )
+
+
+def _record(
+    flight: Flight,
+    watcher: Watcher,
+    codes: dict[str, int],
+    cfg: Config,
+    mission: Mission,
+    options: DemoOptions,
+    timed_out: bool,
+    wall_s: float,
+) -> DemoRecord:
+    t0 = flight.t0_s if flight.t0_s is not None else 0.0
+    odom = [(t - t0, x) for t, x in watcher.odom if t >= t0 - 1e-9]
+    times = np.array([t for t, _ in odom]) if odom else np.zeros(1)
+    states = np.array([x for _, x in odom]) if odom else np.zeros((1, 12))
+    cmds = [(t - t0, u) for t, u in watcher.commands if t >= t0 - 1e-9]
+    mission_diags = [v for v in watcher.planner if v.get("mission_id") == "1"]
+    reports = [r for r in (cycle_report(v, t0) for v in mission_diags) if r is not None]
+    last = mission_diags[-1] if mission_diags else {}
+    judge = flight.judge
+    x_end = states[-1]
+    cycles_seen = [int(_number(v, "cycle")) for v in mission_diags if v.get("status", "none") != "none"]
+    result = SimResult(
+        mission=mission,
+        cycle_period_s=cfg.mpc.cycle_period_s,
+        reports=reports,
+        times_s=times,
+        states=states,
+        command_times_s=np.array([t for t, _ in cmds]),
+        commands=np.array([u for _, u in cmds]).reshape(-1, 4),
+        records=flight.records(),
+        captured=judge.done,
+        capture_time_s=judge.capture_time_s,
+        final_error_m=float(np.linalg.norm(x_end[0:3] - mission.final_position_m)),
+        final_speed_mps=float(np.linalg.norm(x_end[3:6])),
+        max_disturbance_norm=_number(watcher.plant, "max_disturbance_norm") if watcher.plant else 0.0,
+        fallbacks=int(_number(last, "fallbacks")) if last else 0,
+        solver_failures=int(_number(last, "solver_failures")) if last else 0,
+        wall_time_s=wall_s,
+        horizon_mode=cfg.mpc.horizon_mode,
+    )
+    bound, profile = disturbance_choice(options, cfg)
+    extra = {
+        "clock_mode": "lockstep" if options.lockstep else "realtime",
+        "disturbance": {"bound": bound, "profile": profile, "seed": options.seed},
+        "timed_out": timed_out,
+        "exit_codes": codes,
+        "odom_samples": len(odom),
+        "diagnostics_missed": _missing(cycles_seen),
+        "odom_fallbacks": int(_number(last, "odom_fallbacks")) if last else 0,
+        "plant_failsafe_engagements": int(_number(watcher.plant, "failsafe_engagements"))
+        if watcher.plant
+        else 0,
+        "plant_saturated_setpoints": int(_number(watcher.plant, "saturated_setpoints"))
+        if watcher.plant
+        else 0,
+    }
+    return DemoRecord(result, codes, extra)
+
+
+def _missing(cycles: list[int]) -> int:
+    """Return how many cycle numbers are absent from an increasing run of them."""
+    if not cycles:
+        return 0
+    return max(0, (max(cycles) - min(cycles) + 1) - len(set(cycles)))
+
+
+# ---- figures
+
+
+def write_figures(result: SimResult, rho_m: float, out_dir: Path) -> list[Path]:
+    """Write the flown path, the distance to the active target, J*/T* and the solve times as PNGs."""
+    from vhmpc_ros import plotting
+    from vhmpc_ros.simulation import active_waypoint_error
+
+    targets = result.mission.targets()
+    paths = []
+    fig = plotting.new_figure(7.0, 6.0)
+    ax = plotting.new_axes_3d(fig)
+    plotting.plot_path_3d(ax, result.states[:, 0:3], label="flown path (odom)")
+    names = [str(k + 1) for k in range(len(targets) - 1)] + ["final"]
+    plotting.plot_points_3d(ax, targets, label="waypoints", annotate=names, color="tab:red")
+    plotting.plot_spheres_3d(ax, targets, rho_m, label=f"rho = {rho_m:g} m")
+    plotting.set_equal_aspect_3d(ax, np.vstack([result.states[:, 0:3], targets]))
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend(loc="upper left")
+    paths.append(plotting.save_figure(fig, out_dir / "path_3d.png"))
+
+    fig = plotting.new_figure(8.0, 4.0)
+    ax = fig.add_subplot()
+    t, dist, idx = active_waypoint_error(result)
+    for k in np.unique(idx):
+        sel = idx == k
+        ax.plot(t[sel], dist[sel], label=f"to {names[k]}")
+    ax.axhline(rho_m, color="k", linestyle="--", linewidth=0.8, label="rho")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("distance to the active target [m]")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    paths.append(plotting.save_figure(fig, out_dir / "waypoint_error.png"))
+
+    solved = [r for r in result.reports if r.status is not None]
+    times = np.array([r.time_s for r in solved])
+    fig = plotting.new_figure(8.0, 6.0)
+    a1, a2, a3 = fig.subplots(3, 1, sharex=True)
+    plotting.plot_series(a1, times, np.array([r.cost for r in solved]), marker=".", markersize=3)
+    a1.set_ylabel("J*")
+    plotting.plot_series(a2, times, np.array([r.horizon_s for r in solved]), marker=".", markersize=3)
+    a2.set_ylabel("T* [s]")
+    plotting.plot_series(
+        a3, times, np.array([r.solve_time_s * 1e3 for r in solved]), marker=".", linestyle=""
+    )
+    a3.axhline(result.cycle_period_s * 1e3, color="r", linestyle="--", linewidth=0.8, label="cycle period")
+    a3.set_ylabel("solve [ms]")
+    a3.set_xlabel("t [s]")
+    a3.legend()
+    for a in (a1, a2, a3):
+        a.grid(alpha=0.3)
+    paths.append(plotting.save_figure(fig, out_dir / "cost_horizon_solve.png"))
+    return paths
