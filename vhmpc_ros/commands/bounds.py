@@ -50,56 +50,32 @@ def add_sampling_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--dt", type=positive_float, metavar="S", help="cycle period dt [s] (default: config)"
     )
-    parser.add_argument(
-        "--samples",
-        type=int_in_range(0, 10_000_000),
-        default=d.samples,
-        metavar="N",
-        help=f"uniform samples of the admissible box for L_f and M (default {d.samples})",
+    options = (
+        (
+            "--samples",
+            int_in_range(0, 10_000_000),
+            d.samples,
+            "N",
+            "uniform samples of the box for L_f and M",
+        ),
+        ("--refine", int_in_range(0, 100), d.refine, "K", "local maximisations from the best sampled points"),
+        ("--flight-samples", int_in_range(1, 200), d.flight_samples, "K", "cycle states for L_H and L_t"),
+        (
+            "--min-remaining",
+            nonnegative_float,
+            d.min_remaining_s,
+            "S",
+            "sample cycles with this time-to-go [s]",
+        ),
+        ("--speed-max", positive_float, d.speed_max_mps, "V", "|v_i| bound of the admissible box [m/s]"),
+        ("--rate-max", positive_float, d.rate_max_radps, "R", "|p|,|q|,|r| bound of the box [rad/s]"),
+        ("--fd-step", positive_float, d.fd_step, "H", "finite-difference step of t_f*(x)"),
+        ("--seed", int_in_range(0, 2**31 - 1), d.seed, "S", "seed of every random draw"),
     )
-    parser.add_argument(
-        "--refine",
-        type=int_in_range(0, 100),
-        default=d.refine,
-        metavar="K",
-        help=f"local maximisations from the best sampled points (default {d.refine})",
-    )
-    parser.add_argument(
-        "--flight-samples",
-        type=int_in_range(1, 200),
-        default=d.flight_samples,
-        metavar="K",
-        help=f"cycle states of the nominal flight for L_H and L_t (default {d.flight_samples})",
-    )
-    parser.add_argument(
-        "--min-remaining",
-        type=nonnegative_float,
-        default=d.min_remaining_s,
-        metavar="S",
-        help=f"sample only cycles with at least this time-to-go [s] (default {d.min_remaining_s:g})",
-    )
-    parser.add_argument(
-        "--speed-max",
-        type=positive_float,
-        default=d.speed_max_mps,
-        metavar="V",
-        help=f"|v_i| bound of the admissible box [m/s] (default {d.speed_max_mps:g})",
-    )
-    parser.add_argument(
-        "--rate-max",
-        type=positive_float,
-        default=d.rate_max_radps,
-        metavar="R",
-        help=f"|p|,|q|,|r| bound of the admissible box [rad/s] (default {d.rate_max_radps:g})",
-    )
-    parser.add_argument(
-        "--fd-step",
-        type=positive_float,
-        default=d.fd_step,
-        metavar="H",
-        help=f"finite-difference step of t_f*(x) (default {d.fd_step:g})",
-    )
-    parser.add_argument("--seed", type=int_in_range(0, 2**31 - 1), default=0, help="seed (default 0)")
+    for flag, kind, default, metavar, text in options:
+        parser.add_argument(
+            flag, type=kind, default=default, metavar=metavar, help=f"{text} (default {default:g})"
+        )
 
 
 def settings_from_args(args: argparse.Namespace) -> theory.BoundsSettings:
