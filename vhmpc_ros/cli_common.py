@@ -217,7 +217,12 @@ class ProgressDisplay:
             return
         if self._use_tqdm:
             tqdm = _tqdm()
-            self._bar = tqdm(desc=f"{self.prefix}: {name}", unit="it", file=self.stream, leave=True)
+            self._bar = tqdm(
+                desc=f"{self.prefix}: {name}",
+                file=self.stream,
+                leave=True,
+                bar_format="{desc} {elapsed}{postfix}",
+            )
         else:
             print(f"{self.prefix}: {name} ...", file=self.stream, flush=True)
 
@@ -228,7 +233,7 @@ class ProgressDisplay:
         text = " ".join(f"{k}={v:.3g}" for k, v in info.items())
         if self._bar is not None:
             self._bar.update(count + 1 - self._bar.n)
-            self._bar.set_postfix_str(text, refresh=False)
+            self._bar.set_postfix_str(f"iteration {count} {text}", refresh=False)
         elif count % self.every == 0:
             print(f"{self.prefix}: {self._stage} iteration {count} {text}", file=self.stream, flush=True)
 

@@ -22,7 +22,7 @@ from vhmpc_ros.controller import MUMPS_OPTIONS
 from vhmpc_ros.lgl import barycentric_weights, interpolate
 from vhmpc_ros.model import dynamics_numpy
 from vhmpc_ros.ocp import OcpSettings, OcpSolution, SolveStatus, WaypointOcp
-from vhmpc_ros.params import NX, Config, Limits, Mission, VehicleParams
+from vhmpc_ros.params import NU, NX, Config, Limits, Mission, VehicleParams
 from vhmpc_ros.trajectory import Trajectory
 
 DEFAULT_PLAN_NODES = 20  # N of the offline plan (README, "Offline plan": why 20)
@@ -115,7 +115,7 @@ def plan_mission(
     mission: Mission | None = None,
     nodes: int = DEFAULT_PLAN_NODES,
     gamma: float | None = None,
-    torque_regularization: float = 0.0,
+    torque_regularization: float | None = None,
     initial_state: np.ndarray | None = None,
     progress: PlanProgress | None = None,
 ) -> PlanResult:
@@ -131,8 +131,9 @@ def plan_mission(
         N, the polynomial degree of each phase (N+1 LGL nodes).
     gamma : float, optional
         Weight of ||u|| in the cost; ``cfg.mpc.gamma`` by default.
-    torque_regularization : float
-        Weight of the convex torque term (``OcpSettings``); 0 is the thesis' cost.
+    torque_regularization : float, optional
+        Weight of the convex torque term (``OcpSettings``); ``cfg.mpc.torque_regularization``
+        by default, 0 is the thesis' cost exactly.
     initial_state : (12,) array, optional
         Start state; at rest at the origin by default.
     progress : PlanProgress, optional
@@ -150,8 +151,9 @@ def plan_mission(
     """
     mission = cfg.mission if mission is None else mission
     gamma = cfg.mpc.gamma if gamma is None else float(gamma)
+    reg = cfg.mpc.torque_regularization if torque_regularization is None else float(torque_regularization)
     x0 = np.zeros(NX) if initial_state is None else np.asarray(initial_state, float).reshape(NX)
-    _check_inputs(mission, nodes, gamma, torque_regularization, x0)
+    _check_inputs(mission, nodes, gamma, reg, x0)
     n_phases = mission.waypoints_m.shape[0] + 1
 
     _stage(progress, "build")
@@ -163,7 +165,7 @@ def plan_mission(
         terminal="rest",
         duration_min_s=cfg.mpc.phase_duration_min_s,
         duration_max_s=cfg.mpc.phase_duration_max_s,
-        torque_regularization=torque_regularization,
+        torque_regularization=reg,
         extra_options=MUMPS_OPTIONS + ((("iteration_callback", monitor),) if progress is not None else ()),
     )
     ocp = WaypointOcp(cfg.vehicle, cfg.limits, settings)
@@ -175,7 +177,7 @@ def plan_mission(
     monitor.listener = None
 
     _stage(progress, "verify")
-    return _verify(ocp, sol, cfg, mission, x0, nodes, gamma, torque_regularization, build_time_s)
+    return _verify(ocp, sol, cfg, mission, x0, nodes, gamma, reg, build_time_s)
 
 
 def waypoint_errors(traj: Trajectory, mission: Mission) -> np.ndarray:
@@ -365,7 +367,7 @@ class _IterationMonitor(ca.Callback):
     def __init__(self, n_phases: int, nodes: int) -> None:
         ca.Callback.__init__(self)
         n_state_cols = n_phases * nodes + 1
-        self._nx = n_phases + NX * n_state_cols + 4 * n_phases * (nodes + 1)
+        self._nx = n_phases + NX * n_state_cols + NU * n_phases * (nodes + 1)
         self._ng = n_phases * (nodes + 1) * NX
         self.count = 0
         self.listener: PlanProgress | None = None

@@ -69,11 +69,15 @@ def _run(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     cfg = load_config_arg(args.config)
     mission = mission_from_args(cfg.mission, args.waypoints, args.final)
-    reg = cfg.mpc.torque_regularization if args.torque_regularization is None else args.torque_regularization
     out = output_dir(args.out, COMMAND)
     with ProgressDisplay(f"vhmpc {COMMAND}", enabled=not args.quiet) as progress:
         result = plan_mission(
-            cfg, mission, nodes=args.nodes, gamma=args.gamma, torque_regularization=reg, progress=progress
+            cfg,
+            mission,
+            nodes=args.nodes,
+            gamma=args.gamma,
+            torque_regularization=args.torque_regularization,
+            progress=progress,
         )
         figures: dict[str, Path] = {}
         if result.trajectory is not None and not args.no_figures:
@@ -115,7 +119,7 @@ def format_summary(result: PlanResult, summary: dict[str, Any], path: Path) -> s
             f"  solve {summary['solve_time_s']:.2f} s, {summary['iterations']} iterations, "
             f"cost {summary['cost']:.5f}",
             f"  waypoint error max {max(wp, default=0.0):.1e} m, final state error "
-            f"{summary['final_state_error']:.1e}",
+            f"{summary['final_state_error']:.1e}, collocation residual {summary['constraint_violation']:.1e}",
             f"  open-loop position error per phase [m]: {nums(summary['phase_open_loop_errors_m'], '.1e')}",
             f"    with u*(t) saturated to its bounds [m]: "
             f"{nums(summary['phase_open_loop_errors_saturated_m'], '.1e')} "
