@@ -1,10 +1,10 @@
 """The offline optimal trajectory through a mission (thesis Chapter 3), with its checks.
 
 ``plan_mission`` builds the K-phase LGL problem, solves it once from rest and
-verifies the result three ways: the waypoints and the final state are met, the
-Hamiltonian from the covector mapping is constant within each phase, and each
-phase's polynomial is a real trajectory of the model (integrated open loop
-under the interpolated control). ``PlanResult.summary()`` is the content of
+verifies the result three ways: the waypoints and the final state are met, how
+constant the covector-mapping Hamiltonian is within each phase, and how close
+each phase's polynomial is to a real trajectory of the model (integrated open
+loop under the interpolated control). ``PlanResult.summary()`` is the content of
 ``plan.json``.
 """
 
@@ -158,7 +158,8 @@ def plan_mission(
 
     _stage(progress, "build")
     start = time.perf_counter()
-    monitor = _IterationMonitor(n_phases, nodes)
+    monitor = _IterationMonitor(n_phases, nodes) if progress is not None else None
+    iteration_options = (("iteration_callback", monitor),) if monitor is not None else ()
     settings = OcpSettings(
         n_phases=n_phases,
         nodes_per_phase=nodes,
@@ -166,15 +167,17 @@ def plan_mission(
         duration_min_s=cfg.mpc.phase_duration_min_s,
         duration_max_s=cfg.mpc.phase_duration_max_s,
         torque_regularization=reg,
-        extra_options=MUMPS_OPTIONS + ((("iteration_callback", monitor),) if progress is not None else ()),
+        extra_options=MUMPS_OPTIONS + iteration_options,  # the MPC's MUMPS settings: 1.4-3x faster here
     )
     ocp = WaypointOcp(cfg.vehicle, cfg.limits, settings)
     build_time_s = time.perf_counter() - start
 
     _stage(progress, "solve")
-    monitor.listener = progress
+    if monitor is not None:
+        monitor.listener = progress
     sol = ocp.solve(x0, mission.waypoints_m, mission.final_state(), gamma)
-    monitor.listener = None
+    if monitor is not None:
+        monitor.listener = None
 
     _stage(progress, "verify")
     return _verify(ocp, sol, cfg, mission, x0, nodes, gamma, reg, build_time_s)
