@@ -1,12 +1,15 @@
 """Multi-phase LGL pseudospectral optimal control through waypoints (thesis Chapter 3).
 
-One phase per segment, N+1 LGL nodes each, joined at knots (double Lobatto points:
+One phase per segment, N_k+1 LGL nodes each, joined at knots (double Lobatto points:
 the knot state is shared, controls may jump). Each phase's duration is a decision
 variable. The initial state, the interior waypoint positions and the final state
 are imposed as variable bounds, so one built NLP is re-solved from any measured
-state and mission with the same number of phases without rebuilding.
+state and mission with the same number of phases without rebuilding. Later
+phases may use fewer nodes than the first (``nodes_later_phases``): the control
+applied comes from the first phase, and each later phase is re-solved at full N
+once it becomes the first.
 
-NLP, for phases k = 1..K with nodes i = 0..N:
+NLP, for phases k = 1..K with nodes i = 0..N_k:
 
     min   sum_k (T_k / 2) sum_i w_i (1 + gamma * sqrt(||u_ki||^2 + eps^2))
     s.t.  sum_j D_ij x_kj - (T_k / 2) f(x_ki, u_ki) = 0        (collocation, eq. 3.9)
@@ -23,7 +26,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from vhmpc_ros.lgl import lgl_diff_matrix, lgl_nodes, lgl_weights
+from vhmpc_ros.lgl import interpolate, lgl_diff_matrix, lgl_nodes, lgl_weights
 from vhmpc_ros.model import dynamics_casadi, hover_input
 from vhmpc_ros.params import NU, NX, Limits, VehicleParams
 from vhmpc_ros.trajectory import Trajectory
@@ -78,7 +81,8 @@ class OcpSettings:
     """Structure and solver settings of one NLP (changing any of them rebuilds it)."""
 
     n_phases: int
-    nodes_per_phase: int = 12
+    nodes_per_phase: int = 12  # N of the first phase (of every phase unless nodes_later_phases)
+    nodes_later_phases: int | None = None  # N of phases 2..K; None: nodes_per_phase
     terminal: str = "rest"  # "rest": all 12 final states fixed; "position": position only
     fixed_duration_s: float | None = None  # one fixed horizon for all phases (fixed-horizon MPC)
     duration_min_s: float = 0.02
@@ -97,10 +101,23 @@ class OcpSettings:
             raise ValueError(f"n_phases must be in [1, 50], got {self.n_phases}")
         if not 2 <= self.nodes_per_phase <= 60:
             raise ValueError(f"nodes_per_phase N must be in [2, 60], got {self.nodes_per_phase}")
+        if self.nodes_later_phases is not None and not 2 <= self.nodes_later_phases <= 60:
+            raise ValueError(f"nodes_later_phases must be in [2, 60], got {self.nodes_later_phases}")
         if self.terminal not in ("rest", "position"):
             raise ValueError(f"terminal must be 'rest' or 'position', got {self.terminal!r}")
         if not 0 < self.duration_min_s < self.duration_max_s:
             raise ValueError("need 0 < duration_min_s < duration_max_s")
+
+    @property
+    def phase_nodes(self) -> tuple[int, ...]:
+        """Return N_k, the polynomial degree of every phase."""
+        later = self.nodes_per_phase if self.nodes_later_phases is None else self.nodes_later_phases
+        return (self.nodes_per_phase,) + (later,) * (self.n_phases - 1)
+
+    @property
+    def trajectory_nodes(self) -> int:
+        """Return the N of the uniform grid the returned trajectories use (max N_k)."""
+        return max(self.phase_nodes)
 
 
 class WaypointOcp:
@@ -110,12 +127,21 @@ class WaypointOcp:
         self.vehicle = vehicle
         self.limits = limits
         self.settings = settings
-        n, k = settings.nodes_per_phase, settings.n_phases
-        self.tau = lgl_nodes(n)
+        n = settings.nodes_per_phase
+        self.tau = lgl_nodes(n)  # of the first phase
         self.weights = lgl_weights(n)
         self.diff = lgl_diff_matrix(n)
-        self.n_state_cols = k * n + 1
-        self.n_control_cols = k * (n + 1)
+        self.phase_nodes = settings.phase_nodes
+        # First state / control column of every phase (knots shared between phases).
+        self._x_start = np.concatenate([[0], np.cumsum(self.phase_nodes)]).astype(int)
+        self._u_start = np.concatenate([[0], np.cumsum(np.add(self.phase_nodes, 1))]).astype(int)
+        self.n_state_cols = int(self._x_start[-1]) + 1
+        self.n_control_cols = int(self._u_start[-1])
+        # Exact resampling between each phase's grid and the uniform trajectory grid.
+        n_traj = settings.trajectory_nodes
+        tau_traj = lgl_nodes(n_traj)
+        self._to_traj = {m: _resampling_matrix(lgl_nodes(m), tau_traj) for m in set(self.phase_nodes)}
+        self._from_traj = {m: _resampling_matrix(tau_traj, lgl_nodes(m)) for m in set(self.phase_nodes)}
         self._f = dynamics_casadi(vehicle)
         self._build()
 
@@ -135,24 +161,25 @@ class WaypointOcp:
 
     def _build(self) -> None:
         s = self.settings
-        n, k_ph = s.nodes_per_phase, s.n_phases
+        k_ph = s.n_phases
         w = ca.SX.sym("w", self.n_vars)
         gamma = ca.SX.sym("gamma")
         t, x, u = self._split(w)
-        f_map = self._f.map(n + 1)
-        dmat = ca.DM(self.diff.T)
         g, cost = [], 0
         for k in range(k_ph):
-            xk = x[:, k * n : k * n + n + 1]
-            uk = u[:, k * (n + 1) : (k + 1) * (n + 1)]
-            g.append(ca.vec(ca.mtimes(xk, dmat) - 0.5 * t[k] * f_map(xk, uk)))
+            n = self.phase_nodes[k]
+            xs, us = self._x_start[k], self._u_start[k]
+            xk = x[:, xs : xs + n + 1]
+            uk = u[:, us : us + n + 1]
+            dmat = ca.DM(lgl_diff_matrix(n).T)
+            g.append(ca.vec(ca.mtimes(xk, dmat) - 0.5 * t[k] * self._f.map(n + 1)(xk, uk)))
             unorm = ca.sqrt(ca.sum1(uk**2) + NORM_SMOOTHING**2)
             running = 1 + gamma * unorm.T
             if s.torque_regularization > 0:
                 tau_scale = ca.DM([self.limits.torque_xy_max_nm] * 2 + [self.limits.torque_z_max_nm])
                 tau_n = uk[1:4, :] / ca.repmat(tau_scale, 1, n + 1)
                 running += s.torque_regularization * ca.sum1(tau_n**2).T
-            cost += 0.5 * t[k] * ca.dot(ca.DM(self.weights), running)
+            cost += 0.5 * t[k] * ca.dot(ca.DM(lgl_weights(n)), running)
         nlp = {"x": w, "p": gamma, "f": cost, "g": ca.vertcat(*g)}
         opts = {
             "print_time": False,
@@ -212,7 +239,7 @@ class WaypointOcp:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Return (lbx, ubx) pinning x0, the knot positions and the final state."""
         s, lim = self.settings, self.limits
-        n, k_ph = s.nodes_per_phase, s.n_phases
+        k_ph = s.n_phases
         inf = np.inf
         if s.fixed_duration_s is not None:
             t_lo = t_hi = np.full(k_ph, s.fixed_duration_s)
@@ -223,7 +250,7 @@ class WaypointOcp:
         x_lo[6:8, :], x_hi[6:8, :] = -lim.tilt_max_rad, lim.tilt_max_rad
         x_lo[:, 0] = x_hi[:, 0] = x0
         for k in range(1, k_ph):
-            x_lo[0:3, k * n] = x_hi[0:3, k * n] = interior_targets[k - 1]
+            x_lo[0:3, self._x_start[k]] = x_hi[0:3, self._x_start[k]] = interior_targets[k - 1]
         if s.terminal == "rest":
             x_lo[:, -1] = x_hi[:, -1] = final_state
         else:
@@ -237,29 +264,43 @@ class WaypointOcp:
 
     # ---- conversions between the decision vector and a Trajectory
     def pack(self, traj: Trajectory) -> np.ndarray:
-        """Return the decision vector of a trajectory with this NLP's K and N."""
+        """Return the decision vector of a trajectory with this NLP's K and the max N_k.
+
+        Each phase is resampled on its own LGL grid (the identity when N_k = N).
+        """
         s = self.settings
-        n = s.nodes_per_phase
-        if traj.n_phases != s.n_phases or traj.nodes_per_phase != n:
+        if traj.n_phases != s.n_phases or traj.nodes_per_phase != s.trajectory_nodes:
             raise ValueError("trajectory shape does not match the NLP")
         x_cols = [traj.states[0, 0]]
-        for k in range(s.n_phases):
-            x_cols.extend(traj.states[k, 1:])
+        u_cols = []
+        for k, n in enumerate(self.phase_nodes):
+            resample = self._from_traj[n]
+            xk = resample @ traj.states[k]
+            x_cols.extend(xk[1:])
+            u_cols.append(resample @ traj.controls[k])
         x = np.array(x_cols).T
-        u = traj.controls.reshape(-1, NU).T
+        u = np.vstack(u_cols).T
         return np.concatenate([traj.durations_s, x.ravel(order="F"), u.ravel(order="F")])
 
     def unpack(self, w: np.ndarray, t0_s: float = 0.0) -> Trajectory:
         """Return the trajectory held in a decision vector."""
         s = self.settings
-        n, k_ph = s.nodes_per_phase, s.n_phases
+        k_ph = s.n_phases
         durations = np.asarray(w[:k_ph], float).copy()
         nx_tot = NX * self.n_state_cols
         x = np.asarray(w[k_ph : k_ph + nx_tot]).reshape(self.n_state_cols, NX)
         u = np.asarray(w[k_ph + nx_tot :]).reshape(self.n_control_cols, NU)
-        states = np.stack([x[k * n : k * n + n + 1] for k in range(k_ph)])
-        controls = u.reshape(k_ph, n + 1, NU)
-        return Trajectory(t0_s, durations, states, controls)
+        states, controls = [], []
+        for k, n in enumerate(self.phase_nodes):
+            xs, us = self._x_start[k], self._u_start[k]
+            xk, uk = x[xs : xs + n + 1], u[us : us + n + 1]
+            if n != s.trajectory_nodes:  # exact: a degree-N_k polynomial on a finer grid
+                xk = self._to_traj[n] @ xk
+                uk = self._to_traj[n] @ uk
+                xk[0], xk[-1] = x[xs], x[xs + n]  # keep the knots bit-exact
+            states.append(xk)
+            controls.append(uk)
+        return Trajectory(t0_s, durations, np.stack(states), np.stack(controls))
 
     def initial_guess(
         self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
@@ -270,7 +311,7 @@ class WaypointOcp:
         follow a smooth rest-to-rest profile on each segment.
         """
         s = self.settings
-        n = s.nodes_per_phase
+        n = s.trajectory_nodes
         points = np.vstack([x0[0:3], np.asarray(interior_targets).reshape(-1, 3), final_state[0:3]])
         if s.fixed_duration_s is not None:
             durations = np.full(s.n_phases, s.fixed_duration_s)
@@ -278,7 +319,7 @@ class WaypointOcp:
             dist = np.linalg.norm(np.diff(points, axis=0), axis=1)
             durations = np.clip(2.0 * np.sqrt(dist / 4.0), 0.5, s.duration_max_s)
         states = np.zeros((s.n_phases, n + 1, NX))
-        sigma = 0.5 * (self.tau + 1.0)
+        sigma = 0.5 * (lgl_nodes(n) + 1.0)
         shape = sigma**2 * (3 - 2 * sigma)  # smoothstep: zero velocity at both ends
         dshape = 6 * sigma * (1 - sigma)
         for k in range(s.n_phases):
@@ -353,9 +394,55 @@ class WaypointOcp:
             constraint_violation=float(np.max(np.abs(np.asarray(res["g"])))) if self._n_g else 0.0,
         )
 
+    # ---- warm start across windows
+    def carry_multipliers(
+        self, source: WaypointOcp, lam_g: np.ndarray, lam_x: np.ndarray, first_phase: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return (lam_g, lam_x) for this NLP from a solve of ``source``.
+
+        Source phase ``first_phase + k`` supplies this NLP's phase k; where the node
+        counts differ, multipliers are resampled per unit LGL weight (as costates
+        are), and phases past the source's last get zeros.
+        """
+        g_out = np.zeros(self._n_g)
+        x_out = np.zeros(self.n_vars)
+        src_g = source._phase_rows(lam_g)
+        src_t, src_x, src_u = source._phase_vars(lam_x)
+        dst_t, dst_x, dst_u = self._phase_vars(x_out)  # views into x_out
+        row = 0
+        for k, n in enumerate(self.phase_nodes):
+            size = (n + 1) * NX
+            j = first_phase + k
+            if j < source.settings.n_phases:
+                m = source.phase_nodes[j]
+                g_out[row : row + size] = _resample_density(src_g[j], m, n).ravel()
+                dst_t[k] = src_t[j]
+                dst_x[k][:] = _resample_density(src_x[j], m, n)
+                dst_u[k][:] = _resample_density(src_u[j], m, n)
+            row += size
+        return g_out, x_out
+
+    def _phase_rows(self, lam_g: np.ndarray) -> list[np.ndarray]:
+        """Return the collocation multipliers of every phase, each (N_k+1, 12)."""
+        out, row = [], 0
+        for n in self.phase_nodes:
+            out.append(np.asarray(lam_g[row : row + (n + 1) * NX]).reshape(n + 1, NX))
+            row += (n + 1) * NX
+        return out
+
+    def _phase_vars(self, v: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+        """Return (T (K,), [X_k (N_k+1, 12)], [U_k (N_k+1, 4)]) as views into a variable vector."""
+        k_ph = self.settings.n_phases
+        nx_tot = NX * self.n_state_cols
+        x = v[k_ph : k_ph + nx_tot].reshape(self.n_state_cols, NX)
+        u = v[k_ph + nx_tot :].reshape(self.n_control_cols, NU)
+        xs = [x[a : a + n + 1] for a, n in zip(self._x_start, self.phase_nodes)]
+        us = [u[a : a + n + 1] for a, n in zip(self._u_start, self.phase_nodes)]
+        return v[:k_ph], xs, us
+
     # ---- covector mapping
     def costates(self, sol: OcpSolution, remove_null_mode: bool = True) -> np.ndarray:
-        """Return costate estimates lambda_ki = -nu_ki / w_i, shape (K, N+1, 12).
+        """Return costate estimates lambda_ki = -nu_ki / w_i, shape (K, N+1, 12) (N = max N_k).
 
         nu_ki are the KKT multipliers of the collocation constraints at node i of
         phase k (CasADi's Lagrangian is f + lam_g' g). Stationarity in u_ki of
@@ -364,12 +451,17 @@ class WaypointOcp:
         rows of D' leave a second, alternating mode undetermined besides w (the
         known non-uniqueness of LGL costates); ``remove_null_mode`` projects it out.
         """
-        n, k_ph = self.settings.nodes_per_phase, self.settings.n_phases
-        nu = sol.lam_g.reshape(k_ph, n + 1, NX)
-        if remove_null_mode:
-            mode = _lgl_costate_null_mode(n)
-            nu = nu - np.einsum("kis,i->ks", nu, mode)[:, None, :] * mode[None, :, None]
-        return -nu / self.weights[None, :, None]
+        out, row = [], 0
+        for n in self.phase_nodes:
+            nu = sol.lam_g[row : row + (n + 1) * NX].reshape(n + 1, NX)
+            row += (n + 1) * NX
+            if remove_null_mode:
+                mode = _lgl_costate_null_mode(n)
+                nu = nu - np.outer(mode, mode @ nu)
+            lam = -nu / lgl_weights(n)[:, None]
+            # Phases with fewer nodes: their costate polynomial on the trajectory grid.
+            out.append(lam if n == self.settings.trajectory_nodes else self._to_traj[n] @ lam)
+        return np.stack(out)
 
     def hamiltonian(self, sol: OcpSolution, gamma: float) -> np.ndarray:
         """Return H = L + lambda' f at every node, shape (K, N+1)."""
@@ -387,6 +479,27 @@ class WaypointOcp:
             tau_scale = np.array([lim.torque_xy_max_nm, lim.torque_xy_max_nm, lim.torque_z_max_nm])
             running = running + reg * np.sum((traj.controls[:, :, 1:4] / tau_scale) ** 2, axis=2)
         return running + np.sum(lam * fx, axis=2)
+
+
+def _resample_density(values: np.ndarray, n_from: int, n_to: int) -> np.ndarray:
+    """Return node multipliers (N_from+1, m) moved to an N_to grid per unit LGL weight.
+
+    The end rows (knot multipliers) are carried as they are.
+    """
+    if n_from == n_to:
+        return values
+    w_from, w_to = lgl_weights(n_from), lgl_weights(n_to)
+    density = _resampling_matrix(lgl_nodes(n_from), lgl_nodes(n_to)) @ (values / w_from[:, None])
+    out = density * w_to[:, None]
+    out[0], out[-1] = values[0], values[-1]
+    return out
+
+
+def _resampling_matrix(nodes: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Return M with M @ values = the interpolating polynomial through (nodes, values) at query."""
+    m = interpolate(nodes, np.eye(nodes.shape[0]), query)
+    m[np.isclose(m, 0.0, atol=1e-15)] = 0.0
+    return m
 
 
 def _lgl_costate_null_mode(n: int) -> np.ndarray:
