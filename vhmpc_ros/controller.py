@@ -28,11 +28,39 @@ from vhmpc_ros.trajectory import Trajectory
 MUMPS_OPTIONS = (
     # MUMPS' defaults allocate ten times the estimated workspace and rescale the
     # matrix on every factorisation; both cost more than the factorisation itself
-    # at this size (measured: 4.5 -> 2.2 ms per IPOPT iteration, bench/README).
-    ("ipopt.mumps_mem_percent", 5),
+    # at this size (measured: 4.5 -> 2.2 ms per IPOPT iteration). 5 % extra workspace
+    # made every solve's first factorisation fail and restart with 10 %: start at 10
+    # (measured: -0.7 ms per solve; README, Performance).
+    ("ipopt.mumps_mem_percent", 10),
     ("ipopt.mumps_permuting_scaling", 0),
     ("ipopt.mumps_scaling", 0),
 )
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverProfile:
+    """How the per-cycle NLPs are built and solved, beyond what cfg.mpc fixes.
+
+    ``FAST_PROFILE`` is the product's default (README, Performance: each choice
+    and its measured effect); ``REFERENCE_PROFILE`` is the full-accuracy method the
+    benchmark compares it with: every phase at N nodes, solved to 1e-8, no budget.
+    """
+
+    nodes_later_phases: int | None = None  # N of phases 2..K (None: cfg.mpc.nodes_per_phase)
+    tol: float = 1e-6  # IPOPT tol of warm-started solves
+    acceptable_tol: float = 1e-5
+    acceptable_iter: int = 5  # 1: stop at the first acceptable iterate
+    acceptable_constr_viol_tol: float = 1e-2
+    cold_tol: float = 1e-8  # the first solve of a mission (no previous plan)
+    max_iter: int = 200
+    use_budget: bool = True  # IPOPT wall-time limit cfg.mpc.solve_budget_s on warm solves
+    early_stop_violation: float = 0.0  # >0: an iteration/time-limited iterate this feasible is used
+    warm_after_failure: bool = False  # keep warm-starting from the plan still flown after a failure
+    extra_options: tuple = ()  # further IPOPT options
+
+
+FAST_PROFILE = SolverProfile()
+REFERENCE_PROFILE = SolverProfile(tol=1e-8, acceptable_tol=1e-8, max_iter=3000, use_budget=False)
 
 
 class Phase(enum.Enum):
@@ -91,6 +119,8 @@ def segment_closest_approach(p0: np.ndarray, p1: np.ndarray, target: np.ndarray)
 class VhMpc:
     """The variable-horizon (or, for comparison, fixed-horizon) MPC."""
 
+    profile: SolverProfile = FAST_PROFILE  # set on an instance before its first solve to change it
+
     def __init__(self, cfg: Config, mission: Mission | None = None) -> None:
         self.cfg = cfg
         self.mpc = cfg.mpc
@@ -108,6 +138,7 @@ class VhMpc:
         self._last_obs: tuple[float, np.ndarray] | None = None
         self._multipliers: tuple[np.ndarray, np.ndarray] | None = None
         self._multiplier_key: tuple | None = None
+        self._multiplier_ocp: WaypointOcp | None = None
         self._warm_ok = False
         self._plan_first_target = 0
         self.fallbacks = 0
@@ -160,21 +191,32 @@ class VhMpc:
         key = (n_phases, terminal, warm)
         ocp = self._solvers.get(key)
         if ocp is None:
+            prof = self.profile
             fixed = self.mpc.fixed_horizon_s if self.mpc.horizon_mode == "fixed" else None
-            budget = self.mpc.solve_budget_s if (warm and self.mpc.solve_budget_s > 0) else None
+            use_budget = warm and prof.use_budget and self.mpc.solve_budget_s > 0
+            budget = self.mpc.solve_budget_s if use_budget else None
+            later = prof.nodes_later_phases
+            if later is not None:
+                later = min(later, self.mpc.nodes_per_phase)
+            options = (
+                ("ipopt.acceptable_iter", prof.acceptable_iter),
+                ("ipopt.acceptable_constr_viol_tol", prof.acceptable_constr_viol_tol),
+            )
             settings = OcpSettings(
                 n_phases=n_phases,
                 nodes_per_phase=self.mpc.nodes_per_phase,
+                nodes_later_phases=later,
                 terminal=terminal,
                 fixed_duration_s=fixed,
                 duration_min_s=self.mpc.phase_duration_min_s,
                 duration_max_s=self.mpc.phase_duration_max_s,
                 warm_start=warm,
-                tol=1e-6 if warm else 1e-8,
-                max_iter=200 if warm else 3000,
+                tol=prof.tol if warm else prof.cold_tol,
+                acceptable_tol=prof.acceptable_tol,
+                max_iter=prof.max_iter if warm else 3000,
                 max_wall_time_s=budget,
                 torque_regularization=self.mpc.torque_regularization,
-                extra_options=MUMPS_OPTIONS,
+                extra_options=MUMPS_OPTIONS + (options if warm else ()) + prof.extra_options,
             )
             ocp = WaypointOcp(self.cfg.vehicle, self.cfg.limits, settings)
             self._solvers[key] = ocp
@@ -210,8 +252,10 @@ class VhMpc:
         plan = self.plan
         j = 0 if self.mpc.horizon_mode == "fixed" else self.active - self._plan_first_target
         k_new = ocp.settings.n_phases
-        if j < 0 or plan.n_phases - j < k_new:
+        if j < 0 or j >= plan.n_phases or plan.nodes_per_phase != ocp.settings.trajectory_nodes:
             return None
+        if plan.n_phases - j < k_new:
+            plan = self._extended_plan(ocp, plan, j, k_new)
         knots = plan.knot_times_s
         rest = Trajectory(knots[j], plan.durations_s[j:], plan.states[j:], plan.controls[j:])
         # A waypoint not yet reached when its knot time has passed keeps a short phase.
@@ -226,6 +270,36 @@ class VhMpc:
         states[0, 0] = x0
         return Trajectory(t_s, durations, states, shifted.controls[:k_new].copy())
 
+    def _extended_plan(self, ocp: WaypointOcp, plan: Trajectory, j: int, k_new: int) -> Trajectory:
+        """Return the plan with straight-line phases appended up to the new window's targets.
+
+        With a limited look-ahead the window slides on at each passage, so the new
+        last phase has no counterpart in the previous plan.
+        """
+        interior, final = self._targets(k_new, ocp.settings.terminal)
+        have = plan.n_phases - j
+        # Phase k of the straight-line guess runs from target k-1 to target k.
+        extra = ocp.initial_guess(plan.states[j, 0], interior, final)
+        states = extra.states[have:].copy()
+        states[0, 0] = plan.states[-1, -1]
+        return Trajectory(
+            plan.t0_s,
+            np.concatenate([plan.durations_s, extra.durations_s[have:]]),
+            np.concatenate([plan.states, states]),
+            np.concatenate([plan.controls, extra.controls[have:]]),
+        )
+
+    def _warm_multipliers(self, ocp: WaypointOcp, key: tuple) -> tuple[np.ndarray, np.ndarray] | None:
+        """Return the previous solve's multipliers mapped onto this window's NLP."""
+        if self._multipliers is None or self._multiplier_ocp is None:
+            return None
+        if self._multiplier_key == key:
+            return self._multipliers
+        j = 0 if self.mpc.horizon_mode == "fixed" else self.active - self._plan_first_target
+        if j < 0:
+            return None
+        return ocp.carry_multipliers(self._multiplier_ocp, *self._multipliers, first_phase=j)
+
     # ---- one MPC cycle
     def cycle(self, t_s: float, x: np.ndarray) -> CycleReport:
         """Re-plan from the measured state x at time t; never raises on solver trouble."""
@@ -239,16 +313,19 @@ class VhMpc:
         warm_available = self.plan is not None and self._warm_ok
         ocp = self.solver(k, terminal, warm=warm_available)
         interior, final = self._targets(k, terminal)
-        guess = self._guess(t_s, ocp, x) if warm_available else None
-        mult = self._multipliers if (guess is not None and self._multiplier_key == key) else None
         start = time.perf_counter()
+        guess = self._guess(t_s, ocp, x) if warm_available else None
+        mult = self._warm_multipliers(ocp, key) if guess is not None else None
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
         elapsed = time.perf_counter() - start
-        if not sol.status.usable or sol.trajectory is None:
+        if not self._usable(sol):
             self.solver_failures += 1
-            self._warm_ok = False
-            self._multipliers = None
-            return self._fallback(t_s, sol, elapsed, sol.iterations, f"solver: {sol.solver_status}")
+            report = self._fallback(t_s, sol, elapsed, sol.iterations, f"solver: {sol.solver_status}")
+            # The plan still flown stays the warm start (shifted further next cycle).
+            self._warm_ok = self.plan is not None and self.profile.warm_after_failure
+            if not self._warm_ok:
+                self._multipliers = None
+            return report
         self.plan = sol.trajectory
         self.plan_time_s = t_s
         self._plan_first_target = self.active
@@ -256,6 +333,7 @@ class VhMpc:
         self._warm_ok = True
         self._multipliers = (sol.lam_g, sol.lam_x)
         self._multiplier_key = key
+        self._multiplier_ocp = ocp
         return CycleReport(
             t_s,
             sol.status,
@@ -268,6 +346,21 @@ class VhMpc:
             k,
             False,
         )
+
+    def _usable(self, sol: OcpSolution) -> bool:
+        """Return True when a solution may become the plan.
+
+        Converged (optimal or acceptable) solutions always; an iterate stopped by the
+        iteration or time limit only when its collocation defect is below
+        ``profile.early_stop_violation`` (README, Performance).
+        """
+        if sol.trajectory is None:
+            return False
+        if sol.status.usable:
+            return True
+        early = sol.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.TIME_LIMIT)
+        limit = self.profile.early_stop_violation
+        return early and limit > 0 and np.isfinite(sol.cost) and sol.constraint_violation <= limit
 
     def _fallback(
         self, t_s: float, sol: OcpSolution | None, elapsed: float, iterations: int, why: str
