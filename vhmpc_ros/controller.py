@@ -59,7 +59,14 @@ class SolverProfile:
     extra_options: tuple = ()  # further IPOPT options
 
 
-FAST_PROFILE = SolverProfile()
+# Each setting with its measured effect is in the README (Performance).
+FAST_PROFILE = SolverProfile(
+    tol=1e-4,
+    acceptable_tol=1e-3,
+    acceptable_iter=1,  # every cycle re-solves: stop at the first acceptable iterate
+    acceptable_constr_viol_tol=1e-3,
+    cold_tol=1e-4,
+)
 REFERENCE_PROFILE = SolverProfile(tol=1e-8, acceptable_tol=1e-8, max_iter=3000, use_budget=False)
 
 
@@ -195,7 +202,9 @@ class VhMpc:
             fixed = self.mpc.fixed_horizon_s if self.mpc.horizon_mode == "fixed" else None
             use_budget = warm and prof.use_budget and self.mpc.solve_budget_s > 0
             budget = self.mpc.solve_budget_s if use_budget else None
-            later = prof.nodes_later_phases
+            # The cold start keeps N on every phase: from straight lines, fewer nodes on
+            # the later phases took twice the iterations (58 vs 29 on the thesis mission).
+            later = prof.nodes_later_phases if warm else None
             if later is not None:
                 later = min(later, self.mpc.nodes_per_phase)
             options = (
