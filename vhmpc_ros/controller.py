@@ -61,6 +61,7 @@ class SolverProfile:
 
 # Each setting with its measured effect is in the README (Performance).
 FAST_PROFILE = SolverProfile(
+    nodes_later_phases=5,  # later phases are re-solved at N as they become the first
     tol=1e-4,
     acceptable_tol=1e-3,
     acceptable_iter=1,  # every cycle re-solves: stop at the first acceptable iterate
