@@ -67,6 +67,9 @@ FAST_PROFILE = SolverProfile(
     acceptable_iter=1,  # every cycle re-solves: stop at the first acceptable iterate
     acceptable_constr_viol_tol=1e-3,
     cold_tol=1e-4,
+    max_iter=30,
+    early_stop_violation=1e-2,
+    warm_after_failure=True,
 )
 REFERENCE_PROFILE = SolverProfile(tol=1e-8, acceptable_tol=1e-8, max_iter=3000, use_budget=False)
 
