@@ -28,5 +28,13 @@ test: lint
 demo: $(STAMP)
 	$(BIN)/vhmpc demo
 
+# The solve-time benchmark (README, Performance): installs the bench-only extras
+# (bench/requirements.txt) into .venv, then writes $(BENCH_OUT)/bench.json.
+BENCH_OUT ?= runs/bench
+.PHONY: bench
+bench: $(STAMP)
+	$(BIN)/python -m pip install -q -r bench/requirements.txt
+	OPENBLAS_NUM_THREADS=1 $(BIN)/vhmpc bench --out $(BENCH_OUT)
+
 clean:
 	rm -rf $(VENV) build install log *.egg-info .pytest_cache .ruff_cache .hypothesis
