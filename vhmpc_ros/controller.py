@@ -56,6 +56,7 @@ class SolverProfile:
     use_budget: bool = True  # IPOPT wall-time limit cfg.mpc.solve_budget_s on warm solves
     early_stop_violation: float = 0.0  # >0: an iteration/time-limited iterate this feasible is used
     warm_after_failure: bool = False  # keep warm-starting from the plan still flown after a failure
+    cold_options: tuple = ()  # IPOPT options of the cold start only
     extra_options: tuple = ()  # further IPOPT options
 
 
@@ -67,6 +68,8 @@ FAST_PROFILE = SolverProfile(
     acceptable_iter=1,  # every cycle re-solves: stop at the first acceptable iterate
     acceptable_constr_viol_tol=1e-3,
     cold_tol=1e-4,
+    # From straight lines, with N = 5 on the later phases: 58 iterations, 39 with this.
+    cold_options=(("ipopt.mu_strategy", "adaptive"),),
     max_iter=30,
     early_stop_violation=1e-2,
     warm_after_failure=True,
@@ -206,9 +209,7 @@ class VhMpc:
             fixed = self.mpc.fixed_horizon_s if self.mpc.horizon_mode == "fixed" else None
             use_budget = warm and prof.use_budget and self.mpc.solve_budget_s > 0
             budget = self.mpc.solve_budget_s if use_budget else None
-            # The cold start keeps N on every phase: from straight lines, fewer nodes on
-            # the later phases took twice the iterations (58 vs 29 on the thesis mission).
-            later = prof.nodes_later_phases if warm else None
+            later = prof.nodes_later_phases
             if later is not None:
                 later = min(later, self.mpc.nodes_per_phase)
             options = (
@@ -229,7 +230,7 @@ class VhMpc:
                 max_iter=prof.max_iter if warm else 3000,
                 max_wall_time_s=budget,
                 torque_regularization=self.mpc.torque_regularization,
-                extra_options=MUMPS_OPTIONS + (options if warm else ()) + prof.extra_options,
+                extra_options=MUMPS_OPTIONS + (options if warm else prof.cold_options) + prof.extra_options,
             )
             ocp = WaypointOcp(self.cfg.vehicle, self.cfg.limits, settings)
             self._solvers[key] = ocp
@@ -306,7 +307,7 @@ class VhMpc:
         """Return the previous solve's multipliers mapped onto this window's NLP."""
         if self._multipliers is None or self._multiplier_ocp is None:
             return None
-        if self._multiplier_key == key:
+        if self._multiplier_ocp is ocp:
             return self._multipliers
         j = 0 if self.mpc.horizon_mode == "fixed" else self.active - self._plan_first_target
         if j < 0:
