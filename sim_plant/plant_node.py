@@ -61,6 +61,8 @@ from vhmpc_ros.node_common import (
     declare_model_parameters,
     declare_specified,
     load_node_config,
+    publish_if_up,
+    quiet_sigint,
     unflatten,
 )
 from vhmpc_ros.params import NX, ConfigError
@@ -234,15 +236,15 @@ class PlantNode(Node):
 
     def _publish_odometry(self) -> None:
         stamp = time_from_seconds(self._stamp_s())
-        self.odom_pub.publish(odometry_from_state(self.plant.state, stamp))
+        publish_if_up(self, self.odom_pub, odometry_from_state(self.plant.state, stamp))
         w = Float64MultiArray()
         w.layout.dim = [MultiArrayDimension(label="w", size=NX, stride=NX)]
         w.data = [float(v) for v in self.plant.last_disturbance]
-        self.disturbance_pub.publish(w)
+        publish_if_up(self, self.disturbance_pub, w)
 
     def _publish_step(self) -> None:
         """Lockstep: publish /clock and the odometry of the current step, then wait for its answer."""
-        self.clock_pub.publish(ClockMsg(clock=time_from_seconds(self.plant.time_s)))
+        publish_if_up(self, self.clock_pub, ClockMsg(clock=time_from_seconds(self.plant.time_s)))
         self._publish_odometry()
         now = time.monotonic()
         self._wait_start_s = now
@@ -297,7 +299,7 @@ class PlantNode(Node):
             self._wall_start_s = now - self._steps * self.step_s
         elif now - self._last_send_s > self._param("lockstep_resend_s"):
             self.resends += 1
-            self.clock_pub.publish(ClockMsg(clock=time_from_seconds(self.plant.time_s)))
+            publish_if_up(self, self.clock_pub, ClockMsg(clock=time_from_seconds(self.plant.time_s)))
             self._publish_odometry()
             self._last_send_s = now
 
@@ -331,8 +333,10 @@ class PlantNode(Node):
             "resends": self.resends,
             "skipped_s": self.skipped_s,
         }
-        self.diag_pub.publish(
-            diagnostics_from_report(DIAGNOSTIC_NAME, level, message, values, self._stamp_s())
+        publish_if_up(
+            self,
+            self.diag_pub,
+            diagnostics_from_report(DIAGNOSTIC_NAME, level, message, values, self._stamp_s()),
         )
 
 
@@ -345,13 +349,20 @@ def _position(value: list[float], name: str) -> np.ndarray:
 
 def main(args: list[str] | None = None) -> int:
     """Run the plant node until shutdown (SIGINT exits cleanly with code 0)."""
+    stop = quiet_sigint()
     rclpy.init(args=args)
+    if stop.is_set():  # interrupted before rclpy's handler was in place
+        rclpy.try_shutdown()
+        return 0
     node = None
     try:
         node = PlantNode()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if not stop.is_set():
+            raise  # an error of its own, not one of a callback cut short by the shutdown
     except ConfigError as exc:
         rclpy.logging.get_logger("plant").fatal(f"bad parameters: {exc}")
         return 2

@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import signal
+import threading
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -261,3 +263,35 @@ def choice_guard(specs: Mapping[str, ParamSpec]) -> Callable[[list[Parameter]], 
         return SetParametersResult(successful=True)
 
     return check
+
+
+def quiet_sigint() -> threading.Event:
+    """Make SIGINT set a flag instead of raising KeyboardInterrupt; call before ``rclpy.init``.
+
+    rclpy's own handler, installed by ``rclpy.init``, shuts the context down on
+    SIGINT (the executor then raises ExternalShutdownException) and chains to the
+    handler found before it. Python's default one raises KeyboardInterrupt at an
+    arbitrary point, also inside rclpy's conversion of a message being taken,
+    where it surfaces as a RuntimeError and turns a clean stop into a crash.
+    """
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
+    return stop
+
+
+def publish_if_up(node: Node, publisher: Any, msg: Any) -> bool:
+    """Publish unless the node's context is shutting down; return whether it was published.
+
+    On SIGINT rclpy shuts the context down from its own thread, possibly while a
+    callback is about to publish; that publish fails, and must not end the
+    process with an error in the middle of a clean stop.
+    """
+    if not node.context.ok():
+        return False
+    try:
+        publisher.publish(msg)
+    except Exception:  # noqa: BLE001 - re-raised unless the context went away meanwhile
+        if node.context.ok():
+            raise
+        return False
+    return True

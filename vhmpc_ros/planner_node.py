@@ -34,6 +34,7 @@ import dataclasses
 import math
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -67,6 +68,8 @@ from vhmpc_ros.node_common import (
     declare_model_parameters,
     declare_specified,
     load_node_config,
+    publish_if_up,
+    quiet_sigint,
 )
 from vhmpc_ros.params import NX, Config, ConfigError, Mission
 
@@ -515,15 +518,10 @@ class PlannerNode(Node):
             return DiagnosticLevel.WARN, report.message
         return DiagnosticLevel.ERROR, report.message
 
-    def _publish(self, publisher, msg) -> None:
-        """Publish unless the node is shutting down (a late solve must not raise then)."""
-        if self._closing:
-            return
-        try:
-            publisher.publish(msg)
-        except Exception:  # noqa: BLE001 - the context went away under a running callback
-            if rclpy.ok(context=self.context):
-                raise
+    def _publish(self, publisher: Any, msg: Any) -> None:
+        """Publish unless the node is closing or its context shutting down."""
+        if not self._closing:
+            publish_if_up(self, publisher, msg)
 
     def close(self) -> None:
         """Stop publishing and wait (bounded) for a running MPC cycle before the node is destroyed."""
@@ -534,7 +532,11 @@ class PlannerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the planner node until shutdown (SIGINT exits cleanly with code 0)."""
+    stop = quiet_sigint()
     rclpy.init(args=args)
+    if stop.is_set():  # interrupted before rclpy's handler was in place
+        rclpy.try_shutdown()
+        return 0
     node = None
     executor: Executor | None = None
     try:
@@ -547,6 +549,9 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if not stop.is_set():
+            raise  # an error of its own, not one of a callback cut short by the shutdown
     except ConfigError as exc:
         rclpy.logging.get_logger("planner").fatal(f"bad parameters: {exc}")
         return 2

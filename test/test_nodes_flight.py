@@ -1,0 +1,126 @@
+"""Closed loop over DDS: the planner and plant processes fly missions in lockstep.
+
+The test process publishes the waypoints with rclpy and judges each flight
+itself from the plant's odometry (passage along the path between samples,
+capture of the final rest state), independently of the planner's own view.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import Pose, PoseArray
+
+from ros_harness import ProbeNode, ProcessGroup
+from test_nodes_helpers import (
+    RHO_M,
+    SHORT,
+    THESIS,
+    Recorder,
+    assert_flown,
+    judge_flight,
+    start_nodes,
+)
+from vhmpc_ros.params import Mission
+
+pytestmark = pytest.mark.ros
+
+ADMISSIBLE_W = 1.0  # the bound the in-process closed-loop tests fly with
+
+
+def test_thesis_mission_in_lockstep(procs: ProcessGroup, ros_node: ProbeNode) -> None:
+    start_nodes(procs)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+
+    rec.publish(THESIS)
+    rec.wait_captured(procs, 1)
+
+    verdict = assert_flown(rec, THESIS)
+    assert all(d <= RHO_M for d in verdict.closest_m)
+    assert 8.0 < verdict.capture_time_s - rec.mission_start_s(1) < 14.0  # the thesis flies it in ~10 s
+    assert all(np.all(np.isfinite(u)) for _, u in rec.commands)
+    assert rec.paths, "no predicted path was published"
+    status = rec.status(1)
+    assert status["clock_mode"] == "lockstep"
+    assert float(status["mission_start_s"]) == 0.0  # lockstep time starts with the mission
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+def test_thesis_mission_under_a_bounded_disturbance(procs: ProcessGroup, ros_node: ProbeNode) -> None:
+    disturbance = ["-p", f"disturbance.bound:={ADMISSIBLE_W}", "-p", "disturbance.profile:=random",
+                   "-p", "disturbance.seed:=1"]  # fmt: skip
+    start_nodes(procs, plant_args=disturbance)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+
+    rec.publish(THESIS)
+    rec.wait_captured(procs, 1)
+
+    assert_flown(rec, THESIS)
+    procs.wait_for(lambda: rec.plant, 10.0, what="plant diagnostics", spin=ros_node)
+    applied = float(rec.plant[-1][2]["max_disturbance_norm"])
+    assert 0.5 * ADMISSIBLE_W < applied <= ADMISSIBLE_W + 1e-9
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+def test_a_mission_replaced_mid_flight_is_replanned_from_the_current_state(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    first = Mission(np.array([[6.0, 0.0, 4.0]]), np.array([6.0, 6.0, 4.0]), 0.0)
+    second = Mission(np.array([[0.0, 3.0, 3.0]]), np.array([-1.0, 3.0, 1.0]), 0.0)
+    start_nodes(procs)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(first)
+    procs.wait_for(
+        lambda: rec.odom and np.linalg.norm(rec.odom[-1][1][0:3]) > 2.0,
+        60.0,
+        what="the vehicle 2 m away from the start",
+        spin=ros_node,
+    )
+
+    rec.publish(second)
+    rec.wait_captured(procs, 2)
+
+    start = rec.mission_start_s(2)
+    first_plan = next(p for p in rec.paths if abs(p.stamp_s - start) < 1e-6)
+    measured = next(x for t, x in rec.odom if abs(t - start) < 1e-6)
+    assert np.linalg.norm(first_plan.positions_m[0] - measured[0:3]) < 1e-3  # from the measured state
+    assert np.linalg.norm(measured[0:3]) > 2.0  # ... which was mid-flight, not the start
+    assert np.linalg.norm(measured[3:6]) > 1.0  # ... and moving
+    assert_flown(rec, second, mission_id=2)
+    t_first, x_first = rec.samples_since(rec.mission_start_s(1))
+    assert judge_flight(t_first, x_first, first).capture_time_s is None  # the first was never finished
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+def test_an_invalid_waypoint_list_is_rejected_and_the_mission_continues(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    start_nodes(procs)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(SHORT)
+    procs.wait_for(lambda: rec.status(1), 60.0, what="mission 1 flying", spin=ros_node)
+
+    bad = PoseArray()
+    bad.header.frame_id = "odom"
+    pose = Pose()
+    pose.position.x = float("nan")
+    bad.poses = [pose]
+    rec.waypoints_pub.publish(bad)
+    procs.wait_for(lambda: rec.waypoint_errors, 30.0, what="the rejection in diagnostics", spin=ros_node)
+    rec.waypoints_pub.publish(PoseArray())  # empty
+    procs.wait_for(lambda: len(rec.waypoint_errors) >= 2, 30.0, what="the second rejection", spin=ros_node)
+    rec.wait_captured(procs, 1)
+
+    (level, message, values), (_, empty_message, _) = rec.waypoint_errors[:2]
+    assert level == 2  # ERROR
+    assert "poses[0].position.x" in message and "mission 1 keeps flying" in message
+    assert "empty" in empty_message
+    assert values["mission_id"] == "1"
+    assert rec.status(2) is None
+    assert_flown(rec, SHORT)
+    procs.wait_for_output("planner", r"waypoint list rejected: .*non-finite", 10.0)
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()

@@ -1,0 +1,247 @@
+"""Shared pieces of the node integration tests (``test_nodes_*.py``); no tests of its own.
+
+- :func:`start_nodes` starts ``plant`` and ``planner`` through the ``procs`` fixture,
+  in lockstep by default (deterministic on a loaded machine).
+- :class:`Recorder` subscribes, from the test's ``ros_node``, to everything the
+  nodes publish and publishes missions.
+- :func:`judge_flight` is the test's own oracle of a flight: waypoint passage as
+  the closest approach of the straight segments between odometry samples, and
+  capture of the final rest state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from ros_harness import ProbeNode, ProcessGroup, executable
+from vhmpc_ros.controller import segment_closest_approach
+from vhmpc_ros.params import Mission, load_config
+
+LOCKSTEP = ("-p", "clock_mode:=lockstep", "-p", "use_sim_time:=true")
+REALTIME = ("-p", "clock_mode:=realtime")
+STARTUP_TIMEOUT_S = 60.0  # process start, imports and discovery on a loaded 2-core machine
+FLIGHT_TIMEOUT_S = 150.0  # wall time for a lockstep thesis flight (about 15 s when idle)
+
+CFG = load_config()
+RHO_M = CFG.mpc.waypoint_tolerance_m
+CAPTURE_SPEED_MPS = CFG.mpc.capture_speed_mps
+THESIS = CFG.mission
+# A short mission (about 3 s of flight): one waypoint, then rest.
+SHORT = Mission(np.array([[2.0, 0.0, 2.0]]), np.array([2.0, 2.0, 2.0]), 0.0)
+
+
+def start_nodes(
+    procs: ProcessGroup,
+    clock: Sequence[str] = LOCKSTEP,
+    plant_args: Sequence[str] = (),
+    planner_args: Sequence[str] = (),
+    prefix: Sequence[str] = (),
+    executables: tuple[str, str] | None = None,
+) -> None:
+    """Start the plant and the planner (``prefix`` runs before each, e.g. a sourcing shell)."""
+    plant_exe, planner_exe = executables or (executable("plant"), executable("planner"))
+    procs.start("plant", [*prefix, plant_exe, "--ros-args", *clock, *plant_args])
+    procs.start("planner", [*prefix, planner_exe, "--ros-args", *clock, *planner_args])
+
+
+def _deep(profile, depth: int):
+    """Return a copy of a QoS profile with a deeper history (a test must not drop samples)."""
+    from rclpy.qos import QoSProfile
+
+    return QoSProfile(
+        history=profile.history,
+        depth=depth,
+        reliability=profile.reliability,
+        durability=profile.durability,
+        liveliness=profile.liveliness,
+    )
+
+
+def diag_values(status) -> dict[str, str]:
+    """Return a DiagnosticStatus's key/value pairs."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+@dataclasses.dataclass
+class PathRecord:
+    """One predicted path: its stamp [s] and positions (n, 3)."""
+
+    stamp_s: float
+    positions_m: np.ndarray
+
+
+class Recorder:
+    """The test's view of the two nodes: odometry, setpoints, paths, diagnostics; publishes missions."""
+
+    def __init__(self, probe: ProbeNode) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray, WrenchStamped
+        from nav_msgs.msg import Odometry, Path
+
+        from vhmpc_ros import qos
+
+        self.probe = probe
+        node = probe.node
+        self.odom: list[tuple[float, np.ndarray]] = []
+        self.commands: list[tuple[float, np.ndarray]] = []
+        self.paths: list[PathRecord] = []
+        self.planner: list[tuple[int, str, dict[str, str]]] = []  # (level, message, values)
+        self.waypoint_errors: list[tuple[int, str, dict[str, str]]] = []
+        self.plant: list[tuple[int, str, dict[str, str]]] = []
+        self.waypoints_pub = node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
+        node.create_subscription(Odometry, "odom", self._on_odom, _deep(qos.ODOM, 200))
+        node.create_subscription(WrenchStamped, "cmd_wrench", self._on_command, _deep(qos.CMD_WRENCH, 200))
+        node.create_subscription(Path, "vhmpc/predicted_path", self._on_path, _deep(qos.PREDICTED_PATH, 100))
+        node.create_subscription(DiagnosticArray, "diagnostics", self._on_diag, _deep(qos.DIAGNOSTICS, 100))
+
+    def _on_odom(self, msg) -> None:
+        from msg_adapters import seconds_from_time, state_from_odometry
+
+        t = seconds_from_time(msg.header.stamp)
+        if not self.odom or t > self.odom[-1][0]:  # lockstep re-sends a step until it is answered
+            self.odom.append((t, state_from_odometry(msg)))
+
+    def _on_command(self, msg) -> None:
+        from msg_adapters import control_from_wrench, seconds_from_time
+
+        self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
+
+    def _on_path(self, msg) -> None:
+        from msg_adapters import seconds_from_time
+
+        p = np.array([[q.pose.position.x, q.pose.position.y, q.pose.position.z] for q in msg.poses])
+        self.paths.append(PathRecord(seconds_from_time(msg.header.stamp), p.reshape(-1, 3)))
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            entry = (status.level[0], status.message, diag_values(status))
+            if status.name == "planner: mpc":
+                self.planner.append(entry)
+            elif status.name == "planner: waypoints":
+                self.waypoint_errors.append(entry)
+            elif status.name.startswith("plant:"):
+                self.plant.append(entry)
+
+    # ---- waiting
+    def wait_ready(self, procs: ProcessGroup, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
+        """Wait until both nodes are up: the planner subscribed to waypoints and odometry flows."""
+        self.probe.wait_for_nodes({"planner", "plant"}, timeout=timeout_s, procs=procs)
+        procs.wait_for(
+            lambda: self.waypoints_pub.get_subscription_count() > 0 and self.odom,
+            timeout_s,
+            what="the planner's waypoint subscription and the plant's odometry",
+            spin=self.probe,
+        )
+
+    def publish(self, mission: Mission) -> None:
+        """Publish a mission on waypoints."""
+        from msg_adapters import pose_array_from_mission
+
+        self.waypoints_pub.publish(pose_array_from_mission(mission, 0.0))
+
+    def status(self, mission_id: int) -> dict[str, str] | None:
+        """Return the planner's latest diagnostics values of a mission."""
+        for _, _, values in reversed(self.planner):
+            if values.get("mission_id") == str(mission_id):
+                return values
+        return None
+
+    def captured(self, mission_id: int) -> bool:
+        """Return whether the planner reports the mission's final state captured."""
+        values = self.status(mission_id)
+        return values is not None and values.get("phase") == "captured"
+
+    def wait_captured(
+        self, procs: ProcessGroup, mission_id: int, timeout_s: float = FLIGHT_TIMEOUT_S, hold_s: float = 1.0
+    ) -> None:
+        """Wait for the planner to report the mission complete, and for odometry ``hold_s`` past it."""
+        procs.wait_for(
+            lambda: self.captured(mission_id),
+            timeout_s,
+            what=f"mission {mission_id} captured",
+            spin=self.probe,
+        )
+        until = float(self.status(mission_id)["capture_time_s"]) + hold_s
+        procs.wait_for(
+            lambda: self.odom and self.odom[-1][0] >= until,
+            timeout_s,
+            what=f"odometry up to {until:.2f} s",
+            spin=self.probe,
+        )
+
+    def mission_start_s(self, mission_id: int) -> float:
+        """Return the time the mission's first plan took over."""
+        return float(self.status(mission_id)["mission_start_s"])
+
+    def samples_since(self, t0_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Return (times, states) of the odometry from t0 on."""
+        rows = [(t, x) for t, x in self.odom if t >= t0_s - 1e-9]
+        return np.array([t for t, _ in rows]), np.array([x for _, x in rows]).reshape(-1, 12)
+
+
+@dataclasses.dataclass
+class Verdict:
+    """The oracle's reading of a flight."""
+
+    passed: list[bool]
+    pass_times_s: list[float]
+    closest_m: list[float]
+    capture_time_s: float | None
+
+    @property
+    def success(self) -> bool:
+        """Return True when every waypoint was passed and the final state captured."""
+        return all(self.passed) and self.capture_time_s is not None
+
+
+def judge_flight(times_s: np.ndarray, states: np.ndarray, mission: Mission, rho_m: float = RHO_M) -> Verdict:
+    """Judge passage along the segments between samples, in order, then capture of the rest state.
+
+    Parameters
+    ----------
+    times_s : (n,) array
+        Sample times [s].
+    states : (n, 12) array
+        Measured states.
+    mission : Mission
+        Interior waypoints (passed within rho, in order) and the final rest point
+        (captured: within rho and slower than the capture speed).
+    """
+    p = states[:, 0:3]
+    k = 0  # segment index where the search resumes
+    passed, when, closest = [], [], []
+    for w in mission.waypoints_m.reshape(-1, 3):
+        best, hit = math.inf, None
+        for i in range(k, len(p) - 1):
+            d, s = segment_closest_approach(p[i], p[i + 1], w)
+            best = min(best, d)
+            if d <= rho_m:
+                hit = (i, times_s[i] + s * (times_s[i + 1] - times_s[i]))
+                break
+        passed.append(hit is not None)
+        closest.append(best)
+        when.append(hit[1] if hit is not None else math.nan)
+        if hit is None:
+            return Verdict(passed + [False] * (len(mission.waypoints_m) - len(passed)), when, closest, None)
+        k = hit[0]
+    speed = np.linalg.norm(states[:, 3:6], axis=1)
+    near = np.linalg.norm(p - mission.final_position_m, axis=1) <= rho_m
+    ok = np.flatnonzero(near & (speed <= CAPTURE_SPEED_MPS) & (np.arange(len(p)) >= k))
+    return Verdict(passed, when, closest, float(times_s[ok[0]]) if ok.size else None)
+
+
+def assert_flown(recorder: Recorder, mission: Mission, mission_id: int = 1, hold_s: float = 0.5) -> Verdict:
+    """Assert from odometry that the mission was flown: passage within rho, capture, then holding."""
+    t0 = recorder.mission_start_s(mission_id)
+    times, states = recorder.samples_since(t0)
+    verdict = judge_flight(times, states, mission)
+    assert verdict.success, f"flight of mission {mission_id} failed: {verdict}"
+    after = times >= verdict.capture_time_s
+    if times[-1] - verdict.capture_time_s >= hold_s:
+        drift = np.linalg.norm(states[after, 0:3] - mission.final_position_m, axis=1)
+        assert np.max(drift) <= RHO_M, f"left the final point after capture by {np.max(drift):.3f} m"
+    return verdict
