@@ -43,9 +43,10 @@ THESIS_W_PAIR = (3.5, 6.0)  # feasible / infeasible disturbances of Fig. 4.5 / 4
 THESIS_GAMMA = 1e-4
 DIVERGED_FACTOR = 2.0
 DEFAULT_SEEDS = 3
-DEFAULT_W_LEVELS = "0.5x,0.778x,1x,1.333x,2x,1,3,6,10,15,20"
-DEFAULT_GAMMA_LEVELS = "1e-4,1e-3,0.01x,0.1x,1x,10x"
-DEFAULT_CASE_C_W = "0.778x,3"
+DEFAULT_W_LEVELS = "0.5x,3.5/4.5x,1x,6/4.5x,2x,1,3,6,10,15,20"
+DEFAULT_GAMMA_LEVELS = "1e-4,1e-3,0.01x,0.1x,1x,10x,1000x"
+DEFAULT_CASE_C_W = "3.5/4.5x,3"
+SOLVER_PROFILES = ("reference", "fast")
 
 
 class _Diverged(Exception):
@@ -66,7 +67,7 @@ class Level:
 
 
 def parse_levels(text: str, what: str = "level") -> list[Level]:
-    """Parse "0.5x,1x,3" (multiples of the bound with an x, else absolute) into levels.
+    """Parse "0.5x,3.5/4.5x,3" (multiples of the bound with an x, else absolute; a/b allowed).
 
     Raises
     ------
@@ -79,9 +80,11 @@ def parse_levels(text: str, what: str = "level") -> list[Level]:
     out = []
     for item in items:
         scaled = item.lower().endswith("x")
+        body = item[:-1] if scaled else item
         try:
-            number = float(item[:-1] if scaled else item)
-        except ValueError:
+            num, _, den = body.partition("/")
+            number = float(num) / float(den) if den else float(num)
+        except (ValueError, ZeroDivisionError):
             raise ValueError(f"{what} {item!r} is not a number or a multiple like 2x") from None
         if not math.isfinite(number) or number < 0:
             raise ValueError(f"{what} {item!r} must be finite and >= 0")
@@ -103,6 +106,9 @@ class ExperimentSettings:
     case_a_max_time_s: float = 12.0
     workers: int = 2
     cases: str = "ABC"
+    # reference: every cycle solved to convergence (tol 1e-8), so a failure is the OCP's,
+    # not an iteration cap's; fast: the controller as shipped (FAST_PROFILE).
+    solver_profile: str = "reference"
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -111,6 +117,8 @@ class ExperimentSettings:
             raise ValueError("max times must be > 0")
         if self.workers < 1:
             raise ValueError("workers must be >= 1")
+        if self.solver_profile not in SOLVER_PROFILES:
+            raise ValueError(f"solver_profile must be one of {SOLVER_PROFILES}, got {self.solver_profile!r}")
         if not self.cases or set(self.cases.upper()) - set("ABC"):
             raise ValueError(f"cases must be letters of ABC, got {self.cases!r}")
         for text, what in ((self.w_levels, "W"), (self.gamma_levels, "gamma"), (self.case_c_w, "W")):
@@ -131,6 +139,7 @@ class RunSpec:
     profile: str
     components: str
     max_time_s: float
+    solver_profile: str = "reference"
 
 
 def first_segment_mission(cfg: Config) -> Mission:
@@ -143,7 +152,7 @@ def first_segment_mission(cfg: Config) -> Mission:
 
 def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     """Fly one run and return its outcome as JSON-ready data (the worker function)."""
-    from vhmpc_ros.controller import CommandSource
+    from vhmpc_ros.controller import FAST_PROFILE, REFERENCE_PROFILE, CommandSource, VhMpc
     from vhmpc_ros.simulation import run_closed_loop
 
     mpc = dataclasses.replace(cfg.mpc, horizon_mode=spec.horizon_mode, gamma=spec.gamma, solve_budget_s=0.0)
@@ -157,11 +166,15 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     limit = DIVERGED_FACTOR * float(np.linalg.norm(final - plant.state[0:3])) + 5.0
     times, errors, costs = [0.0], [start_distance], []
     reports: list[Any] = []
-    state: dict[str, Any] = {}
+    failure_distances: list[float] = []
+    state: dict[str, Any] = {"distance": float(np.linalg.norm(final - plant.state[0:3]))}
 
     def on_cycle(t: float, ctrl: Any, report: Any) -> None:
         state["ctrl"] = ctrl
         reports.append(report)
+        if report.fallback and report.status is not None:  # distance when the cycle began
+            failure_distances.append(state["distance"])
+        state["distance"] = float(np.linalg.norm(plant.state[0:3] - final))
         times.append(float(t))
         errors.append(float(np.linalg.norm(plant.state[0:3] - first)))
         if report.status is not None:
@@ -173,7 +186,11 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     start = time.perf_counter()
     stopped = None
     try:
-        run_closed_loop(run_cfg, spec.mission, max_time_s=spec.max_time_s, progress=on_cycle, plant=plant)
+        ctrl = VhMpc(run_cfg)
+        ctrl.profile = REFERENCE_PROFILE if spec.solver_profile == "reference" else FAST_PROFILE
+        run_closed_loop(
+            run_cfg, spec.mission, max_time_s=spec.max_time_s, progress=on_cycle, controller=ctrl, plant=plant
+        )
     except _Diverged as exc:
         stopped = str(exc)
     ctrl = state.get("ctrl")
@@ -192,6 +209,7 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         "seed": spec.seed,
         "profile": spec.profile,
         "components": spec.components,
+        "solver_profile": spec.solver_profile,
         "success": bool(success),
         "first_target_reached": bool(first_rec is not None and first_rec.passed),
         "first_target_time_s": None if first_rec is None or first_rec.time_s is None else first_rec.time_s,
@@ -200,6 +218,10 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         "cycles": len(reports),
         "solver_failures": int(ctrl.solver_failures) if ctrl is not None else 0,
         "infeasible_reports": int(infeasible),
+        "failure_distances_m": failure_distances,
+        "solver_failures_away_from_target": sum(
+            d > 2 * cfg.mpc.waypoint_tolerance_m for d in failure_distances
+        ),
         "fallbacks": int(ctrl.fallbacks) if ctrl is not None else 0,
         "max_disturbance_norm": float(plant.max_disturbance_norm),
         "final_error_m": float(np.linalg.norm(plant.state[0:3] - final)),
@@ -272,12 +294,13 @@ def run_all(
     return [o for o in outcomes if o is not None]
 
 
-def case_a_specs(cfg: Config, max_time_s: float) -> list[RunSpec]:
+def case_a_specs(cfg: Config, st: ExperimentSettings) -> list[RunSpec]:
     """Return the fixed- and variable-horizon runs of Case A (no disturbance, the config's mission)."""
     return [
-        RunSpec("A", mode, mode, cfg.mission, 0.0, cfg.mpc.gamma, 0, "none", "all", max_time_s)
+        RunSpec("A", mode, mode, cfg.mission, 0.0, cfg.mpc.gamma, 0, "none", "all", st.case_a_max_time_s,
+                st.solver_profile)
         for mode in ("fixed", "variable")
-    ]
+    ]  # fmt: skip
 
 
 def case_b_specs(cfg: Config, w_values: Sequence[float], st: ExperimentSettings) -> list[RunSpec]:
@@ -285,7 +308,7 @@ def case_b_specs(cfg: Config, w_values: Sequence[float], st: ExperimentSettings)
     mission = first_segment_mission(cfg)
     return [
         RunSpec("B", f"W={w:.4g}", "variable", mission, w, cfg.mpc.gamma, seed, st.profile, st.components,
-                st.max_time_s)
+                st.max_time_s, st.solver_profile)
         for w in w_values
         for seed in range(st.seeds)
     ]  # fmt: skip
@@ -298,7 +321,7 @@ def case_c_specs(
     mission = first_segment_mission(cfg)
     return [
         RunSpec("C", f"gamma={g:.4g} W={w:.4g}", "variable", mission, w, g, seed, st.profile, st.components,
-                st.max_time_s)
+                st.max_time_s, st.solver_profile)
         for w in w_values
         for g in gamma_values
         for seed in range(st.seeds)
@@ -322,6 +345,9 @@ def summarize(outcomes: Sequence[dict[str, Any]], keys: Sequence[str]) -> list[d
                 "completion_rate": float(np.mean([r["success"] for r in runs])),
                 "infeasibility_rate": float(np.mean([r["solver_failures"] > 0 for r in runs])),
                 "infeasible_report_rate": float(np.mean([r["infeasible_reports"] > 0 for r in runs])),
+                "infeasibility_rate_away_from_target": float(
+                    np.mean([r["solver_failures_away_from_target"] > 0 for r in runs])
+                ),
                 "solver_failures_mean": float(np.mean([r["solver_failures"] for r in runs])),
                 "flight_time_mean_s": float(np.mean([r["flight_time_s"] for r in runs])),
                 "j_decrease_fraction_mean": float(np.mean(fractions)) if fractions else None,
@@ -406,10 +432,12 @@ def observed_thresholds(rows: Sequence[dict[str, Any]], key: str) -> dict[str, A
     first_fail = next((r[key] for r in ordered if r["completion_rate"] < 1.0), None)
     ok = [r[key] for r in ordered if first_fail is None or r[key] < first_fail]
     first_infeasible = next((r[key] for r in ordered if r["infeasibility_rate"] > 0), None)
+    first_far = next((r[key] for r in ordered if r.get("infeasibility_rate_away_from_target", 0) > 0), None)
     return {
         f"largest_{key}_all_completed_below_first_failure": max(ok) if ok else None,
         f"smallest_{key}_with_a_failed_run": first_fail,
         f"smallest_{key}_with_a_solver_failure": first_infeasible,
+        f"smallest_{key}_with_a_solver_failure_away_from_target": first_far,
     }
 
 
@@ -443,7 +471,7 @@ def run_experiments(
     cases = settings.cases.upper()
     specs_by_case: dict[str, list[RunSpec]] = {"A": [], "B": [], "C": []}
     if "A" in cases:
-        specs_by_case["A"] = case_a_specs(cfg, settings.case_a_max_time_s)
+        specs_by_case["A"] = case_a_specs(cfg, settings)
     if "B" in cases:
         w_values = sorted({lv.resolve(w_max) for lv in parse_levels(settings.w_levels, "W")})
         specs_by_case["B"] = case_b_specs(cfg, w_values, settings)
@@ -638,7 +666,8 @@ def format_report(doc: dict[str, Any]) -> str:
     lines += [
         "",
         f"Runs: {st['seeds']} seeds per level, disturbance profile `{st['profile']}` on `{st['components']}` "
-        f"components, {st['max_time_s']:g} s per Case B/C run, {st['workers']} workers; "
+        f"components, {st['max_time_s']:g} s per Case B/C run, solver profile `{st['solver_profile']}`, "
+        f"{st['workers']} workers; "
         f"total wall time {doc['wall_time_s']:.0f} s.",
     ]
     lines += _report_case_a(doc)
@@ -669,11 +698,13 @@ def _report_case_b(doc: dict[str, Any]) -> list[str]:
     if not cb["levels"]:
         return []
     lines = ["", "## Case B: disturbance sweep (Theorem 1)", ""]
-    lines += ["| W | W / W_max | runs | completion | with solver failure | with 'infeasible' | flight [s] |"]
-    lines += ["|---|---|---|---|---|---|---|"]
+    lines += ["| W | W / W_max | runs | completion | with solver failure | ... beyond 2 rho of the target | "
+              "with 'infeasible' | flight [s] |"]  # fmt: skip
+    lines += ["|---|---|---|---|---|---|---|---|"]
     for r in cb["levels"]:
         cells = [_g(r["w"], ".4g"), _g(r["w_over_w_max"], ".4g"), r["runs"], _g(r["completion_rate"])]
-        cells += [_g(r["infeasibility_rate"]), _g(r["infeasible_report_rate"]), _g(r["flight_time_mean_s"])]
+        cells += [_g(r["infeasibility_rate"]), _g(r["infeasibility_rate_away_from_target"])]
+        cells += [_g(r["infeasible_report_rate"]), _g(r["flight_time_mean_s"])]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return lines
 
@@ -713,13 +744,13 @@ def _report_comparison(doc: dict[str, Any]) -> list[str]:
             f"| Case B: completion guaranteed for W <= W_max | W_max = {_g(cb['w_max'], '.3g')} | "
             f"all runs completed up to W = {_g(obs['largest_w_all_completed_below_first_failure'])}; first "
             f"failed run at W = {_g(obs['smallest_w_with_a_failed_run'])}; first solver failure at W = "
-            f"{_g(obs['smallest_w_with_a_solver_failure'])} |"
+            f"{_g(obs['smallest_w_with_a_solver_failure'])} (beyond 2 rho of the target: W = "
+            f"{_g(obs['smallest_w_with_a_solver_failure_away_from_target'])}) |"
         )
         pair = cb["thesis_pair_scaled"]
-        rows = {round(r["w"], 12): r for r in cb["levels"]}
         cells = []
         for w, name in zip(pair, ("3.5/4.5", "6/4.5")):
-            r = rows.get(round(w, 12))
+            r = next((r for r in cb["levels"] if math.isclose(r["w"], w, rel_tol=1e-9)), None)
             cells.append(
                 f"{name} W_max = {w:.3g}: " + (f"completion {_g(r['completion_rate'])}" if r else "not run")
             )

@@ -428,6 +428,7 @@ class PlanSample:
     control: Callable[[float], np.ndarray]  # u*(t) of the plan
     target: int = 0  # index of the active target in the mission's targets
     plan: Any = None  # the plan from x_j (a Trajectory), if any
+    solution: Any = None  # the OcpSolution behind the plan, if any (warm starts)
 
 
 def reachable_set_lipschitz(
@@ -678,20 +679,21 @@ class PlanSolver:
             self._ocps[key] = WaypointOcp(self.cfg.vehicle, self.cfg.limits, settings)
         return self._ocps[key]
 
-    def solve(self, x0: np.ndarray, first_target: int, guess: Any = None, warm_from: Any = None) -> Any:
-        """Solve from x0 through targets first_target.. (warm_from: a solution to warm-start from)."""
+    def solve(
+        self, x0: np.ndarray, first_target: int, guess: Any = None, warm_from: Any = None, t0_s: float = 0.0
+    ) -> Any:
+        """Solve from x0 at time t0 through targets first_target.. (warm_from: a solution to start from)."""
         targets = self.mission.targets()
         n_phases = targets.shape[0] - first_target
         interior = targets[first_target:-1]
         final = self.mission.final_state()
         if warm_from is not None:
             mult = (warm_from.lam_g, warm_from.lam_x)
-            return self._ocp(n_phases, True).solve(
-                x0, interior, final, self.gamma, warm_from.trajectory, mult
-            )
+            ocp = self._ocp(n_phases, True)
+            return ocp.solve(x0, interior, final, self.gamma, warm_from.trajectory, mult, t0_s=t0_s)
         if guess is not None and guess.n_phases != n_phases:
             guess = None
-        return self._ocp(n_phases, False).solve(x0, interior, final, self.gamma, guess)
+        return self._ocp(n_phases, False).solve(x0, interior, final, self.gamma, guess, t0_s=t0_s)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -705,16 +707,22 @@ class FlightSamples:
 
 
 def nominal_flight_samples(
-    cfg: Config, scenario: Scenario, count: int, min_remaining_s: float, max_time_s: float = 60.0
+    cfg: Config,
+    scenario: Scenario,
+    count: int,
+    min_remaining_s: float,
+    max_time_s: float = 60.0,
+    profile: Any = None,
 ) -> FlightSamples:
     """Fly the scenario without disturbance and return ``count`` of its cycle states.
 
     The states are those the MPC measured and solved from (the first node of each
     cycle's plan), evenly spread over the cycles whose plan has at least
     ``min_remaining_s`` to go; near a rest target t_f* behaves like a square root
-    of the distance and has no finite Lipschitz constant.
+    of the distance and has no finite Lipschitz constant. ``profile`` is the
+    controller's ``SolverProfile`` (default ``REFERENCE_PROFILE``: converged solves).
     """
-    from vhmpc_ros.controller import CommandSource
+    from vhmpc_ros.controller import REFERENCE_PROFILE, CommandSource, VhMpc
     from vhmpc_ros.simulation import run_closed_loop
 
     nominal_cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
@@ -724,9 +732,11 @@ def nominal_flight_samples(
         if report.source is CommandSource.SOLVED and ctrl.plan is not None:
             plans.append((report.time_s, report.active_waypoint, ctrl.plan))
 
+    ctrl = VhMpc(nominal_cfg)
+    ctrl.profile = REFERENCE_PROFILE if profile is None else profile
     sim = run_closed_loop(
         nominal_cfg, scenario.mission, disturbance=None, max_time_s=max_time_s,
-        x0=scenario.initial_state, progress=record,
+        x0=scenario.initial_state, progress=record, controller=ctrl,
     )  # fmt: skip
     eligible = [p for p in plans if float(np.sum(p[2].durations_s)) >= min_remaining_s]
     if not eligible:
@@ -747,6 +757,26 @@ def nominal_flight_samples(
     }
     flight = sim.capture_time_s if sim.captured else float(sim.times_s[-1])
     return FlightSamples(samples, len(plans), float(flight), extent)
+
+
+def converged_samples(planner: PlanSolver, samples: Sequence[PlanSample]) -> tuple[list[PlanSample], int]:
+    """Re-solve each sample to tol 1e-8 from the controller's plan; return (samples, failures).
+
+    The returned samples carry the converged plan, its control and solution, and the
+    time it reaches the active target.
+    """
+    out, failed = [], 0
+    for s in samples:
+        sol = planner.solve(s.state, s.target, guess=s.plan, t0_s=s.time_s)
+        if not sol.status.usable:
+            failed += 1
+            continue
+        tr = sol.trajectory
+        out.append(
+            dataclasses.replace(s, target_time_s=float(tr.knot_times_s[1]), control=tr.control_at, plan=tr,
+                                solution=sol)
+        )  # fmt: skip
+    return out, failed
 
 
 @dataclasses.dataclass
@@ -843,8 +873,13 @@ def compute_bounds(
     _stage(progress, "nominal flight (W = 0)")
     flight = nominal_flight_samples(cfg, scenario, st.flight_samples, st.min_remaining_s)
 
+    planner = PlanSolver(cfg, scenario.mission)
+    samples, unconverged = converged_samples(planner, flight.samples)
+    if not samples:
+        raise RuntimeError("no sampled cycle state could be re-solved")
+
     _stage(progress, "L_H: open-loop sensitivity at the sampled cycles")
-    l_h = reachable_set_lipschitz(f, flight.samples, nu=4, seed=st.seed)
+    l_h = reachable_set_lipschitz(f, samples, nu=4, seed=st.seed)
 
     _stage(progress, "L_t: re-solves around the sampled cycles")
     counter = [0]
@@ -853,8 +888,7 @@ def compute_bounds(
         counter[0] += 1
         _step(progress, counter[0])
 
-    planner = PlanSolver(cfg, scenario.mission)
-    l_t, t_max, l_h_replan = _final_time_estimates(planner, flight.samples, st.fd_step, tick)
+    l_t, t_max, l_h_replan = _final_time_estimates(planner, samples, st.fd_step, tick)
 
     w_max = disturbance_bound(l_f.value, l_h.value, rho, dt)
     gamma_max = gamma_bound(l_t.value, l_h.value, m_f.value, sup_u.value, t_max.value, rho, dt)
@@ -877,14 +911,15 @@ def compute_bounds(
             {"gamma_config": gamma, "config_within_bound": bool(gamma <= gamma_max)},
         ),
     }
-    l_f_plan = _lipschitz_along_plans(f, flight.samples)
+    l_f_plan = _lipschitz_along_plans(f, samples)
     deviation = rho / l_h.value if l_h.value > 0 else 0.0
     extras = {
         "admissible_set": aset.describe(),
         "nominal_flight": {
             "flight_time_s": flight.flight_time_s,
             "cycles_solved": flight.cycles,
-            "sampled_cycle_times_s": [s.time_s for s in flight.samples],
+            "sampled_cycle_times_s": [s.time_s for s in samples],
+            "samples_not_reconverged": unconverged,
             "path_extent": flight.path_extent,
             "path_inside_admissible_set": _inside(flight.path_extent, aset),
         },
@@ -919,17 +954,13 @@ def _final_time_estimates(
     upper[6:8] = tilt  # X: the OCP's tilt bound; steps beyond it are taken one-sided
     lower = -upper
     for s in samples:
-        base = planner.solve(s.state, s.target, guess=s.plan)
-        tick()
-        if not base.status.usable:
-            failed += 1
-            continue
+        base = s.solution
         base_traj = base.trajectory
         final_times.append(float(np.sum(base_traj.durations_s)))
         t_rem = float(base_traj.durations_s[0])  # time to the active target from x_j
 
         def final_time(x: np.ndarray, s: PlanSample = s, base: Any = base, t_rem: float = t_rem) -> float:
-            sol = planner.solve(x, s.target, warm_from=base)
+            sol = planner.solve(x, s.target, warm_from=base, t0_s=s.time_s)
             tick()
             if not sol.status.usable:
                 return math.nan
@@ -940,7 +971,7 @@ def _final_time_estimates(
             if np.array_equal(x, s.state):
                 return final_times[-1]
             late = float(tr.durations_s[0]) > t_rem
-            miss = np.linalg.norm(tr.state_at(tr.t0_s + t_rem)[0:3] - targets[s.target]) if late else 0.0
+            miss = np.linalg.norm(tr.state_at(s.time_s + t_rem)[0:3] - targets[s.target]) if late else 0.0
             replan_ratios.append(float(miss) / fd_step)
             return final_times[-1]
 

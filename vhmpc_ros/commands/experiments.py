@@ -86,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--cases", default=d.cases, help="which cases to run, e.g. AB (default ABC)")
     parser.add_argument(
+        "--solver-profile",
+        choices=exp.SOLVER_PROFILES,
+        default=d.solver_profile,
+        help="reference: every cycle solved to convergence; fast: the shipped controller (default reference)",
+    )
+    parser.add_argument(
         "--workers", type=int_in_range(1, 64), default=d.workers, help="processes (default 2)"
     )
     parser.add_argument(
@@ -121,6 +127,7 @@ def _run(argv: list[str]) -> int:
         case_a_max_time_s=args.case_a_max_time,
         workers=args.workers,
         cases=args.cases,
+        solver_profile=args.solver_profile,
     )
     from sim_plant.disturbances import PROFILES
 

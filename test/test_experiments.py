@@ -1,0 +1,137 @@
+"""vhmpc bounds and vhmpc experiments on reduced sampling: the files, their keys, the helpers."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vhmpc_ros import experiments as exp
+from vhmpc_ros import theory
+from vhmpc_ros.commands import bounds as bounds_cmd
+from vhmpc_ros.commands import experiments as experiments_cmd
+from vhmpc_ros.params import load_config
+
+CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")
+
+
+@pytest.fixture(scope="module")
+def bounds_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bounds")
+    argv = ["--scenario", "first-segment", "--samples", "500", "--refine", "1", "--flight-samples", "2"]
+    assert bounds_cmd.main([*argv, "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_bounds_json_has_every_constant_with_value_and_method(bounds_dir: Path) -> None:
+    doc = json.loads((bounds_dir / "bounds.json").read_text())
+    for name in CONTRACT:
+        assert isinstance(doc[name]["value"], float) and math.isfinite(doc[name]["value"]), name
+        assert isinstance(doc[name]["method"], str) and doc[name]["method"], name
+    v = bounds_cmd.contract_values(doc)
+    assert v["w_max"] == pytest.approx(
+        theory.disturbance_bound(v["L_f"], v["L_H"], doc["rho_m"], doc["dt_s"])
+    )
+    gamma = theory.gamma_bound(
+        v["L_t"], v["L_H"], v["M"], v["sup_u"], v["t_max_s"], doc["rho_m"], doc["dt_s"]
+    )
+    assert v["gamma_max"] == pytest.approx(gamma)
+    assert v["sup_u"] == pytest.approx(math.hypot(11.47716, 0.3, 0.3, 0.1))
+    assert v["L_f"] >= 11.47716 / 0.468  # at least F_max / m (thrust-tilt coupling)
+    assert doc["scenario"]["name"] == "first-segment"
+    assert doc["extras"]["nominal_flight"]["flight_time_s"] > 0
+    assert (bounds_dir / "bounds.png").stat().st_size > 0
+
+
+def test_bounds_bad_input_is_one_line_and_status_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bounds_cmd.main(["--rho", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vhmpc bounds: error:")
+
+
+def test_tiny_experiments_write_report_and_json(bounds_dir: Path, tmp_path: Path) -> None:
+    argv = ["--bounds", str(bounds_dir / "bounds.json"), "--seeds", "1", "--w-levels", "1x,3"]
+    argv += ["--gamma-levels", "1e-4,1x", "--case-c-w", "1x", "--case-a-max-time", "3", "--max-time", "4.5"]
+    assert experiments_cmd.main([*argv, "--out", str(tmp_path), "--quiet"]) == 0
+    doc = json.loads((tmp_path / "experiments.json").read_text())
+    assert set(CONTRACT) <= set(doc["bounds"])
+    a = doc["case_a"]["summary"]
+    assert set(a) == {"fixed", "variable"}
+    assert a["variable"]["first_waypoint_reached"] and not a["fixed"]["first_waypoint_reached"]
+    levels = doc["case_b"]["levels"]
+    assert [r["w_over_w_max"] for r in levels][0] == pytest.approx(1.0) and len(levels) == 2
+    for r in levels:
+        assert {"w", "completion_rate", "infeasibility_rate", "runs"} <= set(r)
+    assert levels[0]["completion_rate"] == 1.0
+    c = doc["case_c"]["levels"]
+    assert sorted(r["gamma"] for r in c)[0] == pytest.approx(1e-4)
+    assert all({"gamma", "completion_rate", "j_decrease_fraction_mean"} <= set(r) for r in c)
+    report = (tmp_path / "report.md").read_text()
+    for heading in ("## Case A", "## Case B", "## Case C", "## Theory against observation"):
+        assert heading in report
+    for name in doc["figures"]:
+        assert (tmp_path / name).stat().st_size > 0 and f"]({name})" in report
+    assert (tmp_path / "bounds.json").is_file()
+
+
+def test_experiments_bad_levels_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    assert experiments_cmd.main(["--w-levels", "abc"]) == 2
+    assert "vhmpc experiments: error:" in capsys.readouterr().err
+
+
+def test_parse_levels() -> None:
+    levels = exp.parse_levels("0.5x, 3,1e-4,3.5/4.5x")
+    assert [lv.resolve(10.0) for lv in levels] == [5.0, 3.0, 1e-4, pytest.approx(35 / 4.5)]
+    for bad in ("", "x", "-1", "inf", "2y", "1/0x"):
+        with pytest.raises(ValueError):
+            exp.parse_levels(bad)
+
+
+def test_cost_decrease_counts_pairs_toward_the_same_target() -> None:
+    costs = [(0.0, 0, 3.0), (0.1, 0, 2.9), (0.2, 0, 2.95), (0.3, 0, None), (0.4, 0, 2.7), (0.5, 1, 5.0)]
+    out = exp.cost_decrease(costs)
+    assert out["pairs"] == 2 and out["fraction"] == 0.5 and not out["monotone"]
+    assert out["max_increase"] == pytest.approx(0.05)
+    assert exp.cost_decrease([(0.0, 0, 1.0)])["fraction"] is None
+
+
+def test_observed_thresholds() -> None:
+    rows = [
+        {
+            "w": 1.0,
+            "completion_rate": 1.0,
+            "infeasibility_rate": 0.0,
+            "infeasibility_rate_away_from_target": 0,
+        },
+        {"w": 5.0, "completion_rate": 1.0, "infeasibility_rate": 0.5},
+        {"w": 10.0, "completion_rate": 0.5, "infeasibility_rate": 1.0},
+        {
+            "w": 20.0,
+            "completion_rate": 1.0,
+            "infeasibility_rate": 1.0,
+            "infeasibility_rate_away_from_target": 1,
+        },
+    ]
+    out = exp.observed_thresholds(rows, "w")
+    assert out["largest_w_all_completed_below_first_failure"] == 5.0
+    assert out["smallest_w_with_a_failed_run"] == 10.0
+    assert out["smallest_w_with_a_solver_failure"] == 5.0
+    assert out["smallest_w_with_a_solver_failure_away_from_target"] == 20.0
+
+
+def test_one_undisturbed_run_completes_with_j_decreasing() -> None:
+    cfg = load_config()
+    spec = exp.RunSpec("B", "W=0", "variable", exp.first_segment_mission(cfg), 0.0, cfg.mpc.gamma, 0,
+                       "random", "all", 5.0)  # fmt: skip
+    out = exp.run_spec(cfg, spec)
+    assert out["success"] and out["first_target_reached"] and out["stopped"] is None
+    assert out["max_disturbance_norm"] == 0.0
+    # Converged solves may still report a spurious 'infeasible' in the last half metre.
+    assert out["solver_failures_away_from_target"] == 0
+    assert len(out["failure_distances_m"]) == out["solver_failures"]
+    assert out["cost_decrease"]["fraction"] > 0.9
+    assert len(out["error_times_s"]) == len(out["error_to_first_target_m"]) == out["cycles"] + 1
+    assert out["error_to_first_target_m"][0] == pytest.approx(np.linalg.norm([10.0, 10.0, 15.0]))
