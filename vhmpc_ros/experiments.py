@@ -43,7 +43,7 @@ THESIS_W_PAIR = (3.5, 6.0)  # feasible / infeasible disturbances of Fig. 4.5 / 4
 THESIS_GAMMA = 1e-4
 DIVERGED_FACTOR = 2.0
 DEFAULT_SEEDS = 3
-DEFAULT_W_LEVELS = "0.5x,3.5/4.5x,1x,6/4.5x,2x,1,3,6,10,15,20"
+DEFAULT_W_LEVELS = "0.5x,3.5/4.5x,1x,6/4.5x,2x,0.01,0.1,1,3,6,10,15,20"
 DEFAULT_GAMMA_LEVELS = "1e-4,1e-3,0.01x,0.1x,1x,10x,1000x"
 DEFAULT_CASE_C_W = "3.5/4.5x,3"
 SOLVER_PROFILES = ("reference", "fast")
@@ -547,6 +547,8 @@ def _figure_rates(rows: list[dict[str, Any]], key: str, result: ExperimentsResul
     xs = [max(r[key], 1e-12) for r in rows]
     ax.plot(xs, [r["completion_rate"] for r in rows], "o-", label="completion rate")
     ax.plot(xs, [r["infeasibility_rate"] for r in rows], "s--", label="runs with a solver failure")
+    far = [r.get("infeasibility_rate_away_from_target", 0.0) for r in rows]
+    ax.plot(xs, far, "^:", label="... with one beyond 2 rho of the target")
     w_max = result.bound("w_max")
     ax.axvline(w_max, color="tab:red", label=f"Theorem 1 bound W_max = {w_max:.3g}")
     for w, name in zip(THESIS_W_PAIR, ("3.5", "6")):
@@ -557,7 +559,7 @@ def _figure_rates(rows: list[dict[str, Any]], key: str, result: ExperimentsResul
     ax.set_xlabel("disturbance bound W = max ||w(t)||_2")
     ax.set_ylabel("rate over seeds")
     ax.set_title(f"Case B: VH-MPC on the first segment, {result.settings.seeds} seeds per level")
-    ax.legend(loc="center left")
+    ax.legend(loc="lower left", fontsize=8)
     return save_figure(fig, path)
 
 
