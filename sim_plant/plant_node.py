@@ -360,12 +360,12 @@ def main(args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:
-        if not stop.is_set():
-            raise  # an error of its own, not one of a callback cut short by the shutdown
     except ConfigError as exc:
         rclpy.logging.get_logger("plant").fatal(f"bad parameters: {exc}")
         return 2
+    except Exception:
+        if not stop.is_set():
+            raise  # an error of its own, not one of a callback cut short by the shutdown
     finally:
         if node is not None:
             node.destroy_node()

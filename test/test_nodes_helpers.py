@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -92,6 +93,7 @@ class Recorder:
         self.planner: list[tuple[int, str, dict[str, str]]] = []  # (level, message, values)
         self.waypoint_errors: list[tuple[int, str, dict[str, str]]] = []
         self.plant: list[tuple[int, str, dict[str, str]]] = []
+        self.plant_stamps: list[float] = []  # header stamps of the plant's statuses [s]
         self.waypoints_pub = node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
         node.create_subscription(Odometry, "odom", self._on_odom, _deep(qos.ODOM, 200))
         node.create_subscription(WrenchStamped, "cmd_wrench", self._on_command, _deep(qos.CMD_WRENCH, 200))
@@ -99,16 +101,18 @@ class Recorder:
         node.create_subscription(DiagnosticArray, "diagnostics", self._on_diag, _deep(qos.DIAGNOSTICS, 100))
 
     def _on_odom(self, msg) -> None:
-        from msg_adapters import seconds_from_time, state_from_odometry
+        from msg_adapters import AdapterError, seconds_from_time, state_from_odometry
 
         t = seconds_from_time(msg.header.stamp)
         if not self.odom or t > self.odom[-1][0]:  # lockstep re-sends a step until it is answered
-            self.odom.append((t, state_from_odometry(msg)))
+            with contextlib.suppress(AdapterError):  # a test's own bad message
+                self.odom.append((t, state_from_odometry(msg)))
 
     def _on_command(self, msg) -> None:
-        from msg_adapters import control_from_wrench, seconds_from_time
+        from msg_adapters import AdapterError, control_from_wrench, seconds_from_time
 
-        self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
+        with contextlib.suppress(AdapterError):
+            self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
 
     def _on_path(self, msg) -> None:
         from msg_adapters import seconds_from_time
@@ -117,6 +121,8 @@ class Recorder:
         self.paths.append(PathRecord(seconds_from_time(msg.header.stamp), p.reshape(-1, 3)))
 
     def _on_diag(self, msg) -> None:
+        from msg_adapters import seconds_from_time
+
         for status in msg.status:
             entry = (status.level[0], status.message, diag_values(status))
             if status.name == "planner: mpc":
@@ -125,6 +131,7 @@ class Recorder:
                 self.waypoint_errors.append(entry)
             elif status.name.startswith("plant:"):
                 self.plant.append(entry)
+                self.plant_stamps.append(seconds_from_time(msg.header.stamp))
 
     # ---- waiting
     def wait_ready(self, procs: ProcessGroup, timeout_s: float = STARTUP_TIMEOUT_S) -> None:

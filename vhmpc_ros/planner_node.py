@@ -141,6 +141,11 @@ def predict_state(
     return xp if np.all(np.isfinite(xp)) else x.copy()
 
 
+def seconds_text(t_s: float) -> str:
+    """Return a time [s] to the microsecond (9 significant digits would cut a ROS time to 10 s)."""
+    return f"{t_s:.6f}" if math.isfinite(t_s) else "nan"
+
+
 def brake_state(x: np.ndarray) -> np.ndarray:
     """Return the level, motionless state at x's position and heading."""
     ref = np.zeros(NX)
@@ -473,7 +478,7 @@ class PlannerNode(Node):
             "mission_id": self.mission_id,
             "phase": ctrl.phase.value,
             "cycle": self.cycles,
-            "time_s": self._ros_s(report.time_s if report is not None else now_s),
+            "time_s": seconds_text(self._ros_s(report.time_s if report is not None else now_s)),
             "status": report.status.value if report is not None and report.status is not None else "none",
             "source": (report.source if report is not None else ctrl.source).value,
             "solve_ms": report.solve_time_s * 1e3 if report is not None else math.nan,
@@ -490,10 +495,8 @@ class PlannerNode(Node):
             "deadline_misses": self.deadline_misses,
             "latency_compensation_ms": latency_s * 1e3,
             "expected_latency_ms": self._expected_latency_s(first=False) * 1e3,
-            "mission_start_s": self._mission_start_s,
-            "capture_time_s": self._ros_s(ctrl.capture_time_s)
-            if ctrl.capture_time_s is not None
-            else math.nan,
+            "mission_start_s": seconds_text(self._mission_start_s),
+            "capture_time_s": seconds_text(self._ros_s(ctrl.capture_time_s) if ctrl.done else math.nan),
             "missions_rejected": self.missions_rejected,
             "odom_errors": self._odom_errors,
             "clock_mode": self.mode.value,
@@ -549,12 +552,12 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:
-        if not stop.is_set():
-            raise  # an error of its own, not one of a callback cut short by the shutdown
     except ConfigError as exc:
         rclpy.logging.get_logger("planner").fatal(f"bad parameters: {exc}")
         return 2
+    except Exception:
+        if not stop.is_set():
+            raise  # an error of its own, not one of a callback cut short by the shutdown
     finally:
         if node is not None:
             node.close()

@@ -1,0 +1,210 @@
+"""The nodes' interface: declared parameters, bad parameters, odometry and setpoints, latency prediction."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ros_harness import ProbeNode, ProcessGroup, executable
+from test_nodes_helpers import CFG, REALTIME, SHORT, Recorder
+from vhmpc_ros.controller import VhMpc
+from vhmpc_ros.feedback import TrackingFeedback
+from vhmpc_ros.model import hover_input
+from vhmpc_ros.planner_node import predict_state
+
+STARTUP_TIMEOUT_S = 60.0
+
+
+def _call(procs: ProcessGroup, probe: ProbeNode, srv_type, name: str, request):
+    client = probe.node.create_client(srv_type, name)
+    procs.wait_for(client.service_is_ready, STARTUP_TIMEOUT_S, what=f"service {name}", spin=probe)
+    future = client.call_async(request)
+    procs.wait_for(future.done, 30.0, what=f"the answer of {name}", spin=probe)
+    return future.result()
+
+
+@pytest.mark.ros
+def test_parameters_are_declared_with_descriptors_and_read_from_a_params_file(
+    procs: ProcessGroup, ros_node: ProbeNode, tmp_path: Path
+) -> None:
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
+
+    params = tmp_path / "override.yaml"
+    params.write_text(
+        "planner:\n  ros__parameters:\n    mpc:\n      gamma: 0.002\n    odom_timeout_s: 0.25\n"
+    )
+    procs.start("planner", [executable("planner"), "--ros-args", "--params-file", str(params), *REALTIME])
+
+    names = _call(
+        procs, ros_node, ListParameters, "/planner/list_parameters", ListParameters.Request()
+    ).result.names
+    ours = [n for n in names if n not in ("use_sim_time", "start_type_description_service")]
+    described = _call(procs, ros_node, DescribeParameters, "/planner/describe_parameters",
+                      DescribeParameters.Request(names=ours)).descriptors  # fmt: skip
+    values = _call(procs, ros_node, GetParameters, "/planner/get_parameters",
+                   GetParameters.Request(names=["mpc.gamma", "odom_timeout_s"])).values  # fmt: skip
+
+    by_name = {d.name: d for d in described}
+    assert {"mpc.cycle_period_s", "mpc.waypoint_tolerance_m", "mpc.gamma", "mpc.nodes_per_phase",
+            "mpc.lookahead_phases", "mpc.horizon_mode", "control_rate_hz", "limits.thrust_max_n",
+            "odom_topic", "waypoints_topic", "cmd_topic", "clock_mode"} <= set(by_name)  # fmt: skip
+    assert all(d.description for d in described)
+    cycle = by_name["mpc.cycle_period_s"]
+    assert cycle.read_only and cycle.floating_point_range[0].to_value == 10.0
+    assert by_name["mpc.nodes_per_phase"].integer_range[0].from_value == 2
+    assert not by_name["odom_timeout_s"].read_only
+    assert [v.double_value for v in values] == [0.002, 0.25]
+
+    def set_value(name: str, value: float):
+        typed = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+        request = SetParameters.Request(parameters=[Parameter(name=name, value=typed)])
+        return _call(procs, ros_node, SetParameters, "/planner/set_parameters", request).results[0]
+
+    assert not set_value("mpc.gamma", 0.01).successful  # structural: read-only
+    assert not set_value("odom_timeout_s", 100.0).successful  # outside its range
+    assert set_value("odom_timeout_s", 0.4).successful
+    assert procs.stop_all() == {"planner": 0}, procs.report()
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize(
+    ("node", "override", "reason"),
+    [
+        ("planner", "mpc.nodes_per_phase:=100", r"mpc\.nodes_per_phase"),
+        ("planner", "mpc.horizon_mode:=sometimes", r"mpc\.horizon_mode must be one of"),
+        ("plant", "disturbance.profile:=hurricane", r"disturbance\.profile must be one of"),
+        ("plant", "odom_rate_hz:=100", r"odom_rate_hz"),  # an integer where a double is declared
+    ],
+)
+def test_a_bad_parameter_exits_with_status_2_and_a_reason(
+    procs: ProcessGroup, node: str, override: str, reason: str
+) -> None:
+    proc = procs.start(node, [executable(node), "--ros-args", "-p", override])
+
+    assert proc.wait(timeout=STARTUP_TIMEOUT_S) == 2, procs.report()
+    assert "bad parameters" in proc.output()
+    procs.wait_for_output(node, reason, 1.0, fail_on_exit=False)
+
+
+def _odometry(x: np.ndarray, probe: ProbeNode):
+    """Return odometry of x stamped now; a non-finite x gives a message with a NaN velocity."""
+    from msg_adapters import odometry_from_state
+
+    msg = odometry_from_state(np.nan_to_num(x), probe.node.get_clock().now())
+    if not np.all(np.isfinite(x)):
+        msg.twist.twist.linear.x = float("nan")
+    return msg
+
+
+@pytest.mark.ros
+def test_stale_or_non_finite_odometry_gives_no_plan_and_a_hover_setpoint(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    from nav_msgs.msg import Odometry
+
+    from vhmpc_ros import qos
+
+    procs.start("planner", [executable("planner"), "--ros-args", *REALTIME])
+    rec = Recorder(ros_node)
+    odom_pub = ros_node.node.create_publisher(Odometry, "odom", qos.ODOM)
+    x = np.zeros(12)
+    x[2] = 1.0
+
+    def pumping(done, state=x):
+        odom_pub.publish(_odometry(state, ros_node))
+        return done()
+
+    procs.wait_for(lambda: pumping(lambda: rec.waypoints_pub.get_subscription_count() > 0 and rec.commands),
+                   STARTUP_TIMEOUT_S, what="setpoints", spin=ros_node)  # fmt: skip
+    rec.publish(SHORT)
+    procs.wait_for(lambda: pumping(lambda: (s := rec.status(1)) and s["source"] == "solved"),
+                   STARTUP_TIMEOUT_S, what="a solved cycle", spin=ros_node)  # fmt: skip
+
+    def reported(text: str) -> float | None:
+        hits = [v for level, message, v in rec.planner if level == 2 and text in message]
+        return float(hits[0]["time_s"]) if hits else None
+
+    stale_s = procs.wait_for(lambda: reported("odometry stale"), 10.0, what="the stale report", spin=ros_node)
+    procs.wait_for(
+        lambda: rec.commands[-1][0] > stale_s + 0.2, 10.0, what="setpoints after it", spin=ros_node
+    )
+    later = [u for t, u in rec.commands if t > stale_s]
+    procs.wait_for(lambda: pumping(lambda: reported("odometry invalid"), x * np.nan),
+                   10.0, what="the non-finite report", spin=ros_node)  # fmt: skip
+    n_before = len(rec.commands)
+    procs.wait_for(lambda: pumping(lambda: len(rec.commands) > n_before + 5, x * np.nan), 10.0,
+                   what="setpoints after non-finite odometry", spin=ros_node)  # fmt: skip
+
+    hover = hover_input(CFG.vehicle)
+    assert later and all(np.array_equal(u, hover) for u in later)
+    assert all(np.array_equal(u, hover) for _, u in rec.commands[n_before:])
+    status = rec.status(1)
+    assert int(status["odom_fallbacks"]) >= 1 and int(status["odom_errors"]) >= 1
+    procs.wait_for_output(
+        "planner", r"odometry rejected: odometry: non-finite value nan at twist\.linear\.x", 5.0
+    )
+    assert procs.stop_all() == {"planner": 0}, procs.report()
+
+
+@pytest.mark.ros
+def test_plant_rejects_non_finite_and_saturates_out_of_range_setpoints(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    from geometry_msgs.msg import WrenchStamped
+
+    from vhmpc_ros import qos
+
+    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
+    rec = Recorder(ros_node)
+    cmd_pub = ros_node.node.create_publisher(WrenchStamped, "cmd_wrench", qos.CMD_WRENCH)
+    procs.wait_for(lambda: rec.plant and cmd_pub.get_subscription_count() > 0, STARTUP_TIMEOUT_S,
+                   what="the plant", spin=ros_node)  # fmt: skip
+    assert rec.plant[-1][2]["failsafe_active"] == "true"  # no setpoint yet: it holds itself
+
+    def send(thrust_n: float) -> None:
+        msg = WrenchStamped()
+        msg.header.stamp = ros_node.node.get_clock().now().to_msg()
+        msg.header.frame_id = "base_link"
+        msg.wrench.force.z = thrust_n
+        cmd_pub.publish(msg)
+
+    def counted(key: str) -> int:
+        return int(rec.plant[-1][2][key]) if rec.plant else 0
+
+    procs.wait_for(lambda: send(float("nan")) or counted("rejected_setpoints") >= 1, 10.0,
+                   what="a rejection", spin=ros_node)  # fmt: skip
+    procs.wait_for(lambda: send(100.0) or counted("saturated_setpoints") >= 1, 10.0,
+                   what="a saturation", spin=ros_node)  # fmt: skip
+
+    assert rec.plant[-1][0] == 1  # WARN
+    procs.wait_for_output("plant", r"setpoint rejected, previous input held: wrench: non-finite", 5.0)
+    procs.wait_for_output("plant", r"outside the input limits: saturated", 5.0)
+    assert procs.stop_all() == {"plant": 0}, procs.report()
+
+
+def test_latency_prediction_follows_the_plan_it_flies() -> None:
+    ctrl = VhMpc(CFG, SHORT)
+    ctrl.prepare()
+    report = ctrl.cycle(0.0, np.zeros(12))
+    assert report.source.value == "solved"
+    hover_fb = TrackingFeedback(CFG.vehicle, CFG.limits)
+    plan = ctrl.plan
+
+    start = time.perf_counter()
+    predicted = predict_state(ctrl, hover_fb, plan.state_at(0.5), 0.5, 0.6)
+    elapsed = time.perf_counter() - start
+
+    assert np.linalg.norm(predicted[0:3] - plan.state_at(0.6)[0:3]) < 5e-3
+    assert np.linalg.norm(predicted[3:6] - plan.state_at(0.6)[3:6]) < 0.1  # the plan's own collocation error
+    assert np.linalg.norm(predicted[0:3] - plan.state_at(0.5)[0:3]) > 0.05  # it did move
+    assert elapsed < 0.05
+    idle = VhMpc(CFG)
+    at_rest = np.zeros(12)
+    assert np.allclose(predict_state(idle, hover_fb, at_rest, 0.0, 0.2), at_rest, atol=1e-9)
+    assert np.array_equal(predict_state(ctrl, hover_fb, at_rest, 0.3, 0.3), at_rest)  # empty interval
+    bad = np.full(12, np.nan)
+    assert np.isnan(predict_state(ctrl, hover_fb, bad, 0.0, 0.1)).all()  # never invents a state

@@ -1,0 +1,99 @@
+"""Safety over DDS: the plant's setpoint watchdog and failsafe, and clean stops on SIGINT."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ros_harness import ProbeNode, ProcessGroup
+from test_nodes_helpers import LOCKSTEP, REALTIME, RHO_M, SHORT, THESIS, Recorder, start_nodes
+
+pytestmark = pytest.mark.ros
+
+SETPOINT_TIMEOUT_S = 0.5  # config/vhmpc.yaml, plant.setpoint_timeout_s
+LOCKSTEP_TIMEOUT_S = 1.0  # shortened from the default 5 s to keep the test short
+
+
+def _failsafe_entries(rec: Recorder) -> list[tuple[float, dict[str, str]]]:
+    return [(stamp, values) for stamp, (_, _, values) in zip(rec.plant_stamps, rec.plant)
+            if values["failsafe_active"] == "true"]  # fmt: skip
+
+
+def test_setpoint_loss_engages_the_failsafe_within_its_timeout(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    start_nodes(procs, clock=REALTIME)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    procs.wait_for(
+        lambda: rec.plant and rec.plant[-1][2]["failsafe_active"] == "false" and len(rec.commands) > 50,
+        30.0,
+        what="the plant following the planner's setpoints",
+        spin=ros_node,
+    )
+    engaged_before = len(_failsafe_entries(rec))
+
+    assert procs.stop("planner") == 0, procs.report()
+    procs.wait_for(
+        lambda: len(_failsafe_entries(rec)) > engaged_before,
+        10.0,
+        what="the plant's failsafe",
+        fail_on_exit=["plant"],
+        spin=ros_node,
+    )
+    stamp, values = _failsafe_entries(rec)[-1]
+    procs.wait_for(lambda: rec.odom[-1][0] > stamp + 2.0, 10.0, "2 s of failsafe hover", ["plant"], ros_node)
+
+    last_setpoint_s = rec.commands[-1][0]
+    # The plant's stamp is its simulated time, up to two 10 ms steps behind the wall clock.
+    assert SETPOINT_TIMEOUT_S - 0.02 <= stamp - last_setpoint_s <= SETPOINT_TIMEOUT_S + 0.1
+    assert values["failsafe_engagements"] == "2"  # the first one: before the planner's first setpoint
+    hold = np.array([x for t, x in rec.odom if t >= stamp])
+    assert np.max(np.abs(hold[:, 2] - hold[0, 2])) < 0.2  # holds its altitude: does not fall
+    assert np.linalg.norm(hold[-1, 3:6]) < 0.1
+    procs.wait_for_output(
+        "plant", r"failsafe engaged: setpoint timeout \(0\.5 s\)", 5.0, fail_on_exit=["plant"]
+    )
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+def test_lockstep_plant_runs_on_in_failsafe_when_the_planner_is_gone(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    start_nodes(procs, plant_args=["-p", f"lockstep_timeout_s:={LOCKSTEP_TIMEOUT_S}"])
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(SHORT)
+    rec.wait_captured(procs, 1)
+
+    assert procs.stop("planner") == 0, procs.report()
+    procs.wait_for(lambda: _failsafe_entries(rec), 20.0, "the plant's failsafe", ["plant"], ros_node)
+    stamp, _ = _failsafe_entries(rec)[-1]
+    procs.wait_for(
+        lambda: rec.odom[-1][0] > stamp + 2.0, 20.0, "simulated time going on", ["plant"], ros_node
+    )
+
+    hold = np.array([x for t, x in rec.odom if t >= stamp])
+    assert np.max(np.linalg.norm(hold[:, 0:3] - SHORT.final_position_m, axis=1)) < RHO_M
+    procs.wait_for_output("plant", r"failsafe engaged: no answer for step", 5.0, fail_on_exit=["plant"])
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+@pytest.mark.parametrize("clock", [REALTIME, LOCKSTEP], ids=["realtime", "lockstep"])
+def test_sigint_stops_each_node_cleanly_mid_flight(procs: ProcessGroup, ros_node: ProbeNode, clock) -> None:
+    start_nodes(procs, clock=clock)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(THESIS)
+    procs.wait_for(
+        lambda: (s := rec.status(1)) is not None and int(s["cycle"]) >= 10,
+        60.0,
+        what="ten MPC cycles of the mission",
+        spin=ros_node,
+    )
+
+    assert procs.stop("planner") == 0, procs.report()
+    assert procs.stop("plant") == 0, procs.report()
+    for name in ("planner", "plant"):
+        assert not procs[name].escalated, procs.report()
+        assert "Traceback" not in procs[name].output(), procs.report()
