@@ -39,60 +39,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser = command_parser(COMMAND, "The comparative experiments of thesis Section 4.3 (Cases A, B, C).")
     add_config_argument(parser)
     add_out_argument(parser, COMMAND)
-    parser.add_argument(
-        "--seeds",
-        type=int_in_range(1, 1000),
-        default=d.seeds,
-        metavar="K",
-        help=f"seeds per level ({d.seeds})",
+    options = (  # flag, type, default, metavar, help
+        ("--seeds", int_in_range(1, 1000), d.seeds, "K", "seeds per level"),
+        ("--w-levels", str, d.w_levels, "LIST", "Case B disturbance bounds W; '2x' is 2 W_max"),
+        ("--gamma-levels", str, d.gamma_levels, "LIST", "Case C gamma values; '2x' is 2 gamma_max"),
+        ("--case-c-w", str, d.case_c_w, "LIST", "Case C disturbance bounds"),
+        ("--profile", str, d.profile, "NAME", "disturbance profile of Cases B and C"),
+        ("--max-time", positive_float, d.max_time_s, "S", "flight limit of a Case B/C run [s]"),
+        ("--case-a-max-time", positive_float, d.case_a_max_time_s, "S", "flight limit of Case A [s]"),
+        ("--cases", str, d.cases, "LETTERS", "which cases to run, e.g. AB"),
+        ("--workers", int_in_range(1, 64), d.workers, "N", "worker processes"),
     )
-    parser.add_argument(
-        "--w-levels",
-        default=d.w_levels,
-        metavar="LIST",
-        help=f"Case B disturbance bounds W; '2x' is 2 W_max (default {d.w_levels})",
-    )
-    parser.add_argument(
-        "--gamma-levels",
-        default=d.gamma_levels,
-        metavar="LIST",
-        help=f"Case C gamma values; '2x' is 2 gamma_max (default {d.gamma_levels})",
-    )
-    parser.add_argument(
-        "--case-c-w",
-        default=d.case_c_w,
-        metavar="LIST",
-        help=f"Case C disturbance bounds (default {d.case_c_w})",
-    )
-    parser.add_argument(
-        "--profile", default=d.profile, help=f"disturbance profile of Cases B, C ({d.profile})"
-    )
-    parser.add_argument(
-        "--components", default=d.components, choices=("all", "translational"), help=f"({d.components})"
-    )
-    parser.add_argument(
-        "--max-time",
-        type=positive_float,
-        default=d.max_time_s,
-        metavar="S",
-        help="flight limit of B/C runs [s]",
-    )
-    parser.add_argument(
-        "--case-a-max-time",
-        type=positive_float,
-        default=d.case_a_max_time_s,
-        metavar="S",
-        help="of Case A [s]",
-    )
-    parser.add_argument("--cases", default=d.cases, help="which cases to run, e.g. AB (default ABC)")
+    for flag, kind, default, metavar, text in options:
+        parser.add_argument(
+            flag, type=kind, default=default, metavar=metavar, help=f"{text} (default {default})"
+        )
+    parser.add_argument("--components", default=d.components, choices=("all", "translational"))
     parser.add_argument(
         "--solver-profile",
         choices=exp.SOLVER_PROFILES,
         default=d.solver_profile,
         help="reference: every cycle solved to convergence; fast: the shipped controller (default reference)",
-    )
-    parser.add_argument(
-        "--workers", type=int_in_range(1, 64), default=d.workers, help="processes (default 2)"
     )
     parser.add_argument(
         "--bounds", metavar="FILE", help="use this bounds.json instead of computing the bounds"
