@@ -16,16 +16,20 @@ The thesis gives neither the constants nor how to obtain them. Here:
   of states and inputs, by a dense seeded sample, the box's corners and a local
   maximisation from the best candidates (a lower estimate of the true sup that
   converges to it as the sample grows).
+- The states for L_H and L_t are where the MPC re-solves: cycle states of a
+  nominal (W = 0) closed-loop flight, each re-solved to tol 1e-8 (``converged_samples``).
 - ``L_H`` (Lemma 1): the sensitivity of the position reached at the active target's
-  knot to the state at a sampled point of the optimal plan, when the plan's control
-  u*(t) is applied open loop over the remaining time: ||S Phi(t_k, t_j)||_2 with
-  Phi the state-transition matrix of the variational equation along the model's
-  trajectory and S the position rows; the maximum over the sampled plan states.
+  knot to such a state, when the plan's control u*(t) is applied open loop over
+  the remaining time: ||S Phi(t_k, t_j)||_2 with Phi the state-transition matrix of
+  the variational equation along the model's trajectory and S the position rows;
+  the maximum over the sampled states.
 - ``L_t`` (Lemma 3): the gradient norm of the optimal final time t_f*(x), from
-  central differences of warm-started re-solves at the same sampled plan states.
+  finite differences of warm-started re-solves at the same states (one-sided at
+  the tilt bound).
 - ``sup_u``: the largest ||u|| over the input box (a vertex: the norm is convex).
-- ``t_max_s``: the largest optimal final time met (the nominal plan and every
-  re-solve).
+- ``t_max_s``: the largest optimal time-to-go met in all those solves.
+- ``gamma_bound_sufficient``: a condition on gamma that does make J* decrease
+  (the thesis' Theorem 2 bound is necessary for its own sufficient condition).
 
 The generic estimators take any dynamics ``f(x, u)`` (a CasADi Function or a numpy
 function of (nx, n) and (nu, n) arrays), so they are tested on systems whose
