@@ -10,27 +10,13 @@ import numpy as np
 import pytest
 
 from ros_harness import ProcessGroup, executable
+from test_sim_cli import SIM_FIELDS
 from vhmpc_ros.commands import demo as demo_cmd
 from vhmpc_ros.demo import DemoOptions, cycle_report, disturbance_choice, lease_domain, node_arguments
 from vhmpc_ros.params import load_config
 
 CFG = load_config()
 DEMO_TIMEOUT_S = 300.0  # wall time of a lockstep thesis flight plus start-up, on a loaded machine
-SIM_JSON_FIELDS = {
-    "success": bool,
-    "waypoints": list,
-    "final_error_m": float,
-    "final_speed_mps": float,
-    "flight_time_s": float,
-    "cycles": int,
-    "solve_ms": dict,
-    "deadline_misses": int,
-    "fallbacks": int,
-    "solver_failures": int,
-    "cost_history": list,
-    "horizon_history_s": list,
-    "max_disturbance_norm": float,
-}
 
 
 @pytest.mark.ros
@@ -54,7 +40,7 @@ def test_demo_flies_the_thesis_mission_in_lockstep_and_writes_its_summary(
     assert proc.wait(timeout=DEMO_TIMEOUT_S) == 0, procs.report()
 
     summary = json.loads((out / "sim.json").read_text())
-    for field, kind in SIM_JSON_FIELDS.items():
+    for field, kind in SIM_FIELDS.items():  # the vhmpc sim contract
         assert isinstance(summary[field], kind), (field, summary[field])
     assert summary["success"] is True
     assert len(summary["waypoints"]) == len(CFG.mission.waypoints_m)
@@ -96,6 +82,13 @@ def test_bad_arguments_exit_2_before_starting_anything(
     assert demo_cmd.main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("vhmpc demo: error:") and err.count("\n") == 1
+
+
+def test_realtime_is_the_default_clock() -> None:
+    parse = demo_cmd.build_parser().parse_args
+    assert parse([]).lockstep is False
+    assert parse(["--realtime"]).lockstep is False
+    assert parse(["--lockstep"]).lockstep is True
 
 
 def test_node_arguments_follow_the_options() -> None:

@@ -208,3 +208,50 @@ def test_latency_prediction_follows_the_plan_it_flies() -> None:
     assert np.array_equal(predict_state(ctrl, hover_fb, at_rest, 0.3, 0.3), at_rest)  # empty interval
     bad = np.full(12, np.nan)
     assert np.isnan(predict_state(ctrl, hover_fb, bad, 0.0, 0.1)).all()  # never invents a state
+
+
+def _fill(msg, fields: dict) -> None:
+    """Set message fields from a dict, the way ``ros2 topic pub`` reads its YAML argument."""
+    for name, value in fields.items():
+        current = getattr(msg, name)
+        if isinstance(value, dict):
+            _fill(current, value)
+        elif isinstance(value, list):
+            item_type = type(msg).SLOT_TYPES[list(msg.get_fields_and_field_types()).index(name)]
+            items = []
+            for entry in value:
+                item = _message_class(item_type.value_type)()
+                _fill(item, entry)
+                items.append(item)
+            setattr(msg, name, items)
+        else:
+            setattr(msg, name, type(current)(value))
+
+
+def _message_class(namespaced):
+    import importlib
+
+    package, *_, name = namespaced.namespaces + [namespaced.name]
+    return getattr(importlib.import_module(f"{package}.msg"), name)
+
+
+def test_the_readme_ros2_topic_pub_line_is_the_thesis_mission() -> None:
+    import shlex
+
+    import yaml
+    from geometry_msgs.msg import PoseArray
+
+    from msg_adapters import mission_from_pose_array
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    line = next(ln for ln in readme.splitlines() if ln.startswith("ros2 topic pub --once /waypoints"))
+    words = shlex.split(line)
+    assert words[:6] == ["ros2", "topic", "pub", "--once", "/waypoints", "geometry_msgs/msg/PoseArray"]
+    msg = PoseArray()
+    _fill(msg, yaml.safe_load(words[6]))
+
+    mission = mission_from_pose_array(msg)
+
+    assert np.array_equal(mission.waypoints_m, CFG.mission.waypoints_m)
+    assert np.array_equal(mission.final_position_m, CFG.mission.final_position_m)
+    assert mission.final_yaw_rad == CFG.mission.final_yaw_rad

@@ -15,6 +15,7 @@ statistics, costs and horizons come from the planner's per-cycle diagnostics.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import fcntl
@@ -549,6 +550,7 @@ def _record(
         "timed_out": timed_out,
         "exit_codes": codes,
         "odom_samples": len(odom),
+        "solve_status_counts": dict(collections.Counter(r.status.value for r in reports)),
         "diagnostics_missed": _missing(cycles_seen),
         "odom_fallbacks": int(_number(last, "odom_fallbacks")) if last else 0,
         "plant_failsafe_engagements": int(_number(watcher.plant, "failsafe_engagements"))

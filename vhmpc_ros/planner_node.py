@@ -377,6 +377,8 @@ class PlannerNode(Node):
         if self.mode is ClockMode.LOCKSTEP or not self.get_parameter("latency_compensation").value:
             return meas.t_s, meas.x, 0.0
         t_start = max(now_s, meas.t_s) + self._expected_latency_s(first)
+        if controller.plan is not None:  # plan start times never go back, even as the expectation drops
+            t_start = max(t_start, controller.plan.t0_s)
         x0 = predict_state(controller, self.hover_feedback, meas.x, meas.t_s, t_start)
         return t_start, x0, t_start - meas.t_s
 

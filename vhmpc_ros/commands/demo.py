@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the plant steps only when the planner has answered (/clock, use_sim_time): reproducible",
     )
+    p.set_defaults(lockstep=False)
     p.add_argument(
         "--disturbance",
         type=cli_common.nonnegative_float,
