@@ -248,6 +248,12 @@ class WaypointOcp:
         x_lo = np.full((NX, self.n_state_cols), -inf)
         x_hi = np.full((NX, self.n_state_cols), inf)
         x_lo[6:8, :], x_hi[6:8, :] = -lim.tilt_max_rad, lim.tilt_max_rad
+        # The bound holds at the nodes only, so a measured state may be tilted past it.
+        # The node after x0 (a few percent into the phase) may stay as tilted as x0 is:
+        # forcing it back within the bound made such re-solves slow or infeasible.
+        if self.n_state_cols > 2:
+            tilt0 = np.maximum(np.abs(np.asarray(x0[6:8], float)), lim.tilt_max_rad)
+            x_lo[6:8, 1], x_hi[6:8, 1] = -tilt0, tilt0
         x_lo[:, 0] = x_hi[:, 0] = x0
         for k in range(1, k_ph):
             x_lo[0:3, self._x_start[k]] = x_hi[0:3, self._x_start[k]] = interior_targets[k - 1]

@@ -141,6 +141,8 @@ def run_closed_loop(
     if plant is None:
         plant = plant_from_config(cfg, x0=x0, disturbance=disturbance)
     ctrl = controller if controller is not None else VhMpc(cfg)
+    # The controller's counters run across missions (a node reports them so); count this run's.
+    fallbacks0, failures0 = ctrl.fallbacks, ctrl.solver_failures
     ctrl.set_mission(mission)
     ctrl.prepare()
     dt = cfg.mpc.cycle_period_s
@@ -201,8 +203,8 @@ def run_closed_loop(
         final_error_m=float(np.linalg.norm(x_end[0:3] - final_pos)),
         final_speed_mps=float(np.linalg.norm(x_end[3:6])),
         max_disturbance_norm=float(plant.max_disturbance_norm),
-        fallbacks=ctrl.fallbacks,
-        solver_failures=ctrl.solver_failures,
+        fallbacks=ctrl.fallbacks - fallbacks0,
+        solver_failures=ctrl.solver_failures - failures0,
         wall_time_s=time.perf_counter() - start_wall,
         horizon_mode=cfg.mpc.horizon_mode,
     )
