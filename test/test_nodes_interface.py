@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ros_harness import ProbeNode, ProcessGroup, executable
+from ros_harness import HarnessTimeout, ProbeNode, ProcessGroup, executable
 from test_nodes_helpers import CFG, REALTIME, SHORT, Recorder
 from vhmpc_ros.controller import VhMpc
 from vhmpc_ros.feedback import TrackingFeedback
@@ -18,12 +18,21 @@ from vhmpc_ros.planner_node import predict_state
 STARTUP_TIMEOUT_S = 60.0
 
 
-def _call(procs: ProcessGroup, probe: ProbeNode, srv_type, name: str, request):
+def _call(procs: ProcessGroup, probe: ProbeNode, srv_type, name: str, request, attempts: int = 6):
+    """Call a service; retry, since a response can be lost while discovery is still matching it."""
     client = probe.node.create_client(srv_type, name)
     procs.wait_for(client.service_is_ready, STARTUP_TIMEOUT_S, what=f"service {name}", spin=probe)
-    future = client.call_async(request)
-    procs.wait_for(future.done, 30.0, what=f"the answer of {name}", spin=probe)
-    return future.result()
+    for attempt in range(attempts):
+        future = client.call_async(request)
+        try:
+            procs.wait_for(future.done, 5.0, what=f"the answer of {name}", spin=probe)
+        except HarnessTimeout:
+            client.remove_pending_request(future)
+            if attempt == attempts - 1:
+                raise
+            continue
+        return future.result()
+    raise AssertionError("unreachable")
 
 
 @pytest.mark.ros
