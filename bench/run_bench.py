@@ -57,7 +57,7 @@ def _percentiles(values_ms: np.ndarray) -> dict[str, float]:
 
 def run_method(method: str, cycles: int) -> dict[str, Any]:
     """Fly every run of one method in this process; return its record."""
-    from vhmpc_ros.controller import REFERENCE_PROFILE, VhMpc
+    from vhmpc_ros.controller import VhMpc
     from vhmpc_ros.params import load_config
     from vhmpc_ros.simulation import disturbance_from_args, run_closed_loop
 
@@ -74,6 +74,8 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         else:
             ctrl = VhMpc(cfg)
             if method == "reference":
+                from vhmpc_ros.controller import REFERENCE_PROFILE
+
                 ctrl.profile = REFERENCE_PROFILE
         disturbance = disturbance_from_args(
             cfg, bound, "random" if bound > 0 else "none", "all", DISTURBANCE_SEED

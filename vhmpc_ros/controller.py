@@ -53,6 +53,7 @@ class SolverProfile:
     acceptable_constr_viol_tol: float = 1e-2
     cold_tol: float = 1e-8  # the first solve of a mission (no previous plan)
     max_iter: int = 200
+    cold_max_iter: int = 3000
     use_budget: bool = True  # IPOPT wall-time limit cfg.mpc.solve_budget_s on warm solves
     early_stop_violation: float = 0.0  # >0: an iteration/time-limited iterate this feasible is used
     warm_after_failure: bool = False  # keep warm-starting from the plan still flown after a failure
@@ -71,6 +72,7 @@ FAST_PROFILE = SolverProfile(
     # From straight lines, with N = 5 on the later phases: 58 iterations, 39 with this.
     cold_options=(("ipopt.mu_strategy", "adaptive"),),
     max_iter=30,
+    cold_max_iter=100,
     early_stop_violation=1e-2,
     warm_after_failure=True,
 )
@@ -227,7 +229,7 @@ class VhMpc:
                 warm_start=warm,
                 tol=prof.tol if warm else prof.cold_tol,
                 acceptable_tol=prof.acceptable_tol,
-                max_iter=prof.max_iter if warm else 3000,
+                max_iter=prof.max_iter if warm else prof.cold_max_iter,
                 max_wall_time_s=budget,
                 torque_regularization=self.mpc.torque_regularization,
                 extra_options=MUMPS_OPTIONS + (options if warm else prof.cold_options) + prof.extra_options,
