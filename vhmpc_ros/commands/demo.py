@@ -98,7 +98,8 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Fly the demo described by parsed arguments; return the exit status."""
-    from vhmpc_ros.demo import DemoError, DemoOptions, run_demo, write_figures
+    from vhmpc_ros import sim_figures
+    from vhmpc_ros.demo import DemoError, DemoOptions, run_demo
 
     cfg = cli_common.load_config_arg(args.config)
     out = cli_common.output_dir(args.out, "demo")
@@ -121,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     summary = record.result.summary()
     summary.update(record.extra)
     summary["success"] = record.success
-    figures = write_figures(record.result, cfg.mpc.waypoint_tolerance_m, out)
+    figures = sim_figures.write_all(record.result, cfg.mpc.waypoint_tolerance_m, out)  # as vhmpc sim's
     summary["figures"] = [f.name for f in figures]
     summary = _json_safe(summary)
     path = cli_common.write_json(out / "sim.json", summary)
