@@ -7,6 +7,8 @@ capture of the final rest state), independently of the planner's own view.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from geometry_msgs.msg import Pose, PoseArray
@@ -124,3 +126,32 @@ def test_an_invalid_waypoint_list_is_rejected_and_the_mission_continues(
     assert_flown(rec, SHORT)
     procs.wait_for_output("planner", r"waypoint list rejected: .*non-finite", 10.0)
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+def test_lockstep_flights_are_reproducible(
+    procs: ProcessGroup, ros_node: ProbeNode, ros_env: dict[str, str], tmp_path: Path
+) -> None:
+    disturbance = [
+        "-p",
+        "disturbance.bound:=0.5",
+        "-p",
+        "disturbance.profile:=random",
+        "-p",
+        "disturbance.seed:=2",
+    ]
+    flights = []
+    for group in (procs, ProcessGroup(ros_env, tmp_path / "again")):
+        with group:
+            start_nodes(group, plant_args=disturbance)
+            rec = Recorder(ros_node)
+            rec.wait_ready(group)
+            rec.publish(SHORT)
+            rec.wait_captured(group, 1)
+            assert group.stop_all() == {"plant": 0, "planner": 0}, group.report()
+        until = float(rec.status(1)["capture_time_s"]) + 1.0
+        flights.append([(t, x) for t, x in rec.odom if t <= until])
+
+    first, second = (dict(f) for f in flights)
+    common = sorted(set(first) & set(second))  # best-effort odometry may drop a sample under load
+    assert len(common) > 0.95 * max(len(first), len(second)) > 100
+    assert all(np.array_equal(first[t], second[t]) for t in common)  # bit for bit
