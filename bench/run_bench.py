@@ -64,7 +64,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
     cfg = load_config()
     if method == "reference":
         cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, lookahead_phases=0))
-    runs, all_ms, all_iters = [], [], []
+    runs, all_ms, all_iters, all_cpu = [], [], [], []
     first_cycles_ms = []
     for bound, capped in RUNS[method]:
         if method in ("naive", "rockit"):
@@ -80,6 +80,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         disturbance = disturbance_from_args(
             cfg, bound, "random" if bound > 0 else "none", "all", DISTURBANCE_SEED
         )
+        cpu_ms = _time_cpu(ctrl)
         max_time = (cycles - 0.5) * cfg.mpc.cycle_period_s if capped else MAX_TIME_S
         start = time.perf_counter()
         result = run_closed_loop(
@@ -89,6 +90,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         solve_ms = result.solve_times_ms()
         iters = [r.iterations for r in result.reports if r.status is not None and not r.fallback]
         all_ms.extend(solve_ms.tolist())
+        all_cpu.extend(cpu_ms)
         all_iters.extend(iters)
         if bound == 0.0:
             first_cycles_ms = solve_ms[:cycles].tolist()
@@ -100,6 +102,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
                 "capped_cycles": cycles if capped else None,
                 "cycles": summary["cycles"],
                 "solve_ms": summary["solve_ms"],
+                "solve_cpu_ms": _percentiles(np.asarray(cpu_ms)),
                 "iterations_median": summary["iterations_median"],
                 "deadline_misses": summary["deadline_misses"],
                 "success": summary["success"] if not capped else None,
@@ -116,6 +119,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
     ms = np.asarray(all_ms)
     return {
         "solve_ms": _percentiles(ms),
+        "solve_cpu_ms": _percentiles(np.asarray(all_cpu)),
         "iterations_median": float(np.median(all_iters)) if all_iters else 0.0,
         "deadline_misses": int(np.sum(ms > cfg.mpc.cycle_period_s * 1e3)),
         "success": None if capped_any else all(r["success"] for r in runs),
@@ -124,6 +128,22 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         f"solve_ms_first_{cycles}_cycles_w0": _percentiles(np.asarray(first_cycles_ms)),
         "runs": runs,
     }
+
+
+def _time_cpu(ctrl: Any) -> list[float]:
+    """Record the thread CPU time of every cycle that solved (less sensitive to other load)."""
+    samples: list[float] = []
+    cycle = ctrl.cycle
+
+    def timed(t_s: float, x: np.ndarray) -> Any:
+        start = time.thread_time()
+        report = cycle(t_s, x)
+        if report.status is not None:
+            samples.append((time.thread_time() - start) * 1e3)
+        return report
+
+    ctrl.cycle = timed
+    return samples
 
 
 def _peak_rss_mb() -> float:
@@ -258,6 +278,8 @@ def run(out_dir: Path, methods: tuple[str, ...], cycles: int, log: Any = sys.std
             f"naive, rockit: W=0, first {cycles} cycles only",
             "pooling": "solve_ms, iterations_median, deadline_misses pool every run of a method; "
             "flight_time_s is the W=0 run's",
+            "solve_cpu_ms": "thread CPU time of the same cycles: what a solve costs when other "
+            "processes do not take the core",
             "ratios": "*_same_cycles compares the first cycles of the W=0 runs",
         },
         "methods": results,

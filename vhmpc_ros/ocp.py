@@ -192,7 +192,6 @@ class WaypointOcp:
             "ipopt.fixed_variable_treatment": "make_parameter",
             "ipopt.linear_solver": "mumps",
         }
-        opts.update(dict(s.extra_options))
         if s.max_wall_time_s is not None:
             opts["ipopt.max_wall_time"] = float(s.max_wall_time_s)
         if s.warm_start:
@@ -207,6 +206,7 @@ class WaypointOcp:
                     "ipopt.mu_init": 1e-4,
                 }
             )
+        opts.update(dict(s.extra_options))  # last: they may override the warm-start values
         if s.solver == "sqp":
             sqp_opts = {
                 "print_time": False,
