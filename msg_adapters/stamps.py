@@ -34,6 +34,9 @@ def time_from_seconds(t_s: float) -> Time:
         raise AdapterError(f"stamp: {t_s!r} is not a time in seconds") from exc
     if not math.isfinite(t_s):
         raise AdapterError(f"stamp: non-finite time {t_s}")
+    # Range first: t_s * 1e9 overflows to infinity for huge finite t_s.
+    if not 0 <= t_s < SEC_MAX + 1:
+        raise AdapterError(f"stamp: time {t_s} s is outside [0, {SEC_MAX}] s")
     sec, nanosec = divmod(round(t_s * NS_PER_S), NS_PER_S)
     if not 0 <= sec <= SEC_MAX:
         raise AdapterError(f"stamp: time {t_s} s is outside [0, {SEC_MAX}] s")

@@ -152,6 +152,12 @@ def test_stamp_rounds_up_into_the_next_second() -> None:
     assert time_from_seconds(2.9999999999) == Time(sec=3, nanosec=0)
 
 
+@pytest.mark.parametrize("t", [-1.0, 2.0**31, 1.797693134862316e299])
+def test_stamp_out_of_range_is_rejected_with_a_reason(t: float) -> None:
+    with pytest.raises(AdapterError, match="outside"):
+        time_from_seconds(t)
+
+
 def test_rclpy_time_accepted_as_stamp() -> None:
     from rclpy.time import Time as RclpyTime
 
