@@ -81,14 +81,15 @@ def test_fast_and_converged_first_control_agree(flown):
     u_ref, x_ref = _first_cycle(ref.trajectory, t, dt)
     lower, upper = cfg.limits.input_bounds()
     span = upper - lower
-    # Measured over a whole mission (README, Performance): p95 of the first-cycle mean
-    # control difference 13 % of the input range, of the one-cycle position 7 mm.
+    # Measured here: 8.5 % of the range at most (thrust 5.4 %), position 9 mm, velocity
+    # 0.13 m/s; over a whole mission (README, Performance) the p95 of the first-cycle mean
+    # control difference is 13 % of the range, of the one-cycle position 7 mm.
     assert np.all(np.abs(u_fast - u_ref) <= 0.25 * span), (u_fast, u_ref)
     assert abs(u_fast[0] - u_ref[0]) <= 0.1 * span[0]  # collective thrust: 10 % of its range
     assert np.linalg.norm(x_fast[0:3] - x_ref[0:3]) <= 0.05  # [m]
     assert np.linalg.norm(x_fast[3:6] - x_ref[3:6]) <= 0.2  # [m/s]
     # The time to go, what the variable horizon minimises: N = 5 on the later phases
-    # predicts them slower (measured +2.7 % here, 2.6 % for the whole mission at rest);
+    # predicts them slower (measured +2.5 % here, +2.6 % for the whole mission at rest);
     # they are re-solved at N once they become the first phase.
     t_fast, t_ref = float(np.sum(fast.trajectory.durations_s)), float(np.sum(ref.trajectory.durations_s))
     assert 0.0 <= t_fast - t_ref <= 0.04 * t_ref
