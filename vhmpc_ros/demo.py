@@ -553,6 +553,7 @@ def _record(
         "solve_status_counts": dict(collections.Counter(r.status.value for r in reports)),
         "diagnostics_missed": _missing(cycles_seen),
         "odom_fallbacks": int(_number(last, "odom_fallbacks")) if last else 0,
+        "setpoint_gap_max_ms": max((_number(v, "setpoint_gap_max_ms") for v in mission_diags), default=0.0),
         "plant_failsafe_engagements": int(_number(watcher.plant, "failsafe_engagements"))
         if watcher.plant
         else 0,

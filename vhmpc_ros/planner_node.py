@@ -7,12 +7,16 @@ setpoint applies to), ``vhmpc/predicted_path``, ``vhmpc/active_target`` and
 module is the ROS plumbing around it.
 
 Realtime mode: a 100 Hz timer publishes ``VhMpc.command`` (the plan's u*(t) plus
-LQR tracking) in one callback group, and the MPC cycle runs every ``delta t`` in
-another, on a multi-threaded executor, so the setpoint stream never waits for
-the optimizer. The state measured at the start of a solve is propagated over
-the expected solve time (the median of recent solves) with the nominal model
-under the commands being applied meanwhile, and the solve plans from that
-predicted state for the time its plan will take over.
+LQR tracking) from the executor's thread, and the MPC cycle runs every ``delta t``
+in a solver thread of its own (woken by a cycle timer), so the setpoint stream
+never waits for the optimizer. rclpy's MultiThreadedExecutor with the solve in
+its own callback group was tried first and measured to hold the 100 Hz timer
+back for up to 2.5 s at a time, even with no solve running (README, Clock
+modes); a single-threaded executor plus one solver thread showed no gap over
+100 ms in the same test. The state measured at the start of a solve is
+propagated over the expected solve time (the median of recent solves) with the
+nominal model under the commands being applied meanwhile, and the solve plans
+from that predicted state for the time its plan will take over.
 
 Lockstep mode: the plant's ``/clock`` stands still until the planner answers
 each odometry step, so the planner answers in the odometry callback: on a cycle
@@ -41,8 +45,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseArray, WrenchStamped
 from nav_msgs.msg import Odometry, Path
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from msg_adapters import (
@@ -78,6 +81,7 @@ WAYPOINTS_STATUS = "planner: waypoints"
 PREDICTION_STEP_S = 0.01  # the latency prediction holds each command this long (the plant's 100 Hz)
 STAMP_EPS_S = 1e-9
 SHUTDOWN_WAIT_S = 5.0
+SETPOINT_GAP_WARN_S = 0.1  # a longer gap between setpoints is logged
 
 
 def predict_state(
@@ -214,26 +218,22 @@ class PlannerNode(Node):
         # Controller time is ROS time minus an epoch, keeping plan times small.
         self._epoch_s = 0.0 if self.mode is ClockMode.LOCKSTEP else self.get_clock().now().nanoseconds * 1e-9
 
-        control = MutuallyExclusiveCallbackGroup()
-        solve = MutuallyExclusiveCallbackGroup()
         self.cmd_pub = self.create_publisher(WrenchStamped, section["cmd_topic"], qos.CMD_WRENCH)
         self.path_pub = self.create_publisher(Path, section["path_topic"], qos.PREDICTED_PATH)
         self.target_pub = self.create_publisher(PointStamped, section["target_topic"], qos.PREDICTED_PATH)
         self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", qos.DIAGNOSTICS)
-        odom_group = solve if self.mode is ClockMode.LOCKSTEP else control
+        self.create_subscription(Odometry, section["odom_topic"], self._on_odom, qos.ODOM)
         self.create_subscription(
-            Odometry, section["odom_topic"], self._on_odom, qos.ODOM, callback_group=odom_group
+            PoseArray, section["waypoints_topic"], self._on_waypoints, qos.WAYPOINTS_SUBSCRIPTION
         )
-        self.create_subscription(
-            PoseArray,
-            section["waypoints_topic"],
-            self._on_waypoints,
-            qos.WAYPOINTS_SUBSCRIPTION,
-            callback_group=control,
-        )
+        self._cycle_due = threading.Event()
+        self._solver_thread: threading.Thread | None = None
+        self.crashed: BaseException | None = None  # an unexpected error in the solver thread
         if self.mode is ClockMode.REALTIME:
-            self.create_timer(1.0 / section["control_rate_hz"], self._on_control_tick, callback_group=control)
-            self.create_timer(cfg.mpc.cycle_period_s, self._on_cycle_tick, callback_group=solve)
+            self.create_timer(1.0 / section["control_rate_hz"], self._on_control_tick)
+            self.create_timer(cfg.mpc.cycle_period_s, self._cycle_due.set)
+            self._solver_thread = threading.Thread(target=self._solve_loop, name="vhmpc_solver", daemon=True)
+            self._solver_thread.start()
         mpc = cfg.mpc
         self.get_logger().info(
             f"planner node up: {self.mode.value} clock, {mpc.horizon_mode} horizon, N={mpc.nodes_per_phase}, "
@@ -339,7 +339,12 @@ class PlannerNode(Node):
             return  # nothing to control before the first odometry
         wall = time.monotonic()
         if self._last_tick_wall_s is not None:
-            self._tick_gap_max_s = max(self._tick_gap_max_s, wall - self._last_tick_wall_s)
+            gap = wall - self._last_tick_wall_s
+            self._tick_gap_max_s = max(self._tick_gap_max_s, gap)
+            if gap > SETPOINT_GAP_WARN_S:
+                self.get_logger().warn(
+                    f"setpoint stream stalled for {gap * 1e3:.0f} ms", throttle_duration_sec=1.0
+                )
         self._last_tick_wall_s = wall
         now = self._now_s()
         x = None if self._odom_problem(now) else self._latest.x
@@ -363,9 +368,19 @@ class PlannerNode(Node):
         self._last_answer = (t_s, u)
 
     # ---- MPC cycle
-    def _on_cycle_tick(self) -> None:
-        """Realtime: one MPC cycle."""
-        self._cycle(self._now_s())
+    def _solve_loop(self) -> None:
+        """Realtime: run an MPC cycle each time the cycle timer fires, off the executor's thread."""
+        while not self._closing:
+            if not self._cycle_due.wait(timeout=0.5):
+                continue
+            self._cycle_due.clear()
+            try:
+                self._cycle(self._now_s())
+            except Exception as exc:  # noqa: BLE001 - a bug: stop the node (the plant's failsafe takes over)
+                self.crashed = exc
+                self.get_logger().fatal(f"MPC cycle failed, shutting down: {exc!r}")
+                self.context.try_shutdown()
+                return
 
     def _expected_latency_s(self, first: bool) -> float:
         times = self._first_solve_times if first else self._solve_times
@@ -531,6 +546,9 @@ class PlannerNode(Node):
     def close(self) -> None:
         """Stop publishing and wait (bounded) for a running MPC cycle before the node is destroyed."""
         self._closing = True
+        self._cycle_due.set()
+        if self._solver_thread is not None:
+            self._solver_thread.join(timeout=SHUTDOWN_WAIT_S)
         if self._busy.acquire(timeout=SHUTDOWN_WAIT_S):
             self._busy.release()
 
@@ -543,13 +561,9 @@ def main(args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 0
     node = None
-    executor: Executor | None = None
+    executor = SingleThreadedExecutor()  # realtime solves run in the node's own solver thread
     try:
         node = PlannerNode()
-        # Realtime: the solve and the setpoint stream run in parallel threads. Lockstep: the
-        # solve happens inside the step's answer while simulated time stands still, so one
-        # thread does, and the per-step overhead of the thread pool is saved.
-        executor = SingleThreadedExecutor() if node.mode is ClockMode.LOCKSTEP else MultiThreadedExecutor(3)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -563,12 +577,11 @@ def main(args: list[str] | None = None) -> int:
     finally:
         if node is not None:
             node.close()
-        if executor is not None:
-            executor.shutdown(timeout_sec=SHUTDOWN_WAIT_S)
+        executor.shutdown(timeout_sec=SHUTDOWN_WAIT_S)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return 1 if node is not None and node.crashed is not None else 0
 
 
 if __name__ == "__main__":
