@@ -97,3 +97,26 @@ def test_sigint_stops_each_node_cleanly_mid_flight(procs: ProcessGroup, ros_node
     for name in ("planner", "plant"):
         assert not procs[name].escalated, procs.report()
         assert "Traceback" not in procs[name].output(), procs.report()
+
+
+def test_setpoints_keep_their_rate_while_the_optimizer_runs(procs: ProcessGroup, ros_node: ProbeNode) -> None:
+    slow = ["-p", "mpc.nodes_per_phase:=30", "-p", "mpc.solve_budget_s:=0.0"]  # solves of up to seconds
+    start_nodes(procs, clock=REALTIME, planner_args=slow)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(THESIS)
+    procs.wait_for(
+        lambda: (s := rec.status(1)) is not None and int(s["cycle"]) >= 8,
+        120.0,
+        what="eight MPC cycles",
+        spin=ros_node,
+    )
+
+    flying = [v for _, _, v in rec.planner if v.get("mission_id") == "1" and v["status"] != "none"]
+    solve_ms = np.array([float(v["solve_ms"]) for v in flying])
+    start = float(flying[0]["time_s"])
+    stamps = np.array([t for t, _ in rec.commands if t >= start])
+    gap_s = float(np.max(np.diff(stamps)))
+    assert np.max(solve_ms) > 300.0, solve_ms  # the first, cold solves at N = 30 take long
+    assert gap_s < 0.1, f"setpoints waited {gap_s * 1e3:.0f} ms (solves {np.round(solve_ms)} ms)"
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
