@@ -60,12 +60,11 @@ from vhmpc_ros.node_common import (
     choice_guard,
     declare_model_parameters,
     declare_specified,
-    load_node_config,
     publish_if_up,
     quiet_sigint,
     unflatten,
 )
-from vhmpc_ros.params import NX, ConfigError
+from vhmpc_ros.params import NX, ConfigError, load_config
 
 DIAGNOSTIC_NAME = "plant: simulation"
 MAX_CATCH_UP_STEPS = 25  # a late timer integrates at most this many steps at once (0.25 s)
@@ -77,7 +76,7 @@ class PlantNode(Node):
 
     def __init__(self) -> None:
         super().__init__("plant")
-        base = load_node_config()
+        base = load_config()
         cfg = declare_model_parameters(self, base, with_mpc=False)
         section = declare_specified(self, "", base.plant, PLANT_SPECS)
         self.add_on_set_parameters_callback(choice_guard(PLANT_SPECS))

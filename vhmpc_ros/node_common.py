@@ -23,7 +23,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from vhmpc_ros.params import Config, ConfigError, load_config, validate
+from vhmpc_ros.params import Config, ConfigError, validate
 
 
 class ClockMode(enum.Enum):
@@ -241,11 +241,6 @@ def declare_model_parameters(node: Node, cfg: Config, with_mpc: bool) -> Config:
     cfg = dataclasses.replace(cfg, **replaced)
     validate(cfg)
     return cfg
-
-
-def load_node_config() -> Config:
-    """Return the default config the node's parameter defaults come from."""
-    return load_config()
 
 
 def choice_guard(specs: Mapping[str, ParamSpec]) -> Callable[[list[Parameter]], SetParametersResult]:

@@ -70,11 +70,10 @@ from vhmpc_ros.node_common import (
     choice_guard,
     declare_model_parameters,
     declare_specified,
-    load_node_config,
     publish_if_up,
     quiet_sigint,
 )
-from vhmpc_ros.params import NX, Config, ConfigError, Mission
+from vhmpc_ros.params import NX, Config, ConfigError, Mission, load_config
 
 MPC_STATUS = "planner: mpc"
 WAYPOINTS_STATUS = "planner: waypoints"
@@ -158,13 +157,12 @@ def brake_state(x: np.ndarray) -> np.ndarray:
     return ref
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Measurement:
-    """The latest valid odometry: controller time [s], state, and the node's wall time of receipt."""
+    """The latest valid odometry: controller time [s] and state."""
 
     t_s: float
     x: np.ndarray
-    wall_s: float
 
 
 class PlannerNode(Node):
@@ -172,7 +170,7 @@ class PlannerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("planner")
-        base = load_node_config()
+        base = load_config()
         cfg = declare_model_parameters(self, base, with_mpc=True)
         section = declare_specified(self, "", base.planner, PLANNER_SPECS)
         self.add_on_set_parameters_callback(
@@ -265,7 +263,7 @@ class PlannerNode(Node):
             return
         self._odom_error = None
         if previous is None or t_s > previous.t_s + STAMP_EPS_S:  # not a repeat or out of order
-            self._latest = Measurement(t_s, x, time.monotonic())
+            self._latest = Measurement(t_s, x)
             self._observations.append((t_s, x))
         if self.mode is ClockMode.LOCKSTEP:
             self._on_step(t_s, x)
@@ -291,8 +289,9 @@ class PlannerNode(Node):
             status = diagnostics_from_report(WAYPOINTS_STATUS, DiagnosticLevel.ERROR, reason, values, stamp)
             self._publish(self.diag_pub, status)
             return
-        seq = self.mission_id + 1 if self._pending is None else self._pending[1] + 1
-        self._pending = (mission, seq)
+        with self._lock:  # the solver thread takes the pending mission
+            seq = self.mission_id + 1 if self._pending is None else self._pending[1] + 1
+            self._pending = (mission, seq)
         n = mission.waypoints_m.reshape(-1, 3).shape[0]
         final = np.round(mission.final_position_m, 3).tolist()
         self.get_logger().info(f"mission {seq} received: {n} waypoints, final rest point {final} m")
@@ -427,8 +426,8 @@ class PlannerNode(Node):
 
     def _start_mission(self, now_s: float) -> tuple[CycleReport, float]:
         """Build the new mission's controller while the old one flies, solve once, then swap."""
-        mission, seq = self._pending
-        self._pending = None
+        with self._lock:
+            (mission, seq), self._pending = self._pending, None
         new = VhMpc(self.cfg, mission)
         start = time.perf_counter()
         new.prepare()
