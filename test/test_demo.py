@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,15 @@ import pytest
 from ros_harness import ProcessGroup, executable
 from test_sim_cli import SIM_FIELDS
 from vhmpc_ros.commands import demo as demo_cmd
-from vhmpc_ros.demo import DemoOptions, cycle_report, disturbance_choice, lease_domain, node_arguments
+from vhmpc_ros.demo import (
+    DemoOptions,
+    adopt_environment,
+    child_environment,
+    cycle_report,
+    disturbance_choice,
+    lease_domain,
+    node_arguments,
+)
 from vhmpc_ros.params import load_config
 
 CFG = load_config()
@@ -125,6 +134,25 @@ def test_cycle_reports_are_read_back_from_diagnostics_values() -> None:
     failed = cycle_report({**values, "status": "time_limit", "source": "previous_plan", "cost_J": "nan",
                            "fallback": "true"}, 0.0)  # fmt: skip
     assert failed.fallback and math.isnan(failed.cost)
+
+
+def test_the_node_environment_is_isolated(monkeypatch: pytest.MonkeyPatch) -> None:
+    base = {
+        "_ROS_WHEELS_BOOTSTRAP_COMPLETE": "1",
+        "ROS_LOCALHOST_ONLY": "1",
+        "ROS_STATIC_PEERS": "x",
+        "HOME": "/h",
+    }
+
+    env = child_environment(42, Path("/tmp/logs"), base)
+
+    assert env == {"HOME": "/h", "ROS_DOMAIN_ID": "42", "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+                   "ROS_LOG_DIR": "/tmp/logs", "PYTHONUNBUFFERED": "1"}  # fmt: skip
+    for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR", "ROS_STATIC_PEERS"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("ROS_STATIC_PEERS", "somewhere")
+    adopt_environment(env)
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and "ROS_STATIC_PEERS" not in os.environ
 
 
 def test_domain_leases_are_exclusive(tmp_path: Path) -> None:

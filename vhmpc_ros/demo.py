@@ -111,6 +111,14 @@ def child_environment(domain_id: int, log_dir: Path, base: dict[str, str] | None
     return env
 
 
+def adopt_environment(env: dict[str, str]) -> None:
+    """Give this process the ROS settings of the children (before its own ``rclpy.init``)."""
+    for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR"):
+        os.environ[name] = env[name]
+    for name in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS"):
+        os.environ.pop(name, None)
+
+
 def node_executable(name: str) -> list[str]:
     """Return the command of a node executable: the console script beside Python, else its module."""
     script = Path(sys.executable).parent / name
@@ -432,6 +440,7 @@ def run_demo(
         bound, profile = disturbance_choice(options, cfg)
         mode = "lockstep" if options.lockstep else "realtime"
         say(f"vhmpc demo: {mode} clock, disturbance {profile} W = {bound:g}, ROS_DOMAIN_ID {lease.domain_id}")
+        adopt_environment(env)  # the watcher node in this process: same domain, localhost only
         watcher = Watcher(lease.domain_id, cfg, mission)
         nodes = [start_node(name, options, cfg, env, out_dir) for name in ("plant", "planner")]
         _wait(watcher, nodes, options.startup_timeout_s, "the plant and planner to come up", lambda: (
