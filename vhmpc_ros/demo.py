@@ -21,6 +21,7 @@ import dataclasses
 import fcntl
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -485,10 +486,7 @@ def run_demo(
         if watcher is not None:
             watcher.close()
         lease.release()
-        with contextlib.suppress(OSError):
-            for path in ros_log_dir.rglob("*"):
-                if path.is_file():
-                    path.unlink()
+        shutil.rmtree(ros_log_dir, ignore_errors=True)
     return _record(flight, watcher, codes, cfg, mission, options, timed_out, time.perf_counter() - wall_start)
 
 
