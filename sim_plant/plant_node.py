@@ -92,6 +92,7 @@ class PlantNode(Node):
 
         self.failsafe_active = False
         self.failsafe_engagements = 0
+        self.setpoint_losses = 0  # engagements after setpoints had arrived (not the wait for the first)
         self.failsafe_reason = ""
         self._hold = self.plant.state
         self._target: np.ndarray | None = None
@@ -208,6 +209,7 @@ class PlantNode(Node):
         self.failsafe_reason = reason if active else ""
         if active:
             self.failsafe_engagements += 1
+            self.setpoint_losses += int(self._setpoint_wall_s is not None)
             x = self.plant.state
             self._hold = np.zeros(NX)
             self._hold[0:3] = x[0:3]
@@ -321,6 +323,7 @@ class PlantNode(Node):
             "sim_time_s": self.plant.time_s,
             "failsafe_active": self.failsafe_active,
             "failsafe_engagements": self.failsafe_engagements,
+            "setpoint_losses": self.setpoint_losses,
             "setpoints_received": self.setpoints_received,
             "rejected_setpoints": self.rejected_setpoints,
             "saturated_setpoints": self.saturated_setpoints,

@@ -68,6 +68,7 @@ def test_demo_flies_the_thesis_mission_in_lockstep_and_writes_its_summary(
     assert summary["disturbance"] == {"bound": 0.5, "profile": "random", "seed": 3}
     assert summary["exit_codes"] == {"plant": 0, "planner": 0}
     assert summary["diagnostics_missed"] == 0
+    assert summary["plant_setpoint_losses"] == 0
     for name in summary["figures"]:
         assert (out / name).stat().st_size > 10_000
     assert (out / "planner.log").read_text().count("mission 1 complete") == 1
@@ -174,7 +175,7 @@ def test_summary_table_and_strict_json() -> None:
         "flight_time_s": float("nan"), "cycles": 3, "deadline_misses": 0, "fallbacks": 1,
         "solver_failures": 1,
         "solve_ms": {"median": 30.0, "p95": 40.0, "p99": 41.0, "max": 42.0}, "max_disturbance_norm": 0.0,
-        "clock_mode": "realtime", "plant_failsafe_engagements": 0, "exit_codes": {"plant": 0, "planner": 0},
+        "clock_mode": "realtime", "plant_setpoint_losses": 0, "exit_codes": {"plant": 0, "planner": 0},
         "cost_history": [1.0, float("inf")], "extra": np.float64(2.0).item(),
     })  # fmt: skip
 

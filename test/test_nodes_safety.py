@@ -48,6 +48,7 @@ def test_setpoint_loss_engages_the_failsafe_within_its_timeout(
     # The plant's stamp is its simulated time, up to two 10 ms steps behind the wall clock.
     assert SETPOINT_TIMEOUT_S - 0.02 <= stamp - last_setpoint_s <= SETPOINT_TIMEOUT_S + 0.1
     assert values["failsafe_engagements"] == "2"  # the first one: before the planner's first setpoint
+    assert values["setpoint_losses"] == "1"
     hold = np.array([x for t, x in rec.odom if t >= stamp])
     assert np.max(np.abs(hold[:, 2] - hold[0, 2])) < 0.2  # holds its altitude: does not fall
     assert np.linalg.norm(hold[-1, 3:6]) < 0.1

@@ -401,7 +401,7 @@ class Flight:
             target = f"{name} ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f})"
             dist = float(np.linalg.norm(x[0:3] - p))
         horizon = solve = "-"
-        if report is not None:
+        if report is not None and report.get("status", "none") != "none":
             horizon = f"{_number(report, 'horizon_T_s'):.2f} s"
             solve = f"{_number(report, 'solve_ms'):.0f} ms"
         return f"t = {t - self.t0_s:6.2f} s  {target:34s} distance {dist:7.2f} m  T* {horizon}  solve {solve}"
@@ -561,14 +561,18 @@ def _record(
         "diagnostics_missed": _missing(cycles_seen),
         "odom_fallbacks": int(_number(last, "odom_fallbacks")) if last else 0,
         "setpoint_gap_max_ms": max((_number(v, "setpoint_gap_max_ms") for v in mission_diags), default=0.0),
-        "plant_failsafe_engagements": int(_number(watcher.plant, "failsafe_engagements"))
-        if watcher.plant
-        else 0,
+        "plant_failsafe_engagements": _plant_count(watcher, "failsafe_engagements"),
+        "plant_setpoint_losses": _plant_count(watcher, "setpoint_losses"),
         "plant_saturated_setpoints": int(_number(watcher.plant, "saturated_setpoints"))
         if watcher.plant
         else 0,
     }
     return DemoRecord(result, codes, extra)
+
+
+def _plant_count(watcher: Watcher, key: str) -> int:
+    """Return a counter of the plant's latest diagnostics (0 if none was heard)."""
+    return int(_number(watcher.plant, key)) if watcher.plant else 0
 
 
 def _missing(cycles: list[int]) -> int:

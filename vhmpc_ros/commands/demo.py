@@ -90,8 +90,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"solves: {summary['cycles']}, median {ms['median']:.1f} ms, p95 {ms['p95']:.1f}, "
         f"p99 {ms['p99']:.1f}, max {ms['max']:.1f}; deadline misses {summary['deadline_misses']}, "
         f"fallbacks {summary['fallbacks']}, solver failures {summary['solver_failures']}",
-        f"max ||w|| {summary['max_disturbance_norm']:.3f}, plant failsafe engagements "
-        f"{summary['plant_failsafe_engagements']}, node exit codes {summary['exit_codes']}",
+        f"max ||w|| {summary['max_disturbance_norm']:.3f}, setpoint losses at the plant "
+        f"{summary['plant_setpoint_losses']}, node exit codes {summary['exit_codes']}",
     ]
     return "\n".join(lines)
 
