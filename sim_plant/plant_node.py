@@ -215,7 +215,8 @@ class PlantNode(Node):
             self._hold[0:3] = x[0:3]
             self._hold[8] = x[8]
             p = np.round(x[0:3], 2).tolist()
-            self.get_logger().error(f"failsafe engaged: {reason}; level hover at {p} m")
+            log = self.get_logger().error if self._setpoint_wall_s is not None else self.get_logger().info
+            log(f"failsafe engaged: {reason}; level hover at {p} m")
         else:
             self.get_logger().info(f"failsafe released: {reason}")
         self._publish_diagnostics()
