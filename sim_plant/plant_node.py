@@ -215,8 +215,11 @@ class PlantNode(Node):
             self._hold[0:3] = x[0:3]
             self._hold[8] = x[8]
             p = np.round(x[0:3], 2).tolist()
-            log = self.get_logger().error if self._setpoint_wall_s is not None else self.get_logger().info
-            log(f"failsafe engaged: {reason}; level hover at {p} m")
+            text = f"failsafe engaged: {reason}; level hover at {p} m"
+            if self._setpoint_wall_s is None:
+                self.get_logger().info(text)  # waiting for the first setpoint
+            else:
+                self.get_logger().error(text)  # rclpy wants one severity per call site
         else:
             self.get_logger().info(f"failsafe released: {reason}")
         self._publish_diagnostics()
