@@ -156,6 +156,36 @@ def test_solver_failure_falls_back_to_previous_plan_then_hover(monkeypatch):
     assert ctrl.command(0.5, x) == pytest.approx([cfg.vehicle.hover_thrust_n, 0, 0, 0])
 
 
+def test_limited_iterate_is_flown_instead_of_hovering_once_the_plan_is_too_old(monkeypatch):
+    cfg = deterministic_config(plan_max_age_s=0.25)
+    mission = Mission(np.zeros((0, 3)), np.array([3.0, 0.0, 2.0]))
+    ctrl = VhMpc(cfg, mission)
+    x = np.zeros(12)
+    ok = ctrl.cycle(0.0, x)
+    assert ok.source is CommandSource.SOLVED
+    limit = ctrl.profile.rescue_violation
+    assert limit > ctrl.profile.early_stop_violation
+    defect = {"value": 0.5 * (limit + ctrl.profile.early_stop_violation)}
+
+    def _timed_out(self, x0, *_args, t0_s=0.0, **_kwargs):
+        traj = ok_plan.shifted(t0_s)
+        return OcpSolution(
+            SolveStatus.TIME_LIMIT, "Maximum_WallTime_Exceeded", traj, 1.0, 9, 0.03,
+            constraint_violation=defect["value"],
+        )  # fmt: skip
+
+    ok_plan = ctrl.plan
+    monkeypatch.setattr(WaypointOcp, "solve", _timed_out)
+    sources = [ctrl.cycle(0.1 * k, x).source for k in range(1, 4)]
+    # Too rough to replace a young plan, flown once the alternative is a hover.
+    assert sources == [CommandSource.PREVIOUS_PLAN] * 2 + [CommandSource.SOLVED]
+    assert ctrl.plan_time_s == pytest.approx(0.3)
+    # An iterate beyond the rescue limit is not flown: previous plan, then hover.
+    defect["value"] = 2.0 * limit
+    sources = [ctrl.cycle(0.3 + 0.1 * k, x).source for k in range(1, 5)]
+    assert sources == [CommandSource.PREVIOUS_PLAN] * 2 + [CommandSource.HOVER] * 2
+
+
 def test_non_finite_state_yields_no_plan_and_a_finite_command():
     cfg = deterministic_config()
     ctrl = VhMpc(cfg, Mission(np.zeros((0, 3)), np.array([1.0, 0.0, 1.0])))

@@ -54,10 +54,15 @@ class SolverProfile:
     cold_tol: float = 1e-8  # the first solve of a mission (no previous plan)
     max_iter: int = 200
     cold_max_iter: int = 3000
-    use_budget: bool = True  # IPOPT wall-time limit cfg.mpc.solve_budget_s on warm solves
+    use_budget: bool = True  # wall-time limits: cfg.mpc.solve_budget_s warm, cold_budget_fraction cold
     early_stop_violation: float = 0.0  # >0: an iteration/time-limited iterate this feasible is used
     warm_after_failure: bool = False  # keep warm-starting from the plan still flown after a failure
     cold_options: tuple = ()  # IPOPT options of the cold start only
+    # Wall-time limit of a cold solve as a fraction of cfg.mpc.cycle_period_s (0: none).
+    cold_budget_fraction: float = 0.0
+    # >0: when the plan in use is too old to fly on, an iteration/time-limited iterate
+    # this feasible becomes the plan instead of a hover fallback and a cold restart.
+    rescue_violation: float = 0.0
     extra_options: tuple = ()  # further IPOPT options
 
 
@@ -75,6 +80,10 @@ FAST_PROFILE = SolverProfile(
     cold_max_iter=100,
     early_stop_violation=1e-2,
     warm_after_failure=True,
+    # A cold solve (first of a mission, restart after a hover) stops at 80 ms; flying
+    # a rougher iterate rather than hovering avoids most restarts (0.6: longer flights).
+    cold_budget_fraction=0.8,
+    rescue_violation=1.0,
 )
 REFERENCE_PROFILE = SolverProfile(tol=1e-8, acceptable_tol=1e-8, max_iter=3000, use_budget=False)
 
@@ -209,8 +218,11 @@ class VhMpc:
         if ocp is None:
             prof = self.profile
             fixed = self.mpc.fixed_horizon_s if self.mpc.horizon_mode == "fixed" else None
-            use_budget = warm and prof.use_budget and self.mpc.solve_budget_s > 0
-            budget = self.mpc.solve_budget_s if use_budget else None
+            budget = None
+            if prof.use_budget and warm and self.mpc.solve_budget_s > 0:
+                budget = self.mpc.solve_budget_s
+            elif prof.use_budget and not warm and prof.cold_budget_fraction > 0:
+                budget = prof.cold_budget_fraction * self.mpc.cycle_period_s
             later = prof.nodes_later_phases
             if later is not None:
                 later = min(later, self.mpc.nodes_per_phase)
@@ -334,7 +346,9 @@ class VhMpc:
         mult = self._warm_multipliers(ocp, key) if guess is not None else None
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
         elapsed = time.perf_counter() - start
-        if not self._usable(sol):
+        # With no plan left to fly, a rougher iterate beats a hover and a cold restart.
+        usable = self._usable(sol) or (not self._plan_young(t_s) and self._rescuable(sol))
+        if not usable:
             self.solver_failures += 1
             report = self._fallback(t_s, sol, elapsed, sol.iterations, f"solver: {sol.solver_status}")
             # The plan still flown stays the warm start (shifted further next cycle).
@@ -378,12 +392,29 @@ class VhMpc:
         limit = self.profile.early_stop_violation
         return early and limit > 0 and np.isfinite(sol.cost) and sol.constraint_violation <= limit
 
+    def _plan_young(self, t_s: float) -> bool:
+        """Return True while the plan in use may still be flown after a failed solve."""
+        if self.plan is None:
+            return False
+        return (t_s - self.plan_time_s) <= self.mpc.plan_max_age_s and t_s < self.plan.end_time_s
+
+    def _rescuable(self, sol: OcpSolution) -> bool:
+        """Return True when a limited iterate may be flown because the alternative is hovering."""
+        limit = self.profile.rescue_violation
+        return (
+            limit > 0
+            and sol.trajectory is not None
+            and sol.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.TIME_LIMIT)
+            and np.isfinite(sol.cost)
+            and bool(np.all(np.isfinite(sol.trajectory.states)))
+            and sol.constraint_violation <= limit
+        )
+
     def _fallback(
         self, t_s: float, sol: OcpSolution | None, elapsed: float, iterations: int, why: str
     ) -> CycleReport:
         self.fallbacks += 1
-        young = self.plan is not None and (t_s - self.plan_time_s) <= self.mpc.plan_max_age_s
-        if young and t_s < self.plan.end_time_s:
+        if self._plan_young(t_s):
             self.source = CommandSource.PREVIOUS_PLAN
         else:
             self.source = CommandSource.HOVER
