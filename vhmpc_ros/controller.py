@@ -219,9 +219,12 @@ class VhMpc:
             prof = self.profile
             fixed = self.mpc.fixed_horizon_s if self.mpc.horizon_mode == "fixed" else None
             budget = None
-            if prof.use_budget and warm and self.mpc.solve_budget_s > 0:
+            # mpc.solve_budget_s = 0 turns every wall-time limit off, cold solves' too, so
+            # that results do not depend on machine load (tests, experiments, --budget-s 0).
+            budgets_on = prof.use_budget and self.mpc.solve_budget_s > 0
+            if budgets_on and warm:
                 budget = self.mpc.solve_budget_s
-            elif prof.use_budget and not warm and prof.cold_budget_fraction > 0:
+            elif budgets_on and prof.cold_budget_fraction > 0:
                 budget = prof.cold_budget_fraction * self.mpc.cycle_period_s
             later = prof.nodes_later_phases
             if later is not None:
