@@ -374,7 +374,7 @@ class ProcessGroup:
         """Stop process ``name`` by its process group; return its exit code."""
         return self._procs[name].stop(sigint_timeout=sigint_timeout)
 
-    def stop_all(self, sigint_timeout: float = 10.0) -> dict[str, int]:
+    def stop_all(self, sigint_timeout: float = 20.0) -> dict[str, int]:
         """Stop every process (SIGINT to all groups at once, then escalate); return ``{name: code}``."""
         for proc in self._procs.values():
             proc.interrupt()

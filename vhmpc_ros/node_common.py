@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import faulthandler
 import math
 import signal
 import threading
@@ -272,6 +273,15 @@ def quiet_sigint() -> threading.Event:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
     return stop
+
+
+def dump_stacks_on_sigterm() -> None:
+    """On SIGTERM, print every thread's stack to stderr before rclpy's handler runs.
+
+    SIGINT stops a healthy node; a SIGTERM only arrives when it did not (the test
+    harness and ``vhmpc demo`` escalate), and the stacks then say where it hung.
+    """
+    faulthandler.register(signal.SIGTERM, all_threads=True, chain=True)
 
 
 def publish_if_up(node: Node, publisher: Any, msg: Any) -> bool:

@@ -70,6 +70,7 @@ from vhmpc_ros.node_common import (
     choice_guard,
     declare_model_parameters,
     declare_specified,
+    dump_stacks_on_sigterm,
     publish_if_up,
     quiet_sigint,
 )
@@ -556,6 +557,7 @@ def main(args: list[str] | None = None) -> int:
     """Run the planner node until shutdown (SIGINT exits cleanly with code 0)."""
     stop = quiet_sigint()
     rclpy.init(args=args)
+    dump_stacks_on_sigterm()
     if stop.is_set():  # interrupted before rclpy's handler was in place
         rclpy.try_shutdown()
         return 0
