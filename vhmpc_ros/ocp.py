@@ -94,7 +94,6 @@ class OcpSettings:
     max_wall_time_s: float | None = None  # IPOPT wall-time limit per solve
     torque_regularization: float = 0.0  # weight of (T/2) sum w_i ||tau_i / tau_max||^2
     extra_options: tuple = ()  # further (name, value) solver options
-    solver: str = "ipopt"  # "ipopt" (interior point) or "sqp" (SQP with an active-set QP)
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_phases <= 50:
@@ -207,31 +206,8 @@ class WaypointOcp:
                 }
             )
         opts.update(dict(s.extra_options))  # last: they may override the warm-start values
-        if s.solver == "sqp":
-            sqp_opts = {
-                "print_time": False,
-                "print_header": False,
-                "print_iteration": False,
-                "print_status": False,
-                "max_iter": s.max_iter,
-                "tol_pr": s.tol,
-                "tol_du": s.tol,
-                "error_on_fail": False,
-                "qpsol": "qrqp",
-                "qpsol_options": {
-                    "print_iter": False,
-                    "print_header": False,
-                    "print_info": False,
-                    "error_on_fail": False,
-                },
-            }
-            sqp_opts.update(dict(s.extra_options))
-            self._solver = ca.nlpsol("vhmpc_ocp", "sqpmethod", nlp, sqp_opts)
-        else:
-            self._solver = ca.nlpsol("vhmpc_ocp", "ipopt", nlp, opts)
+        self._solver = ca.nlpsol("vhmpc_ocp", "ipopt", nlp, opts)
         self._n_g = int(nlp["g"].shape[0])
-        # Hamiltonian pieces for the covector mapping (evaluated after a solve).
-        self._f_num = self._f
 
     # ---- bounds
     def bounds(
@@ -476,7 +452,7 @@ class WaypointOcp:
         k_ph, n1 = traj.states.shape[0], traj.states.shape[1]
         xs = traj.states.reshape(-1, NX).T
         us = traj.controls.reshape(-1, NU).T
-        fx = np.asarray(self._f_num(xs, us)).T.reshape(k_ph, n1, NX)
+        fx = np.asarray(self._f(xs, us)).T.reshape(k_ph, n1, NX)
         unorm = np.sqrt(np.sum(traj.controls**2, axis=2) + NORM_SMOOTHING**2)
         running = 1.0 + gamma * unorm
         reg = self.settings.torque_regularization
