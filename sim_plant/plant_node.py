@@ -31,12 +31,10 @@ import dataclasses
 import time
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -60,9 +58,8 @@ from vhmpc_ros.node_common import (
     choice_guard,
     declare_model_parameters,
     declare_specified,
-    dump_stacks_on_sigterm,
     publish_if_up,
-    quiet_sigint,
+    run_node,
     unflatten,
 )
 from vhmpc_ros.params import NX, ConfigError, load_config
@@ -356,29 +353,7 @@ def _position(value: list[float], name: str) -> np.ndarray:
 
 def main(args: list[str] | None = None) -> int:
     """Run the plant node until shutdown (SIGINT exits cleanly with code 0)."""
-    stop = quiet_sigint()
-    rclpy.init(args=args)
-    dump_stacks_on_sigterm()
-    if stop.is_set():  # interrupted before rclpy's handler was in place
-        rclpy.try_shutdown()
-        return 0
-    node = None
-    try:
-        node = PlantNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ConfigError as exc:
-        rclpy.logging.get_logger("plant").fatal(f"bad parameters: {exc}")
-        return 2
-    except Exception:
-        if not stop.is_set():
-            raise  # an error of its own, not one of a callback cut short by the shutdown
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("plant", PlantNode, args)
 
 
 if __name__ == "__main__":

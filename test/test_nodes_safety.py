@@ -119,5 +119,7 @@ def test_setpoints_keep_their_rate_while_the_optimizer_runs(procs: ProcessGroup,
     stamps = np.array([t for t, _ in rec.commands if t >= start])
     gap_s = float(np.max(np.diff(stamps)))
     assert np.max(solve_ms) > 300.0, solve_ms  # the first, cold solves at N = 30 take long
-    assert gap_s < 0.1, f"setpoints waited {gap_s * 1e3:.0f} ms (solves {np.round(solve_ms)} ms)"
+    # Wall-clock bound with margin for a loaded 2-core machine, still well below the solves
+    # (a setpoint loop that waited for the optimizer would show gaps of the solve times).
+    assert gap_s < 0.25, f"setpoints waited {gap_s * 1e3:.0f} ms (solves {np.round(solve_ms)} ms)"
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()

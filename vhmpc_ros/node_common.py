@@ -284,6 +284,48 @@ def dump_stacks_on_sigterm() -> None:
     faulthandler.register(signal.SIGTERM, all_threads=True, chain=True)
 
 
+def run_node(
+    name: str, build: Callable[[], Node], args: list[str] | None, shutdown_wait_s: float = 5.0
+) -> int:
+    """Spin the node ``build()`` makes until shutdown; return the process exit status.
+
+    0 after SIGINT, 2 on bad parameters (ConfigError), 1 when the node set its
+    ``crashed`` attribute. A node's ``close()``, if it has one, runs before it is
+    destroyed, with the executor still there for a bounded wait.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    stop = quiet_sigint()
+    rclpy.init(args=args)
+    dump_stacks_on_sigterm()
+    if stop.is_set():  # interrupted before rclpy's handler was in place
+        rclpy.try_shutdown()
+        return 0
+    node = None
+    executor = SingleThreadedExecutor()
+    try:
+        node = build()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ConfigError as exc:
+        rclpy.logging.get_logger(name).fatal(f"bad parameters: {exc}")
+        return 2
+    except Exception:
+        if not stop.is_set():
+            raise  # an error of its own, not one of a callback cut short by the shutdown
+    finally:
+        if node is not None and hasattr(node, "close"):
+            node.close()
+        executor.shutdown(timeout_sec=shutdown_wait_s)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 1 if getattr(node, "crashed", None) is not None else 0
+
+
 def publish_if_up(node: Node, publisher: Any, msg: Any) -> bool:
     """Publish unless the node's context is shutting down; return whether it was published.
 

@@ -41,11 +41,9 @@ import time
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseArray, WrenchStamped
 from nav_msgs.msg import Odometry, Path
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from msg_adapters import (
@@ -70,11 +68,10 @@ from vhmpc_ros.node_common import (
     choice_guard,
     declare_model_parameters,
     declare_specified,
-    dump_stacks_on_sigterm,
     publish_if_up,
-    quiet_sigint,
+    run_node,
 )
-from vhmpc_ros.params import NX, Config, ConfigError, Mission, load_config
+from vhmpc_ros.params import NX, Config, Mission, load_config
 
 MPC_STATUS = "planner: mpc"
 WAYPOINTS_STATUS = "planner: waypoints"
@@ -555,34 +552,7 @@ class PlannerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the planner node until shutdown (SIGINT exits cleanly with code 0)."""
-    stop = quiet_sigint()
-    rclpy.init(args=args)
-    dump_stacks_on_sigterm()
-    if stop.is_set():  # interrupted before rclpy's handler was in place
-        rclpy.try_shutdown()
-        return 0
-    node = None
-    executor = SingleThreadedExecutor()  # realtime solves run in the node's own solver thread
-    try:
-        node = PlannerNode()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ConfigError as exc:
-        rclpy.logging.get_logger("planner").fatal(f"bad parameters: {exc}")
-        return 2
-    except Exception:
-        if not stop.is_set():
-            raise  # an error of its own, not one of a callback cut short by the shutdown
-    finally:
-        if node is not None:
-            node.close()
-        executor.shutdown(timeout_sec=SHUTDOWN_WAIT_S)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 1 if node is not None and node.crashed is not None else 0
+    return run_node("planner", PlannerNode, args, shutdown_wait_s=SHUTDOWN_WAIT_S)
 
 
 if __name__ == "__main__":
