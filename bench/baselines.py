@@ -25,7 +25,7 @@ import numpy as np
 from vhmpc_ros.controller import VhMpc
 from vhmpc_ros.lgl import lgl_diff_matrix, lgl_nodes, lgl_weights
 from vhmpc_ros.model import dynamics_casadi, hover_input
-from vhmpc_ros.ocp import _IPOPT_STATUS, NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus
+from vhmpc_ros.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, status_from_ipopt
 from vhmpc_ros.params import NU, NX, Config, Limits, VehicleParams
 from vhmpc_ros.trajectory import Trajectory
 
@@ -67,7 +67,7 @@ def _running_cost(u: ca.MX, gamma: float, torque_regularization: float, limits: 
 
 def _status(stats: dict) -> tuple[SolveStatus, str]:
     name = str(stats.get("return_status", "unknown"))
-    return _IPOPT_STATUS.get(name, SolveStatus.FAILED), name
+    return status_from_ipopt(name), name
 
 
 class NaiveOcp:

@@ -60,6 +60,11 @@ _IPOPT_STATUS = {
 }
 
 
+def status_from_ipopt(return_status: str) -> SolveStatus:
+    """Return the SolveStatus of an IPOPT ``return_status`` string (unknown ones: FAILED)."""
+    return _IPOPT_STATUS.get(return_status, SolveStatus.FAILED)
+
+
 @dataclasses.dataclass(frozen=True)
 class OcpSolution:
     """What one solve returned; the caller branches on ``status``."""
@@ -358,7 +363,7 @@ class WaypointOcp:
             )
         elapsed = time.perf_counter() - start
         solver_status = str(stats.get("return_status", "unknown"))
-        status = _IPOPT_STATUS.get(solver_status, SolveStatus.FAILED)
+        status = status_from_ipopt(solver_status)
         w = np.asarray(res["x"]).ravel()
         if not np.all(np.isfinite(w)):
             status = SolveStatus.FAILED
