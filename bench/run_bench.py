@@ -64,7 +64,8 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
     cfg = load_config()
     if method == "reference":
         cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, lookahead_phases=0))
-    runs, all_ms, all_iters, all_cpu = [], [], [], []
+    runs, all_ms, all_iters, all_cpu, cold_ms = [], [], [], [], []
+    steal0 = _steal_s()
     first_cycles_ms = []
     for bound, capped in RUNS[method]:
         if method in ("naive", "rockit"):
@@ -87,10 +88,11 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
             cfg, cfg.mission, disturbance=disturbance, max_time_s=max_time, controller=ctrl
         )
         summary = result.summary()
-        solve_ms = result.solve_times_ms()
+        solve_ms = result.solve_times_ms(cold=False)  # the cycles' solves
+        cold_ms.extend(result.solve_times_ms(cold=True).tolist())
         iters = [r.iterations for r in result.reports if r.status is not None and not r.fallback]
         all_ms.extend(solve_ms.tolist())
-        all_cpu.extend(cpu_ms)
+        all_cpu.extend(c for c, cold in cpu_ms if not cold)
         all_iters.extend(iters)
         if bound == 0.0:
             first_cycles_ms = solve_ms[:cycles].tolist()
@@ -101,8 +103,9 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
                 "seed": DISTURBANCE_SEED,
                 "capped_cycles": cycles if capped else None,
                 "cycles": summary["cycles"],
-                "solve_ms": summary["solve_ms"],
-                "solve_cpu_ms": _percentiles(np.asarray(cpu_ms)),
+                "solve_ms": summary["warm_solve_ms"],
+                "cold_solve_ms": summary["cold_solve_ms"],
+                "solve_cpu_ms": _percentiles(np.asarray([c for c, cold in cpu_ms if not cold])),
                 "iterations_median": summary["iterations_median"],
                 "deadline_misses": summary["deadline_misses"],
                 "success": summary["success"] if not capped else None,
@@ -117,29 +120,45 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
     capped_any = any(c for _, c in RUNS[method])
     nominal = runs[0]
     ms = np.asarray(all_ms)
+    every = np.concatenate([ms, np.asarray(cold_ms)])
     return {
         "solve_ms": _percentiles(ms),
+        # Cold solves run from straight lines with their own budget: a mission's first,
+        # as it starts (the vehicle at rest), and restarts after a long hover.
+        "cold_solve_ms": cold_ms,
+        "solve_ms_with_cold": _percentiles(every),
         "solve_cpu_ms": _percentiles(np.asarray(all_cpu)),
         "iterations_median": float(np.median(all_iters)) if all_iters else 0.0,
-        "deadline_misses": int(np.sum(ms > cfg.mpc.cycle_period_s * 1e3)),
+        "deadline_misses": int(np.sum(every > cfg.mpc.cycle_period_s * 1e3)),
         "success": None if capped_any else all(r["success"] for r in runs),
         "flight_time_s": nominal["flight_time_s"],
-        "solves": int(ms.size),
+        "solves": int(every.size),
         f"solve_ms_first_{cycles}_cycles_w0": _percentiles(np.asarray(first_cycles_ms)),
+        # CPU time the hypervisor gave to other guests while this method ran (both cores).
+        "cpu_steal_s": _steal_s() - steal0,
         "runs": runs,
     }
 
 
-def _time_cpu(ctrl: Any) -> list[float]:
-    """Record the thread CPU time of every cycle that solved (less sensitive to other load)."""
-    samples: list[float] = []
+def _steal_s() -> float:
+    """Return the machine's accumulated steal time [s] (/proc/stat; 0 when unknown)."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return float(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def _time_cpu(ctrl: Any) -> list[tuple[float, bool]]:
+    """Record (thread CPU time [ms], cold) of every cycle that solved (less sensitive to other load)."""
+    samples: list[tuple[float, bool]] = []
     cycle = ctrl.cycle
 
     def timed(t_s: float, x: np.ndarray) -> Any:
         start = time.thread_time()
         report = cycle(t_s, x)
         if report.status is not None:
-            samples.append((time.thread_time() - start) * 1e3)
+            samples.append(((time.thread_time() - start) * 1e3, report.cold))
         return report
 
     ctrl.cycle = timed
@@ -224,6 +243,8 @@ def derived(methods: dict[str, Any], cycles: int, cycle_ms: float) -> tuple[dict
             "zero_deadline_misses": v["deadline_misses"] == 0,
             "median_le_10ms": v["solve_ms"]["median"] <= 10.0,
             "p99_le_30ms": v["solve_ms"]["p99"] <= 30.0,
+            "p99_with_cold_ms": v["solve_ms_with_cold"]["p99"],
+            "cold_solves": len(v["cold_solve_ms"]),
             "success_w1_w2": bool(v["success"]),
             "peak_rss_le_300mb": v.get("peak_rss_mb", 1e9) <= 300.0,
             "cycle_ms": cycle_ms,
@@ -278,6 +299,9 @@ def run(out_dir: Path, methods: tuple[str, ...], cycles: int, log: Any = sys.std
             f"naive, rockit: W=0, first {cycles} cycles only",
             "pooling": "solve_ms, iterations_median, deadline_misses pool every run of a method; "
             "flight_time_s is the W=0 run's",
+            "cold": "solve_ms covers the cycles' warm-started solves; cold solves (a mission's first, "
+            "from straight lines as the vehicle waits at the start, and restarts after a long hover) "
+            "are listed in cold_solve_ms and pooled in solve_ms_with_cold; deadline_misses counts both",
             "solve_cpu_ms": "thread CPU time of the same cycles: what a solve costs when other "
             "processes do not take the core",
             "ratios": "*_same_cycles compares the first cycles of the W=0 runs",

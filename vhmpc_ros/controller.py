@@ -37,6 +37,11 @@ MUMPS_OPTIONS = (
 )
 
 
+# What a solve takes beyond IPOPT's own wall-time limit: the iteration running when
+# the limit passes (1.5-3 ms, measured) and building the guess and the plan (1 ms).
+BUDGET_MARGIN_S = 0.004
+
+
 @dataclasses.dataclass(frozen=True)
 class SolverProfile:
     """How the per-cycle NLPs are built and solved, beyond what cfg.mpc fixes.
@@ -63,6 +68,16 @@ class SolverProfile:
     # >0: when the plan in use is too old to fly on, an iteration/time-limited iterate
     # this feasible becomes the plan instead of a hover fallback and a cold restart.
     rescue_violation: float = 0.0
+    # A solve stopped by a limit becomes the next one's warm start (the plan in use
+    # stays in use): iterations carry on across cycles.
+    carry_iterates: bool = False
+    # Only a mission's first solve uses the cold NLP; with no seed later, the
+    # budgeted NLP starts from straight lines and carries its iterate on.
+    cold_first_only: bool = False
+    cold_restart_cycles: int = 10  # ... unless this many cycles in a row had no plan to fly
+    # Warm starts carry the deviation of the measured state along the first phase,
+    # decaying as under the hover LQR, rather than only at node 0.
+    smooth_guess: bool = False
     extra_options: tuple = ()  # further IPOPT options
 
 
@@ -84,6 +99,9 @@ FAST_PROFILE = SolverProfile(
     # a rougher iterate rather than hovering avoids most restarts (0.6: longer flights).
     cold_budget_fraction=0.8,
     rescue_violation=1.0,
+    carry_iterates=True,
+    cold_first_only=True,
+    smooth_guess=True,
 )
 REFERENCE_PROFILE = SolverProfile(tol=1e-8, acceptable_tol=1e-8, max_iter=3000, use_budget=False)
 
@@ -121,6 +139,10 @@ class CycleReport:
     n_phases: int
     fallback: bool
     message: str = ""
+    # A solve from straight lines with the cold budget: a mission's first (it runs as
+    # the mission starts, before the vehicle leaves; the node runs it while the
+    # previous controller still flies), or a restart after a long hover.
+    cold: bool = False
 
 
 @dataclasses.dataclass
@@ -139,6 +161,25 @@ def segment_closest_approach(p0: np.ndarray, p1: np.ndarray, target: np.ndarray)
     dd = float(d @ d)
     s = 0.0 if dd <= 0 else float(np.clip((target - p0) @ d / dd, 0.0, 1.0))
     return float(np.linalg.norm(p0 + s * d - target)), s
+
+
+@dataclasses.dataclass(frozen=True)
+class Seed:
+    """A warm start: a trajectory from target ``first_target`` on, with the multipliers of its NLP."""
+
+    trajectory: Trajectory
+    first_target: int
+    multipliers: tuple[np.ndarray, np.ndarray]
+    ocp: WaypointOcp
+
+
+def _continuable(sol: OcpSolution) -> bool:
+    """Return True when a limit stopped a solve at a finite iterate worth carrying on from."""
+    return (
+        sol.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.TIME_LIMIT)
+        and sol.trajectory is not None
+        and all(v is not None and bool(np.all(np.isfinite(v))) for v in (sol.primal, sol.lam_g, sol.lam_x))
+    )
 
 
 class VhMpc:
@@ -161,11 +202,12 @@ class VhMpc:
         self.records: list[WaypointRecord] = []
         self.active = 0
         self._last_obs: tuple[float, np.ndarray] | None = None
-        self._multipliers: tuple[np.ndarray, np.ndarray] | None = None
-        self._multiplier_key: tuple | None = None
-        self._multiplier_ocp: WaypointOcp | None = None
-        self._warm_ok = False
-        self._plan_first_target = 0
+        # The warm start of the next solve: the last plan, or a later iterate that a
+        # limit stopped (the next solve carries on from it while the plan is flown).
+        self._seed: Seed | None = None
+        self._plan_seed: Seed | None = None  # the plan in use as a seed
+        self._started = False  # a solve of this mission has run
+        self._hover_cycles = 0  # cycles in a row with no plan to fly
         self.fallbacks = 0
         self.solver_failures = 0
         self.capture_time_s: float | None = None
@@ -180,8 +222,10 @@ class VhMpc:
         self.active = 0
         self.phase = Phase.FLYING
         self.plan = None
-        self._warm_ok = False
-        self._multipliers = None
+        self._seed = None
+        self._plan_seed = None
+        self._started = False
+        self._hover_cycles = 0
         self.capture_time_s = None
         self.hold_state = None
 
@@ -223,7 +267,9 @@ class VhMpc:
             # that results do not depend on machine load (tests, experiments, --budget-s 0).
             budgets_on = prof.use_budget and self.mpc.solve_budget_s > 0
             if budgets_on and warm:
-                budget = self.mpc.solve_budget_s
+                # The budget covers the whole solve: IPOPT stops at the first iteration
+                # after its limit, then the plan is unpacked.
+                budget = max(self.mpc.solve_budget_s - BUDGET_MARGIN_S, 0.25 * self.mpc.solve_budget_s)
             elif budgets_on and prof.cold_budget_fraction > 0:
                 budget = prof.cold_budget_fraction * self.mpc.cycle_period_s
             later = prof.nodes_later_phases
@@ -278,10 +324,10 @@ class VhMpc:
 
     def _guess(self, t_s: float, ocp: WaypointOcp, x0: np.ndarray) -> Trajectory | None:
         """Return the previous plan from the active target on, shifted to t and re-gridded."""
-        if self.plan is None or not self._warm_ok:
+        if self._seed is None:
             return None
-        plan = self.plan
-        j = 0 if self.mpc.horizon_mode == "fixed" else self.active - self._plan_first_target
+        plan = self._seed.trajectory
+        j = 0 if self.mpc.horizon_mode == "fixed" else self.active - self._seed.first_target
         k_new = ocp.settings.n_phases
         if j < 0 or j >= plan.n_phases or plan.nodes_per_phase != ocp.settings.trajectory_nodes:
             return None
@@ -298,8 +344,16 @@ class VhMpc:
         else:
             durations = np.maximum(durations, max(self.mpc.phase_duration_min_s, 0.05))
         states = shifted.states[:k_new].copy()
+        controls = shifted.controls[:k_new].copy()
+        if self.profile.smooth_guess:
+            # Pinning node 0 to x0 alone makes a jump that the LGL derivative turns into
+            # defects of N^2/4 times the deviation; let it die out as the feedback would.
+            times = 0.5 * durations[0] * (shifted.tau + 1.0)
+            dx, du = self._hover_feedback.decay(states[0, 0], x0, times)
+            states[0] += dx
+            controls[0] += du
         states[0, 0] = x0
-        return Trajectory(t_s, durations, states, shifted.controls[:k_new].copy())
+        return Trajectory(t_s, durations, states, controls)
 
     def _extended_plan(self, ocp: WaypointOcp, plan: Trajectory, j: int, k_new: int) -> Trajectory:
         """Return the plan with straight-line phases appended up to the new window's targets.
@@ -320,16 +374,17 @@ class VhMpc:
             np.concatenate([plan.controls, extra.controls[have:]]),
         )
 
-    def _warm_multipliers(self, ocp: WaypointOcp, key: tuple) -> tuple[np.ndarray, np.ndarray] | None:
-        """Return the previous solve's multipliers mapped onto this window's NLP."""
-        if self._multipliers is None or self._multiplier_ocp is None:
+    def _warm_multipliers(self, ocp: WaypointOcp) -> tuple[np.ndarray, np.ndarray] | None:
+        """Return the seed's multipliers mapped onto this window's NLP."""
+        seed = self._seed
+        if seed is None:
             return None
-        if self._multiplier_ocp is ocp:
-            return self._multipliers
-        j = 0 if self.mpc.horizon_mode == "fixed" else self.active - self._plan_first_target
+        if seed.ocp is ocp:
+            return seed.multipliers
+        j = 0 if self.mpc.horizon_mode == "fixed" else self.active - seed.first_target
         if j < 0:
             return None
-        return ocp.carry_multipliers(self._multiplier_ocp, *self._multipliers, first_phase=j)
+        return ocp.carry_multipliers(seed.ocp, *seed.multipliers, first_phase=j)
 
     # ---- one MPC cycle
     def cycle(self, t_s: float, x: np.ndarray) -> CycleReport:
@@ -340,13 +395,19 @@ class VhMpc:
         if not np.all(np.isfinite(x)):
             return self._fallback(t_s, None, 0.0, 0, "non-finite state: no new plan")
         k, terminal = self._window()
-        key = (k, terminal)
-        warm_available = self.plan is not None and self._warm_ok
-        ocp = self.solver(k, terminal, warm=warm_available)
+        # Only a mission's first solve is cold; later ones carry on from a seed, or
+        # from straight lines within the cycle's budget when there is none.
+        if self.profile.cold_first_only:
+            # A long hover means the carried iterates are going nowhere: start over cold.
+            stuck = self._hover_cycles >= self.profile.cold_restart_cycles
+            warm = self._started and not stuck
+        else:
+            warm = self._seed is not None
+        ocp = self.solver(k, terminal, warm=warm)
         interior, final = self._targets(k, terminal)
         start = time.perf_counter()
-        guess = self._guess(t_s, ocp, x) if warm_available else None
-        mult = self._warm_multipliers(ocp, key) if guess is not None else None
+        guess = self._guess(t_s, ocp, x) if warm else None
+        mult = self._warm_multipliers(ocp) if guess is not None else None
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
         elapsed = time.perf_counter() - start
         # With no plan left to fly, a rougher iterate beats a hover and a cold restart.
@@ -354,19 +415,24 @@ class VhMpc:
         if not usable:
             self.solver_failures += 1
             report = self._fallback(t_s, sol, elapsed, sol.iterations, f"solver: {sol.solver_status}")
-            # The plan still flown stays the warm start (shifted further next cycle).
-            self._warm_ok = self.plan is not None and self.profile.warm_after_failure
-            if not self._warm_ok:
-                self._multipliers = None
+            report = dataclasses.replace(report, cold=not warm)
+            if self.profile.carry_iterates and _continuable(sol):
+                # The next solve carries on where this one was stopped.
+                self._seed = Seed(sol.trajectory, self.active, (sol.lam_g, sol.lam_x), ocp)
+            elif self.plan is not None and self.profile.warm_after_failure:
+                self._seed = self._plan_seed  # the plan still flown, shifted further next cycle
+            else:
+                self._seed = None
+            hovering = self.source is CommandSource.HOVER
+            self._hover_cycles = self._hover_cycles + int(hovering) if warm else 0
+            self._started = True
             return report
         self.plan = sol.trajectory
         self.plan_time_s = t_s
-        self._plan_first_target = self.active
         self.source = CommandSource.SOLVED
-        self._warm_ok = True
-        self._multipliers = (sol.lam_g, sol.lam_x)
-        self._multiplier_key = key
-        self._multiplier_ocp = ocp
+        self._plan_seed = self._seed = Seed(sol.trajectory, self.active, (sol.lam_g, sol.lam_x), ocp)
+        self._started = True
+        self._hover_cycles = 0
         return CycleReport(
             t_s,
             sol.status,
@@ -378,6 +444,7 @@ class VhMpc:
             self.active,
             k,
             False,
+            cold=not warm,
         )
 
     def _usable(self, sol: OcpSolution) -> bool:

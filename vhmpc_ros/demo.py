@@ -250,6 +250,7 @@ def cycle_report(values: dict[str, str], t0_s: float) -> CycleReport | None:
         active_waypoint=int(_number(values, "active_waypoint")),
         n_phases=int(_number(values, "n_phases")),
         fallback=values.get("fallback") == "true",
+        cold=values.get("cold") == "true",
     )
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-from scipy.linalg import solve_continuous_are
+from scipy.linalg import expm, solve_continuous_are
 
 from vhmpc_ros.model import dynamics_casadi, hover_input
 from vhmpc_ros.params import NX, Limits, VehicleParams
@@ -20,6 +20,16 @@ STATE_SCALE = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 0.3, 0.3, 0.5, 2.0, 2.0, 2
 INPUT_FRACTION = 0.5  # of each input's range
 
 
+def hover_linearisation(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Return (A, B), the Jacobians of the model at level hover with zero yaw."""
+    f = dynamics_casadi(vehicle)
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", 4)
+    jac = ca.Function("hover_linearisation", [x, u], [ca.jacobian(f(x, u), x), ca.jacobian(f(x, u), u)])
+    a, b = (np.asarray(m) for m in jac(np.zeros(NX), hover_input(vehicle)))
+    return a, b
+
+
 def hover_lqr_gain(vehicle: VehicleParams, limits: Limits) -> np.ndarray:
     """Return the (4, 12) LQR gain K at level hover, for u = u_h + K (x_ref - x).
 
@@ -27,11 +37,7 @@ def hover_lqr_gain(vehicle: VehicleParams, limits: Limits) -> np.ndarray:
     ----------
     vehicle, limits : model constants and input bounds (input weights from the bounds).
     """
-    f = dynamics_casadi(vehicle)
-    x = ca.SX.sym("x", NX)
-    u = ca.SX.sym("u", 4)
-    jac = ca.Function("hover_linearisation", [x, u], [ca.jacobian(f(x, u), x), ca.jacobian(f(x, u), u)])
-    a, b = (np.asarray(m) for m in jac(np.zeros(NX), hover_input(vehicle)))
+    a, b = hover_linearisation(vehicle)
     lower, upper = limits.input_bounds()
     u_scale = INPUT_FRACTION * (upper - lower) / 2.0
     q = np.diag(1.0 / STATE_SCALE**2)
@@ -40,12 +46,15 @@ def hover_lqr_gain(vehicle: VehicleParams, limits: Limits) -> np.ndarray:
     return np.linalg.solve(r, b.T @ p)
 
 
+def _world_to_yaw(psi: float) -> np.ndarray:
+    c, s = np.cos(psi), np.sin(psi)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def yaw_frame_error(x_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Return x_ref - x with positions and velocities rotated into the current yaw frame."""
     err = x_ref - x
-    psi = x[8]
-    c, s = np.cos(psi), np.sin(psi)
-    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world -> yaw frame
+    rot = _world_to_yaw(x[8])
     err[0:3] = rot @ err[0:3]
     err[3:6] = rot @ err[3:6]
     err[8] = (err[8] + np.pi) % (2 * np.pi) - np.pi
@@ -58,6 +67,26 @@ class TrackingFeedback:
     def __init__(self, vehicle: VehicleParams, limits: Limits) -> None:
         self.gain = hover_lqr_gain(vehicle, limits)
         self.limits = limits
+        a, b = hover_linearisation(vehicle)
+        self.closed_loop = a - b @ self.gain
+
+    def decay(self, x_ref: np.ndarray, x: np.ndarray, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return how the deviation x - x_ref dies out under this feedback, by the linearisation.
+
+        Returns (dx, du): (n, 12) state deviations at the times after now (world
+        frame, at the heading of x) and the (n, 4) feedback inputs -K dx that make them.
+        """
+        err = -yaw_frame_error(x_ref, x)
+        rot = _world_to_yaw(float(x[8]))
+        dx = np.empty((len(times_s), NX))
+        du = np.empty((len(times_s), 4))
+        for i, t in enumerate(np.asarray(times_s, float)):
+            e = expm(self.closed_loop * max(t, 0.0)) @ err
+            du[i] = -self.gain @ e
+            e[0:3] = rot.T @ e[0:3]
+            e[3:6] = rot.T @ e[3:6]
+            dx[i] = e
+        return dx, du
 
     def command(self, u_ff: np.ndarray, x_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Return the saturated feedback command."""

@@ -503,6 +503,7 @@ class PlannerNode(Node):
             "n_targets": ctrl.n_targets,
             "n_phases": report.n_phases if report is not None else 0,
             "fallback": bool(report.fallback) if report is not None else problem is not None and flying,
+            "cold": bool(report.cold) if report is not None else False,
             "fallbacks": ctrl.fallbacks,
             "solver_failures": ctrl.solver_failures,
             "odom_fallbacks": self.odom_fallbacks,

@@ -48,9 +48,15 @@ class SimResult:
     wall_time_s: float
     horizon_mode: str
 
-    def solve_times_ms(self) -> np.ndarray:
-        """Return the wall time of every attempted solve [ms]."""
-        return np.array([r.solve_time_s * 1e3 for r in self.reports if r.status is not None])
+    def solve_times_ms(self, cold: bool | None = None) -> np.ndarray:
+        """Return the wall time of every attempted solve [ms]; only cold or warm ones if given."""
+        return np.array(
+            [
+                r.solve_time_s * 1e3
+                for r in self.reports
+                if r.status is not None and (cold is None or r.cold == cold)
+            ]
+        )
 
     def summary(self) -> dict[str, Any]:
         """Return the sim.json fields."""
@@ -68,6 +74,10 @@ class SimResult:
             "cycles": len(solve_ms),  # MPC cycles that ran a solve (flying, not yet captured)
             "cycles_total": len(self.reports),
             "solve_ms": percentiles(solve_ms),
+            # Cold solves (the mission's first, before the vehicle leaves, and restarts
+            # after a long hover) and the warm-started cycle solves; solve_ms pools both.
+            "cold_solve_ms": [float(v) for v in self.solve_times_ms(cold=True)],
+            "warm_solve_ms": percentiles(self.solve_times_ms(cold=False)),
             "iterations_median": float(np.median([r.iterations for r in solved])) if solved else 0.0,
             "deadline_misses": int(np.sum(solve_ms > self.cycle_period_s * 1e3)),
             "fallbacks": self.fallbacks,

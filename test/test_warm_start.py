@@ -1,0 +1,121 @@
+"""Warm starts of the fast path: the decayed deviation, iterates carried across cycles, cold solves.
+
+No timing is asserted; budgets are off (mpc.solve_budget_s = 0) and iteration
+caps stand in for them, so every outcome here is deterministic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vhmpc_ros.controller import BUDGET_MARGIN_S, FAST_PROFILE, CommandSource, VhMpc
+from vhmpc_ros.lgl import lgl_diff_matrix
+from vhmpc_ros.model import dynamics_numpy
+from vhmpc_ros.params import Mission, load_config
+
+MISSION = Mission(np.array([[6.0, 0.0, 2.0]]), np.array([10.0, 4.0, 2.0]))
+
+
+def _config(**mpc):
+    cfg = load_config()
+    return dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, **{"solve_budget_s": 0.0, **mpc}))
+
+
+def _controller(cfg, **profile) -> VhMpc:
+    ctrl = VhMpc(cfg, MISSION)
+    ctrl.profile = dataclasses.replace(FAST_PROFILE, **profile)
+    return ctrl
+
+
+def _knocked(x: np.ndarray) -> np.ndarray:
+    """Return x with a gust's worth of velocity, attitude and rate error."""
+    out = x.copy()
+    out[3:6] += [0.8, -0.6, 0.4]
+    out[6:8] += [0.08, -0.06]
+    out[9:12] += [0.5, -0.4, 0.2]
+    return out
+
+
+def _first_phase_defect(cfg, traj) -> float:
+    """Return max |D X - (T/2) f(X, U)| over the first phase: the collocation residual."""
+    n = traj.nodes_per_phase
+    x, u = traj.states[0], traj.controls[0]
+    f = np.array([dynamics_numpy(x[i], u[i], cfg.vehicle) for i in range(n + 1)])
+    return float(np.max(np.abs(lgl_diff_matrix(n) @ x - 0.5 * traj.durations_s[0] * f)))
+
+
+def test_the_deviation_decays_along_the_first_phase_instead_of_jumping_at_node_0():
+    cfg = _config()
+    ctrl = _controller(cfg)
+    assert ctrl.cycle(0.0, np.zeros(12)).source is CommandSource.SOLVED
+    t = 0.5
+    x = _knocked(ctrl.plan.state_at(t))
+    ocp = ctrl.solver(*ctrl._window(), warm=True)
+    smooth = ctrl._guess(t, ocp, x)
+    ctrl.profile = dataclasses.replace(ctrl.profile, smooth_guess=False)
+    pinned = ctrl._guess(t, ocp, x)
+    # Both start at the measured state and keep the plan's knots and durations.
+    np.testing.assert_array_equal(smooth.states[0, 0], x)
+    np.testing.assert_array_equal(pinned.states[0, 0], x)
+    np.testing.assert_array_equal(smooth.durations_s, pinned.durations_s)
+    np.testing.assert_array_equal(smooth.states[1:], pinned.states[1:])
+    # The LGL derivative of a jump at node 0 alone is a large residual.
+    d_smooth, d_pinned = _first_phase_defect(cfg, smooth), _first_phase_defect(cfg, pinned)
+    assert d_smooth < 0.25 * d_pinned, (d_smooth, d_pinned)
+    # The feedback inputs that make the decay are in the guess too.
+    assert not np.allclose(smooth.controls[0], pinned.controls[0])
+    np.testing.assert_array_equal(smooth.controls[1:], pinned.controls[1:])
+
+
+def test_solves_stopped_by_a_limit_carry_on_from_their_iterate_next_cycle():
+    cfg = _config()
+    outcomes = {}
+    for carry in (True, False):
+        ctrl = _controller(cfg, max_iter=3, carry_iterates=carry, smooth_guess=False)
+        assert ctrl.cycle(0.0, np.zeros(12)).source is CommandSource.SOLVED
+        plan = ctrl.plan
+        x = _knocked(plan.state_at(0.1))
+        reports = [ctrl.cycle(0.1, x) for _ in range(12)]
+        outcomes[carry] = reports
+        assert reports[0].fallback and reports[0].source is CommandSource.PREVIOUS_PLAN
+        assert not any(r.cold for r in reports)
+    carried = outcomes[True]
+    k = next(i for i, r in enumerate(carried) if r.source is CommandSource.SOLVED)
+    assert 1 <= k <= 10
+    assert all(r.source is CommandSource.PREVIOUS_PLAN for r in carried[:k])
+    # From the same plan each time, three iterations never get there.
+    assert all(r.source is CommandSource.PREVIOUS_PLAN for r in outcomes[False])
+
+
+def test_only_the_first_solve_is_cold_until_a_long_hover_restarts_cold():
+    cfg = _config(plan_max_age_s=0.2)
+    ctrl = _controller(
+        cfg, max_iter=1, carry_iterates=False, rescue_violation=0.0, early_stop_violation=0.0,
+        cold_restart_cycles=3,
+    )  # fmt: skip
+    first = ctrl.cycle(0.0, np.zeros(12))
+    assert first.cold and first.source is CommandSource.SOLVED
+    x = _knocked(ctrl.plan.state_at(0.1))
+    reports = [ctrl.cycle(0.1 * k, x) for k in range(1, 9)]
+    sources = [r.source for r in reports]
+    cold = [r.cold for r in reports]
+    # Warm solves capped at one iteration fail: the plan, then hover; three hovers, then cold.
+    assert sources[:2] == [CommandSource.PREVIOUS_PLAN] * 2
+    assert sources[2:5] == [CommandSource.HOVER] * 3
+    assert cold[:5] == [False] * 5 and cold[5]
+
+
+def test_the_warm_budget_leaves_room_for_the_last_iteration_and_the_unpacking():
+    cfg = _config(solve_budget_s=0.03)
+    ctrl = _controller(cfg)
+    ctrl.prepare()
+    warm = ctrl.solver(*ctrl._window(), warm=True).settings
+    cold = ctrl.solver(*ctrl._window(), warm=False).settings
+    assert warm.max_wall_time_s == pytest.approx(0.03 - BUDGET_MARGIN_S)
+    assert cold.max_wall_time_s == pytest.approx(FAST_PROFILE.cold_budget_fraction * cfg.mpc.cycle_period_s)
+    off = _controller(_config())
+    assert off.solver(*off._window(), warm=True).settings.max_wall_time_s is None
+    assert off.solver(*off._window(), warm=False).settings.max_wall_time_s is None
