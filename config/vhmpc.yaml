@@ -32,7 +32,7 @@
       fixed_horizon_s: 3.0         # T_p of the fixed-horizon MPC (Case A)
       phase_duration_min_s: 0.02
       phase_duration_max_s: 30.0
-      solve_budget_s: 0.03         # wall-time budget of one warm solve; a cold one gets 0.8 cycle (README, Performance)
+      solve_budget_s: 0.03         # wall-time budget of one warm solve, guess to plan; a cold one gets 0.8 cycle (README, Performance)
       plan_max_age_s: 0.5          # a previous plan is reused while younger than this
       tracking_feedback: true      # LQR on the deviation from the plan's x*(t)
       capture_speed_mps: 0.5       # final state captured within rho and below this speed
