@@ -37,7 +37,10 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
         if not hasattr(FAST_PROFILE, field):
             raise ValueError(f"{field!r} is not a SolverProfile field")
         default = getattr(FAST_PROFILE, field)
-        overrides[field] = value in ("1", "true") if isinstance(default, bool) else type(default)(float(value))
+        if isinstance(default, bool):
+            overrides[field] = value in ("1", "true")
+        else:
+            overrides[field] = type(default)(float(value))
     return name, overrides
 
 
