@@ -1,0 +1,37 @@
+"""The benchmark's plumbing: a capped run of one baseline writes a complete bench.json.
+
+Only the structure is checked; no timing is asserted (the numbers are the
+benchmark's to report).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+
+import pytest
+
+from bench.ablate import parse_variant
+from bench.run_bench import run, table
+
+
+def test_a_capped_baseline_run_writes_every_field(tmp_path):
+    record = run(tmp_path, ("naive",), cycles=3, log=io.StringIO())
+    assert json.loads((tmp_path / "bench.json").read_text()) == record
+    m = record["methods"]["naive"]
+    for key in ("median", "p95", "p99", "max"):
+        assert m["solve_ms"][key] > 0
+        assert m["solve_ms_with_cold"][key] >= 0
+    # Three cycles flown: the first solve is the cold one, two cycle solves remain.
+    assert len(m["cold_solve_ms"]) == 1 and m["solves"] == 3
+    assert m["peak_rss_mb"] > 50 and m["cpu_steal_s"] >= 0
+    assert {"cpu_model", "cores", "casadi", "load_average_start", "load_average_end"} <= set(record["machine"])
+    assert "| naive |" in table(record)
+
+
+def test_ablation_variants_parse_into_profile_overrides():
+    assert parse_variant("shipped:") == ("shipped", {})
+    name, over = parse_variant("x:carry_iterates=0,max_iter=9,rescue_violation=0.5")
+    assert name == "x" and over == {"carry_iterates": False, "max_iter": 9, "rescue_violation": 0.5}
+    with pytest.raises(ValueError, match="not a SolverProfile field"):
+        parse_variant("bad:no_such_field=1")
