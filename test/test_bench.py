@@ -25,7 +25,9 @@ def test_a_capped_baseline_run_writes_every_field(tmp_path):
     # Three cycles flown: the first solve is the cold one, two cycle solves remain.
     assert len(m["cold_solve_ms"]) == 1 and m["solves"] == 3
     assert m["peak_rss_mb"] > 50 and m["cpu_steal_s"] >= 0
-    assert {"cpu_model", "cores", "casadi", "load_average_start", "load_average_end"} <= set(record["machine"])
+    assert {"cpu_model", "cores", "casadi", "load_average_start", "load_average_end"} <= set(
+        record["machine"]
+    )
     assert "| naive |" in table(record)
 
 
