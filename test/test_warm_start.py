@@ -119,3 +119,24 @@ def test_the_warm_budget_leaves_room_for_the_last_iteration_and_the_unpacking():
     off = _controller(_config())
     assert off.solver(*off._window(), warm=True).settings.max_wall_time_s is None
     assert off.solver(*off._window(), warm=False).settings.max_wall_time_s is None
+
+
+def test_the_decayed_deviation_is_the_closed_loop_linearisation():
+    from scipy.linalg import expm
+
+    from vhmpc_ros.feedback import TrackingFeedback
+
+    cfg = load_config()
+    fb = TrackingFeedback(cfg.vehicle, cfg.limits)
+    rng = np.random.default_rng(4)
+    x_ref = rng.normal(size=12) * 0.3
+    x_ref[8] = 0.0
+    x = x_ref + rng.normal(size=12) * 0.1
+    x[8] = 0.0  # at zero heading the world and yaw frames agree
+    times = np.array([0.0, 0.1, 0.7, 2.0, 30.0])
+    dx, du = fb.decay(x_ref, x, times)
+    expected = np.array([expm(fb.closed_loop * t) @ (x - x_ref) for t in times])
+    np.testing.assert_allclose(dx, expected, atol=1e-12)
+    np.testing.assert_allclose(du, -expected @ fb.gain.T, atol=1e-12)
+    np.testing.assert_allclose(dx[0], x - x_ref, atol=1e-15)
+    assert np.max(np.abs(dx[-1])) < 1e-6  # the LQR loop is stable

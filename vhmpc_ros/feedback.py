@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-from scipy.linalg import expm, solve_continuous_are
+from scipy.linalg import solve_continuous_are
 
 from vhmpc_ros.model import dynamics_casadi, hover_input
 from vhmpc_ros.params import NX, Limits, VehicleParams
@@ -69,6 +69,9 @@ class TrackingFeedback:
         self.limits = limits
         a, b = hover_linearisation(vehicle)
         self.closed_loop = a - b @ self.gain
+        # exp(A_cl t) = V exp(L t) V^-1: the eigenvectors are well conditioned (~1e2).
+        self._eig, self._vec = np.linalg.eig(self.closed_loop)
+        self._vec_inv = np.linalg.inv(self._vec)
 
     def decay(self, x_ref: np.ndarray, x: np.ndarray, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return how the deviation x - x_ref dies out under this feedback, by the linearisation.
@@ -77,15 +80,14 @@ class TrackingFeedback:
         frame, at the heading of x) and the (n, 4) feedback inputs -K dx that make them.
         """
         err = -yaw_frame_error(x_ref, x)
+        t = np.maximum(np.asarray(times_s, float), 0.0)
+        modes = np.exp(np.outer(t, self._eig)) * (self._vec_inv @ err)  # (n, 12)
+        e = np.real(modes @ self._vec.T)  # rows: exp(A_cl t_i) err, yaw frame
+        du = -e @ self.gain.T
         rot = _world_to_yaw(float(x[8]))
-        dx = np.empty((len(times_s), NX))
-        du = np.empty((len(times_s), 4))
-        for i, t in enumerate(np.asarray(times_s, float)):
-            e = expm(self.closed_loop * max(t, 0.0)) @ err
-            du[i] = -self.gain @ e
-            e[0:3] = rot.T @ e[0:3]
-            e[3:6] = rot.T @ e[3:6]
-            dx[i] = e
+        dx = e.copy()
+        dx[:, 0:3] = e[:, 0:3] @ rot
+        dx[:, 3:6] = e[:, 3:6] @ rot
         return dx, du
 
     def command(self, u_ff: np.ndarray, x_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
