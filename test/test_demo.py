@@ -174,7 +174,8 @@ def test_summary_table_and_strict_json() -> None:
         "success": False, "waypoints": [rec], "final": missed, "final_error_m": 3.0, "final_speed_mps": 0.1,
         "flight_time_s": float("nan"), "cycles": 3, "deadline_misses": 0, "fallbacks": 1,
         "solver_failures": 1,
-        "solve_ms": {"median": 30.0, "p95": 40.0, "p99": 41.0, "max": 42.0}, "max_disturbance_norm": 0.0,
+        "solve_ms": {"median": 30.0, "p95": 40.0, "p99": 41.0, "max": 75.0}, "max_disturbance_norm": 0.0,
+        "warm_solve_ms": {"median": 30.0, "p95": 40.0, "p99": 41.0, "max": 42.0}, "cold_solve_ms": [75.0],
         "clock_mode": "realtime", "plant_setpoint_losses": 0, "exit_codes": {"plant": 0, "planner": 0},
         "cost_history": [1.0, float("inf")], "extra": np.float64(2.0).item(),
     })  # fmt: skip
@@ -186,3 +187,4 @@ def test_summary_table_and_strict_json() -> None:
     assert "mission FAILED" in table and "flight time - s" in table
     assert "       1           (10, 10, 15)     yes      2.31        0.488" in table
     assert "   final            (10, 10, 5)      NO         -            -" in table
+    assert "warm median 30.0 ms, p95 40.0, p99 41.0, max 42.0; cold 1: 75 ms" in table

@@ -182,6 +182,19 @@ def output_dir(out: str | None, command: str, now: datetime.datetime | None = No
             path = base.with_name(f"{base.name}-{n}")
 
 
+def solve_text(summary: dict[str, Any]) -> str:
+    """Return the solve-time part of a run's summary line (warm statistics, cold solves apart)."""
+    ms = summary["warm_solve_ms"]
+    text = (
+        f"solves: {summary['cycles']}, warm median {ms['median']:.1f} ms, p95 {ms['p95']:.1f}, "
+        f"p99 {ms['p99']:.1f}, max {ms['max']:.1f}"
+    )
+    cold = summary["cold_solve_ms"]
+    if cold:
+        text += f"; cold {len(cold)}: " + ", ".join(f"{v:.0f}" for v in cold) + " ms"
+    return text
+
+
 def write_json(path: Path, data: dict[str, Any]) -> Path:
     """Write a JSON summary (strict: NaN and infinity are refused) and return its path."""
     path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")

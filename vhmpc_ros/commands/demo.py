@@ -81,14 +81,12 @@ def format_summary(summary: dict[str, Any]) -> str:
         when = "-" if rec["time_s"] is None else f"{rec['time_s']:.2f}"
         closest = "-" if rec["min_distance_m"] is None else f"{rec['min_distance_m']:.3f}"
         lines.append(f"{name:>8} {pos:>22} {'yes' if rec['passed'] else 'NO':>7} {when:>9} {closest:>12}")
-    ms = summary["solve_ms"]
     flight = summary["flight_time_s"]
     lines += [
         f"mission {'succeeded' if summary['success'] else 'FAILED'} ({summary['clock_mode']} clock): "
         f"flight time {'-' if flight is None else f'{flight:.2f}'} s, "
         f"final error {summary['final_error_m']:.3f} m, final speed {summary['final_speed_mps']:.3f} m/s",
-        f"solves: {summary['cycles']}, median {ms['median']:.1f} ms, p95 {ms['p95']:.1f}, "
-        f"p99 {ms['p99']:.1f}, max {ms['max']:.1f}; deadline misses {summary['deadline_misses']}, "
+        f"{cli_common.solve_text(summary)}; deadline misses {summary['deadline_misses']}, "
         f"fallbacks {summary['fallbacks']}, solver failures {summary['solver_failures']}",
         f"max ||w|| {summary['max_disturbance_norm']:.3f}, setpoint losses at the plant "
         f"{summary['plant_setpoint_losses']}, node exit codes {summary['exit_codes']}",

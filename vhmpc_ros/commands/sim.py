@@ -20,6 +20,7 @@ from vhmpc_ros.cli_common import (
     nonnegative_float,
     output_dir,
     run_command,
+    solve_text,
     write_json,
 )
 from vhmpc_ros.params import Config, validate
@@ -114,12 +115,10 @@ def format_summary(s: dict) -> str:
         name = str(k + 1) if k < len(s["waypoints"]) else "final"
         t = f"{w['time_s']:.2f}" if w["time_s"] is not None else "-"
         lines.append(f"{name:>8} {'yes' if w['passed'] else 'NO':>7} {t:>9} {w['min_distance_m']:12.3f}")
-    ms = s["solve_ms"]
     lines += [
         f"success: {s['success']}   flight time: {s['flight_time_s']:.2f} s   "
         f"final error: {s['final_error_m']:.3f} m   final speed: {s['final_speed_mps']:.3f} m/s",
-        f"solves: {s['cycles']}  median {ms['median']:.1f} ms  p95 {ms['p95']:.1f}  p99 {ms['p99']:.1f}  "
-        f"max {ms['max']:.1f}   deadline misses {s['deadline_misses']}   fallbacks {s['fallbacks']}   "
+        f"{solve_text(s)}   deadline misses {s['deadline_misses']}   fallbacks {s['fallbacks']}   "
         f"solver failures {s['solver_failures']}   max ||w|| {s['max_disturbance_norm']:.3f}",
     ]
     return "\n".join(lines)
