@@ -140,3 +140,20 @@ def test_the_decayed_deviation_is_the_closed_loop_linearisation():
     np.testing.assert_allclose(du, -expected @ fb.gain.T, atol=1e-12)
     np.testing.assert_allclose(dx[0], x - x_ref, atol=1e-15)
     assert np.max(np.abs(dx[-1])) < 1e-6  # the LQR loop is stable
+
+
+def test_a_new_mission_reuses_the_built_nlps_when_the_settings_match():
+    cfg = _config()
+    first = _controller(cfg)
+    first.prepare()
+    built = dict(first._solvers)
+    other = Mission(np.array([[-3.0, 2.0, 1.0]]), np.array([0.0, 5.0, 3.0]))  # as many phases
+    second = VhMpc(cfg, other)
+    second.profile = first.profile
+    assert second.reuse_solvers(first)
+    second.prepare()
+    assert all(second._solvers[key] is ocp for key, ocp in built.items())
+    assert second.cycle(0.0, np.zeros(12)).source is CommandSource.SOLVED
+    # Other settings, other NLPs.
+    third = VhMpc(_config(nodes_per_phase=6), other)
+    assert not third.reuse_solvers(first) and third._solvers == {}

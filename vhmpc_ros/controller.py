@@ -299,6 +299,19 @@ class VhMpc:
             self._solvers[key] = ocp
         return ocp
 
+    def reuse_solvers(self, other: VhMpc) -> bool:
+        """Share other's built NLPs when they fit; return True if they did.
+
+        An NLP depends on the vehicle, the limits, cfg.mpc and the solver profile,
+        not on the mission (waypoints enter as bounds, gamma as a parameter), so a
+        new mission with the same settings needs no new build.
+        """
+        mine = (self.cfg.vehicle, self.cfg.limits, self.mpc, self.profile)
+        if (other.cfg.vehicle, other.cfg.limits, other.mpc, other.profile) != mine:
+            return False
+        self._solvers = other._solvers
+        return True
+
     def prepare(self) -> None:
         """Build every NLP this mission can need, so no build happens in flight."""
         if self.mission is None:

@@ -428,6 +428,7 @@ class PlannerNode(Node):
             (mission, seq), self._pending = self._pending, None
         new = VhMpc(self.cfg, mission)
         start = time.perf_counter()
+        new.reuse_solvers(self.controller)  # the NLPs of as many phases are built already
         new.prepare()
         build_s = time.perf_counter() - start
         self._drain(self.controller)
