@@ -220,3 +220,17 @@ def test_new_mission_replans_from_current_state():
     assert report.status.usable and report.n_phases == 2
     assert ctrl.plan.states[0, 0, 0:3] == pytest.approx([1.0, 1.0, 1.0])
     assert ctrl.plan.states[0, -1, 0:3] == pytest.approx([0.0, 4.0, 3.0], abs=1e-6)
+
+
+def test_solver_failures_are_counted_by_status():
+    cfg = deterministic_config()
+    ctrl = VhMpc(cfg)
+    # Three iterations a cycle: the first segment's warm solves stop at the limit.
+    ctrl.profile = dataclasses.replace(ctrl.profile, max_iter=3, early_stop_violation=0.0, rescue_violation=0.0)
+    mission = Mission(np.zeros((0, 3)), np.array([4.0, 0.0, 2.0]))
+    summary = run_closed_loop(cfg, mission, max_time_s=1.0, controller=ctrl).summary()
+    statuses = summary["solver_failure_statuses"]
+    assert summary["solver_failures"] > 0
+    assert sum(statuses.values()) == summary["solver_failures"]
+    assert set(statuses) <= {s.value for s in SolveStatus if not s.usable}
+    assert statuses.get(SolveStatus.ITERATION_LIMIT.value, 0) > 0

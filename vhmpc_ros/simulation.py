@@ -10,6 +10,7 @@ against the cycle period (a solve longer than it is a deadline miss).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -82,6 +83,10 @@ class SimResult:
             "deadline_misses": int(np.sum(solve_ms > self.cycle_period_s * 1e3)),
             "fallbacks": self.fallbacks,
             "solver_failures": self.solver_failures,
+            # Why: stopped by a limit with too large a defect, infeasible, failed.
+            "solver_failure_statuses": dict(
+                collections.Counter(r.status.value for r in self.reports if r.fallback and r.status is not None)
+            ),
             "cost_history": [_finite_or_none(r.cost) for r in self.reports if r.status is not None],
             "horizon_history_s": [_finite_or_none(r.horizon_s) for r in self.reports if r.status is not None],
             "cycle_times_s": [r.time_s for r in self.reports if r.status is not None],
