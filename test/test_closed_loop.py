@@ -226,7 +226,9 @@ def test_solver_failures_are_counted_by_status():
     cfg = deterministic_config()
     ctrl = VhMpc(cfg)
     # Three iterations a cycle: the first segment's warm solves stop at the limit.
-    ctrl.profile = dataclasses.replace(ctrl.profile, max_iter=3, early_stop_violation=0.0, rescue_violation=0.0)
+    ctrl.profile = dataclasses.replace(
+        ctrl.profile, max_iter=3, early_stop_violation=0.0, rescue_violation=0.0
+    )
     mission = Mission(np.zeros((0, 3)), np.array([4.0, 0.0, 2.0]))
     summary = run_closed_loop(cfg, mission, max_time_s=1.0, controller=ctrl).summary()
     statuses = summary["solver_failure_statuses"]

@@ -85,7 +85,9 @@ class SimResult:
             "solver_failures": self.solver_failures,
             # Why: stopped by a limit with too large a defect, infeasible, failed.
             "solver_failure_statuses": dict(
-                collections.Counter(r.status.value for r in self.reports if r.fallback and r.status is not None)
+                collections.Counter(
+                    r.status.value for r in self.reports if r.fallback and r.status is not None
+                )
             ),
             "cost_history": [_finite_or_none(r.cost) for r in self.reports if r.status is not None],
             "horizon_history_s": [_finite_or_none(r.horizon_s) for r in self.reports if r.status is not None],
