@@ -427,8 +427,9 @@ class VhMpc:
         usable = self._usable(sol) or (not self._plan_young(t_s) and self._rescuable(sol))
         if not usable:
             self.solver_failures += 1
-            report = self._fallback(t_s, sol, elapsed, sol.iterations, f"solver: {sol.solver_status}")
-            report = dataclasses.replace(report, cold=not warm)
+            report = self._fallback(
+                t_s, sol, elapsed, sol.iterations, f"solver: {sol.solver_status}", cold=not warm
+            )
             if self.profile.carry_iterates and _continuable(sol):
                 # The next solve carries on where this one was stopped.
                 self._seed = Seed(sol.trajectory, self.active, (sol.lam_g, sol.lam_x), ocp)
@@ -494,7 +495,13 @@ class VhMpc:
         )
 
     def _fallback(
-        self, t_s: float, sol: OcpSolution | None, elapsed: float, iterations: int, why: str
+        self,
+        t_s: float,
+        sol: OcpSolution | None,
+        elapsed: float,
+        iterations: int,
+        why: str,
+        cold: bool = False,
     ) -> CycleReport:
         self.fallbacks += 1
         if self._plan_young(t_s):
@@ -505,7 +512,7 @@ class VhMpc:
         status = sol.status if sol is not None else None
         return CycleReport(
             t_s, status, self.source, elapsed, iterations, float("nan"), float("nan"),
-            self.active, 0, True, f"{why}; using {self.source.value}",
+            self.active, 0, True, f"{why}; using {self.source.value}", cold,
         )  # fmt: skip
 
     # ---- between cycles

@@ -30,14 +30,14 @@ def hover_linearisation(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]
     return a, b
 
 
-def hover_lqr_gain(vehicle: VehicleParams, limits: Limits) -> np.ndarray:
+def hover_lqr_gain(a: np.ndarray, b: np.ndarray, limits: Limits) -> np.ndarray:
     """Return the (4, 12) LQR gain K at level hover, for u = u_h + K (x_ref - x).
 
     Parameters
     ----------
-    vehicle, limits : model constants and input bounds (input weights from the bounds).
+    a, b : the hover linearisation (``hover_linearisation``).
+    limits : input bounds (the input weights come from them).
     """
-    a, b = hover_linearisation(vehicle)
     lower, upper = limits.input_bounds()
     u_scale = INPUT_FRACTION * (upper - lower) / 2.0
     q = np.diag(1.0 / STATE_SCALE**2)
@@ -65,9 +65,9 @@ class TrackingFeedback:
     """u = u_ff + K (x_ref - x), saturated; K from the hover LQR."""
 
     def __init__(self, vehicle: VehicleParams, limits: Limits) -> None:
-        self.gain = hover_lqr_gain(vehicle, limits)
-        self.limits = limits
         a, b = hover_linearisation(vehicle)
+        self.gain = hover_lqr_gain(a, b, limits)
+        self.limits = limits
         self.closed_loop = a - b @ self.gain
         # exp(A_cl t) = V exp(L t) V^-1: the eigenvectors are well conditioned (~1e2).
         self._eig, self._vec = np.linalg.eig(self.closed_loop)
