@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import gc
 import json
 import os
 import platform
@@ -87,6 +88,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         result = run_closed_loop(
             cfg, cfg.mission, disturbance=disturbance, max_time_s=max_time, controller=ctrl
         )
+        _release(ctrl)
         summary = result.summary()
         solve_ms = result.solve_times_ms(cold=False)  # the cycles' solves
         cold_ms.extend(result.solve_times_ms(cold=True).tolist())
@@ -138,6 +140,17 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         "cpu_steal_s": _steal_s() - steal0,
         "runs": runs,
     }
+
+
+def _release(ctrl: Any) -> None:
+    """Free a flown controller's NLPs now, not inside a timed solve of the next flight.
+
+    The timing wrapper of ``_time_cpu`` makes a reference cycle (controller ->
+    wrapper -> bound method -> controller), so only the cyclic collector frees the
+    controller, whenever it next runs: measured, 25-117 ms inside a later solve.
+    """
+    ctrl.__dict__.pop("cycle", None)
+    gc.collect()
 
 
 def _steal_s() -> float:

@@ -236,3 +236,22 @@ def test_solver_failures_are_counted_by_status():
     assert sum(statuses.values()) == summary["solver_failures"]
     assert set(statuses) <= {s.value for s in SolveStatus if not s.usable}
     assert statuses.get(SolveStatus.ITERATION_LIMIT.value, 0) > 0
+
+
+def test_a_flown_controller_is_freed_without_the_cyclic_garbage_collector():
+    """No reference cycles: its NLPs go when it does, not later, inside someone's solve."""
+    import gc
+    import weakref
+
+    cfg = deterministic_config()
+    ctrl = VhMpc(cfg)
+    mission = Mission(np.array([[2.0, 0.0, 1.0]]), np.array([3.0, 1.0, 1.0]))
+    result = run_closed_loop(cfg, mission, max_time_s=0.5, controller=ctrl)
+    assert result.reports and ctrl._solvers
+    refs = [weakref.ref(ctrl)] + [weakref.ref(ocp) for ocp in ctrl._solvers.values()]
+    gc.disable()
+    try:
+        del ctrl, result
+        assert all(r() is None for r in refs)
+    finally:
+        gc.enable()

@@ -38,7 +38,7 @@ MUMPS_OPTIONS = (
 
 
 # What a solve takes beyond IPOPT's own wall-time limit: the iteration running when
-# the limit passes (1.5-3 ms, measured) and building the guess and the plan (1 ms).
+# the limit passes, building the guess and unpacking the plan (README, Performance).
 BUDGET_MARGIN_S = 0.004
 
 
