@@ -40,7 +40,7 @@ def test_short_mission_writes_sim_json_and_figures(tmp_path, capsys):
     assert set(summary["solve_ms"]) == {"median", "p95", "p99", "max"}
     # One cold solve, the first; every later one is warm-started.
     assert len(summary["cold_solve_ms"]) == 1
-    assert summary["solve_ms"]["max"] >= summary["warm_solve_ms"]["max"]
+    assert summary["solve_ms"]["max"] == max(summary["warm_solve_ms"]["max"], *summary["cold_solve_ms"])
     assert len(summary["cost_history"]) == len(summary["horizon_history_s"]) == summary["cycles"]
     assert 0 < summary["max_disturbance_norm"] <= 0.5
     for fig in summary["figures"]:
