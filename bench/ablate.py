@@ -28,7 +28,7 @@ import numpy as np
 
 def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     """Return (name, profile overrides) of 'name:field=value,field=value'."""
-    from vhmpc_ros.controller import FAST_PROFILE
+    from vhmpc_ros.core.controller import FAST_PROFILE
 
     name, _, body = text.partition(":")
     overrides: dict[str, Any] = {}
@@ -46,9 +46,9 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
 
 def fly_variant(overrides: dict[str, Any], max_iter: int, seeds: list[int]) -> list[dict[str, Any]]:
     """Fly every flight of one variant; return one record per flight."""
-    from vhmpc_ros.controller import FAST_PROFILE, VhMpc
-    from vhmpc_ros.params import load_config
-    from vhmpc_ros.simulation import disturbance_from_args, run_closed_loop
+    from vhmpc_ros.core.controller import FAST_PROFILE, VhMpc
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.simulation import disturbance_from_args, run_closed_loop
 
     cfg = load_config()
     cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))

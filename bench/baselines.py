@@ -22,12 +22,12 @@ import time
 import casadi as ca
 import numpy as np
 
-from vhmpc_ros.controller import VhMpc
-from vhmpc_ros.lgl import lgl_diff_matrix, lgl_nodes, lgl_weights
-from vhmpc_ros.model import dynamics_casadi, hover_input
-from vhmpc_ros.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, status_from_ipopt
-from vhmpc_ros.params import NU, NX, Config, Limits, VehicleParams
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.controller import VhMpc
+from vhmpc_ros.core.lgl import lgl_diff_matrix, lgl_nodes, lgl_weights
+from vhmpc_ros.core.model import dynamics_casadi, hover_input
+from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, status_from_ipopt
+from vhmpc_ros.core.params import NU, NX, Config, Limits, VehicleParams
+from vhmpc_ros.core.trajectory import Trajectory
 
 ROCKIT_INTERVALS = 15  # control intervals per stage
 

@@ -22,8 +22,8 @@ import numpy as np
 
 def time_prepare() -> dict[str, float]:
     """Return the build time of the thesis mission's NLPs, fresh and reused [s]."""
-    from vhmpc_ros.controller import VhMpc
-    from vhmpc_ros.params import load_config
+    from vhmpc_ros.core.controller import VhMpc
+    from vhmpc_ros.core.params import load_config
 
     cfg = load_config()
     first = VhMpc(cfg, cfg.mission)
@@ -42,8 +42,8 @@ def time_decay(repeats: int) -> dict[str, float]:
     """Return the mean time of one decay over 9 nodes, by eigen-decomposition and by expm [ms]."""
     from scipy.linalg import expm
 
-    from vhmpc_ros.feedback import TrackingFeedback, yaw_frame_error
-    from vhmpc_ros.params import load_config
+    from vhmpc_ros.core.feedback import TrackingFeedback, yaw_frame_error
+    from vhmpc_ros.core.params import load_config
 
     cfg = load_config()
     fb = TrackingFeedback(cfg.vehicle, cfg.limits)

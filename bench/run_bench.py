@@ -51,16 +51,16 @@ RUNS = {
 
 
 def _percentiles(values_ms: np.ndarray) -> dict[str, float]:
-    from vhmpc_ros.simulation import percentiles
+    from vhmpc_ros.tools.simulation import percentiles
 
     return percentiles(values_ms)
 
 
 def run_method(method: str, cycles: int) -> dict[str, Any]:
     """Fly every run of one method in this process; return its record."""
-    from vhmpc_ros.controller import VhMpc
-    from vhmpc_ros.params import load_config
-    from vhmpc_ros.simulation import disturbance_from_args, run_closed_loop
+    from vhmpc_ros.core.controller import VhMpc
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.simulation import disturbance_from_args, run_closed_loop
 
     cfg = load_config()
     if method == "reference":
@@ -76,7 +76,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         else:
             ctrl = VhMpc(cfg)
             if method == "reference":
-                from vhmpc_ros.controller import REFERENCE_PROFILE
+                from vhmpc_ros.core.controller import REFERENCE_PROFILE
 
                 ctrl.profile = REFERENCE_PROFILE
         disturbance = disturbance_from_args(

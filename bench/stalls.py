@@ -25,9 +25,9 @@ def hunt(
     seeds: list[int], repeats: int, per_iteration_ms: float, release: bool = True
 ) -> tuple[list[dict[str, Any]], int]:
     """Fly the flights; return (the slow solves with their inputs, the number of warm solves)."""
-    from vhmpc_ros.controller import VhMpc
-    from vhmpc_ros.params import load_config
-    from vhmpc_ros.simulation import disturbance_from_args, run_closed_loop
+    from vhmpc_ros.core.controller import VhMpc
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.simulation import disturbance_from_args, run_closed_loop
 
     cfg = load_config()
     found: list[dict[str, Any]] = []
@@ -101,8 +101,8 @@ def _steal_s() -> float:
 
 def replay(entry: dict[str, Any]) -> list[dict[str, Any]]:
     """Solve a recorded solve twice more on a new NLP; return CPU time and iterations of each."""
-    from vhmpc_ros.ocp import WaypointOcp
-    from vhmpc_ros.params import load_config
+    from vhmpc_ros.core.ocp import WaypointOcp
+    from vhmpc_ros.core.params import load_config
 
     cfg = load_config()
     settings, x0, interior, final, gamma, guess, multipliers = entry["inputs"]

@@ -16,8 +16,8 @@ from nav_msgs.msg import Odometry
 from msg_adapters.rotations import euler_from_quaternion, quaternion_from_euler, unwrap_near
 from msg_adapters.stamps import Stamp, as_time
 from msg_adapters.validation import AdapterError, as_finite_array, require_finite, require_frame
-from vhmpc_ros.model import rotation_matrix
-from vhmpc_ros.params import NX
+from vhmpc_ros.core.model import rotation_matrix
+from vhmpc_ros.core.params import NX
 
 WORLD_FRAME = "odom"
 BODY_FRAME = "base_link"

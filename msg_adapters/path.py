@@ -9,7 +9,7 @@ from nav_msgs.msg import Path
 from msg_adapters.rotations import quaternion_from_euler
 from msg_adapters.stamps import Stamp, as_time, seconds_from_time, time_from_seconds
 from msg_adapters.validation import AdapterError, as_finite_array
-from vhmpc_ros.params import NX
+from vhmpc_ros.core.params import NX
 
 
 def path_from_plan(

@@ -1,4 +1,4 @@
-"""ZYX Euler angles <-> unit quaternions, in the convention of ``vhmpc_ros.model``.
+"""ZYX Euler angles <-> unit quaternions, in the convention of ``vhmpc_ros.core.model``.
 
 The attitude maps body (FLU) to world (ENU): ``R = Rz(psi) Ry(theta) Rx(phi)``,
 so the quaternion is ``q = qz(psi) * qy(theta) * qx(phi)``, stored ``(x, y, z, w)``

@@ -16,7 +16,7 @@ from geometry_msgs.msg import Pose, PoseArray
 from msg_adapters.rotations import euler_from_quaternion, quaternion_from_euler
 from msg_adapters.stamps import Stamp, as_time
 from msg_adapters.validation import AdapterError, as_finite_array, require_finite, require_frame
-from vhmpc_ros.params import Mission
+from vhmpc_ros.core.params import Mission
 
 WAYPOINT_FRAMES = ("", "odom")  # '' is what a bare `ros2 topic pub` sends
 DUPLICATE_TOLERANCE_M = 1e-6
@@ -60,7 +60,7 @@ def mission_from_pose_array(
 
     Returns
     -------
-    vhmpc_ros.params.Mission
+    vhmpc_ros.core.params.Mission
         ``waypoints_m`` (n, 3) with ``n = len(msg.poses) - 1``,
         ``final_position_m`` (3,), ``final_yaw_rad`` in ``[-pi, pi]``.
     """
@@ -96,7 +96,7 @@ def pose_array_from_mission(mission: Mission, stamp: Stamp, frame_id: str = "odo
 
     Parameters
     ----------
-    mission : vhmpc_ros.params.Mission
+    mission : vhmpc_ros.core.params.Mission
         Interior waypoints (n, 3) and the final rest point (3,) [m], yaw [rad].
     stamp : builtin_interfaces.msg.Time or float
         Header stamp ([s] if a float).

@@ -14,7 +14,7 @@ from geometry_msgs.msg import WrenchStamped
 
 from msg_adapters.stamps import Stamp, as_time
 from msg_adapters.validation import AdapterError, as_finite_array, require_finite, require_frame
-from vhmpc_ros.params import NU
+from vhmpc_ros.core.params import NU
 
 BODY_FRAME = "base_link"
 WRENCH_FRAMES = (BODY_FRAME, "")  # '' is what a bare `ros2 topic pub` sends

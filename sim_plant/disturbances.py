@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from vhmpc_ros.params import NX
+from vhmpc_ros.core.params import NX
 
 VELOCITY_SLICE = slice(3, 6)  # [vx, vy, vz] in the 12-state
 COMPONENTS: dict[str, np.ndarray] = {

@@ -1,6 +1,6 @@
 """The simulated quadrotor: the real system x' = f(x, u) + w(t) of thesis eq. 4.3.
 
-``f`` is the shared model of eq. 2.6 (:func:`vhmpc_ros.model.dynamics_numpy`)
+``f`` is the shared model of eq. 2.6 (:func:`vhmpc_ros.core.model.dynamics_numpy`)
 evaluated with the plant's own parameters, which may differ from the planner's
 (mass and inertia scale, linear drag F_D and tau_D). The input is held as
 commanded between calls (zero-order hold) and the state is integrated with
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from sim_plant.disturbances import DisturbanceFn, NoDisturbance, make_disturbance
-from vhmpc_ros.model import Drag, dynamics_numpy, hover_input
-from vhmpc_ros.params import NU, NX, Config, ConfigError, Limits, VehicleParams
+from vhmpc_ros.core.model import Drag, dynamics_numpy, hover_input
+from vhmpc_ros.core.params import NU, NX, Config, ConfigError, Limits, VehicleParams
 
 MAX_STEP_S = 0.005  # the plant integrates at 5 ms or finer
 

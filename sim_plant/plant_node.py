@@ -49,10 +49,11 @@ from msg_adapters import (
     time_from_seconds,
 )
 from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
-from vhmpc_ros import qos
-from vhmpc_ros.feedback import TrackingFeedback
-from vhmpc_ros.model import hover_input
-from vhmpc_ros.node_common import (
+from vhmpc_ros.core.feedback import TrackingFeedback
+from vhmpc_ros.core.model import hover_input
+from vhmpc_ros.core.params import NX, ConfigError, load_config
+from vhmpc_ros.ros import qos
+from vhmpc_ros.ros.node_common import (
     PLANT_SPECS,
     ClockMode,
     choice_guard,
@@ -62,7 +63,6 @@ from vhmpc_ros.node_common import (
     run_node,
     unflatten,
 )
-from vhmpc_ros.params import NX, ConfigError, load_config
 
 DIAGNOSTIC_NAME = "plant: simulation"
 MAX_CATCH_UP_STEPS = 25  # a late timer integrates at most this many steps at once (0.25 s)

@@ -32,8 +32,8 @@ from msg_adapters import (
     wrap_angle,
     wrench_from_control,
 )
-from vhmpc_ros.model import rotation_matrix
-from vhmpc_ros.params import Mission
+from vhmpc_ros.core.model import rotation_matrix
+from vhmpc_ros.core.params import Mission
 
 PROPERTY = settings(derandomize=True, database=None, deadline=None, max_examples=150)
 ANGLE_TOL = 1e-9

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from sim_plant import make_disturbance
-from vhmpc_ros.controller import CommandSource, Phase, VhMpc, segment_closest_approach
-from vhmpc_ros.ocp import OcpSolution, SolveStatus, WaypointOcp
-from vhmpc_ros.params import Mission, load_config
-from vhmpc_ros.simulation import run_closed_loop
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.controller import CommandSource, Phase, VhMpc, segment_closest_approach
+from vhmpc_ros.core.ocp import OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.core.params import Mission, load_config
+from vhmpc_ros.core.trajectory import Trajectory
+from vhmpc_ros.tools.simulation import run_closed_loop
 
 # An admissible disturbance for our parameters: the thesis mission succeeded for
 # every seed tried at this level (README, "Closed loop"), all 12 components.

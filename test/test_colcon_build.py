@@ -116,7 +116,7 @@ def test_installed_executables_start_from_the_install_tree(
 def test_sourced_workspace_imports_the_installed_code(
     workspace: ColconWorkspace, procs: ProcessGroup
 ) -> None:
-    show = "import sim_plant.plant_node, vhmpc_ros.planner_node as m; print(m.__file__)"
+    show = "import sim_plant.plant_node, vhmpc_ros.ros.planner_node as m; print(m.__file__)"
     proc = procs.start("import", _sourced(workspace, executable("python"), "-c", show))
 
     assert proc.wait(timeout=DISCOVERY_TIMEOUT_S) == 0, procs.report()

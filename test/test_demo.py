@@ -12,8 +12,9 @@ import pytest
 
 from ros_harness import ProcessGroup, executable
 from test_sim_cli import SIM_FIELDS
-from vhmpc_ros.commands import demo as demo_cmd
-from vhmpc_ros.demo import (
+from vhmpc_ros.core.params import load_config
+from vhmpc_ros.tools.commands import demo as demo_cmd
+from vhmpc_ros.tools.demo import (
     DemoOptions,
     adopt_environment,
     child_environment,
@@ -22,7 +23,6 @@ from vhmpc_ros.demo import (
     lease_domain,
     node_arguments,
 )
-from vhmpc_ros.params import load_config
 
 CFG = load_config()
 DEMO_TIMEOUT_S = 300.0  # wall time of a lockstep thesis flight plus start-up, on a loaded machine

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vhmpc_ros import experiments as exp
-from vhmpc_ros import theory
-from vhmpc_ros.commands import bounds as bounds_cmd
-from vhmpc_ros.commands import experiments as experiments_cmd
-from vhmpc_ros.params import load_config
+from vhmpc_ros.core.params import load_config
+from vhmpc_ros.tools import experiments as exp
+from vhmpc_ros.tools import theory
+from vhmpc_ros.tools.commands import bounds as bounds_cmd
+from vhmpc_ros.tools.commands import experiments as experiments_cmd
 
 CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")
 

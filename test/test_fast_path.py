@@ -14,10 +14,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vhmpc_ros.controller import FAST_PROFILE, REFERENCE_PROFILE, VhMpc
-from vhmpc_ros.ocp import OcpSettings, WaypointOcp
-from vhmpc_ros.params import load_config
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.controller import FAST_PROFILE, REFERENCE_PROFILE, VhMpc
+from vhmpc_ros.core.ocp import OcpSettings, WaypointOcp
+from vhmpc_ros.core.params import load_config
+from vhmpc_ros.core.trajectory import Trajectory
 
 CYCLES_FLOWN = 12  # about 1.2 s into the thesis mission: at speed, thrust saturated
 

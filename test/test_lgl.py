@@ -7,7 +7,7 @@ import pytest
 from numpy.polynomial import legendre as npleg
 from numpy.polynomial import polynomial as nppoly
 
-from vhmpc_ros.lgl import (
+from vhmpc_ros.core.lgl import (
     MAX_DEGREE,
     barycentric_weights,
     interpolate,

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vhmpc_ros.model import dynamics_casadi, dynamics_numpy, hover_input, rk4_step, rotation_matrix
-from vhmpc_ros.params import NU, NX, VehicleParams
+from vhmpc_ros.core.model import dynamics_casadi, dynamics_numpy, hover_input, rk4_step, rotation_matrix
+from vhmpc_ros.core.params import NU, NX, VehicleParams
 
 VP = VehicleParams()
 M, G = VP.mass_kg, VP.gravity_mps2

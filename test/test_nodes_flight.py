@@ -23,7 +23,7 @@ from test_nodes_helpers import (
     judge_flight,
     start_nodes,
 )
-from vhmpc_ros.params import Mission
+from vhmpc_ros.core.params import Mission
 
 pytestmark = pytest.mark.ros
 

@@ -19,8 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from ros_harness import ProbeNode, ProcessGroup, executable
-from vhmpc_ros.controller import segment_closest_approach
-from vhmpc_ros.params import Mission, load_config
+from vhmpc_ros.core.controller import segment_closest_approach
+from vhmpc_ros.core.params import Mission, load_config
 
 LOCKSTEP = ("-p", "clock_mode:=lockstep", "-p", "use_sim_time:=true")
 REALTIME = ("-p", "clock_mode:=realtime")
@@ -83,7 +83,7 @@ class Recorder:
         from geometry_msgs.msg import PoseArray, WrenchStamped
         from nav_msgs.msg import Odometry, Path
 
-        from vhmpc_ros import qos
+        from vhmpc_ros.ros import qos
 
         self.probe = probe
         node = probe.node

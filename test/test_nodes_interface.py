@@ -10,10 +10,10 @@ import pytest
 
 from ros_harness import HarnessTimeout, ProbeNode, ProcessGroup, executable
 from test_nodes_helpers import CFG, REALTIME, SHORT, Recorder
-from vhmpc_ros.controller import VhMpc
-from vhmpc_ros.feedback import TrackingFeedback
-from vhmpc_ros.model import hover_input
-from vhmpc_ros.planner_node import predict_state
+from vhmpc_ros.core.controller import VhMpc
+from vhmpc_ros.core.feedback import TrackingFeedback
+from vhmpc_ros.core.model import hover_input
+from vhmpc_ros.ros.planner_node import predict_state
 
 STARTUP_TIMEOUT_S = 60.0
 
@@ -115,7 +115,7 @@ def test_stale_or_non_finite_odometry_gives_no_plan_and_a_hover_setpoint(
 ) -> None:
     from nav_msgs.msg import Odometry
 
-    from vhmpc_ros import qos
+    from vhmpc_ros.ros import qos
 
     procs.start("planner", [executable("planner"), "--ros-args", *REALTIME])
     rec = Recorder(ros_node)
@@ -165,7 +165,7 @@ def test_plant_rejects_non_finite_and_saturates_out_of_range_setpoints(
 ) -> None:
     from geometry_msgs.msg import WrenchStamped
 
-    from vhmpc_ros import qos
+    from vhmpc_ros.ros import qos
 
     procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
     rec = Recorder(ros_node)

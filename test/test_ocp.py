@@ -13,10 +13,10 @@ import json
 import numpy as np
 import pytest
 
-from vhmpc_ros.lgl import lgl_nodes
-from vhmpc_ros.ocp import SolveStatus
-from vhmpc_ros.params import NX, Config, Mission, load_config
-from vhmpc_ros.planning import (
+from vhmpc_ros.core.lgl import lgl_nodes
+from vhmpc_ros.core.ocp import SolveStatus
+from vhmpc_ros.core.params import NX, Config, Mission, load_config
+from vhmpc_ros.core.planning import (
     DEFAULT_PLAN_NODES,
     PlanResult,
     check_mission,
@@ -25,7 +25,7 @@ from vhmpc_ros.planning import (
     plan_mission,
     relative_spread,
 )
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.trajectory import Trajectory
 
 SWEEP = (12, 16, DEFAULT_PLAN_NODES)
 # Pinned rather than read from config, so the test keeps meaning what the README measured.

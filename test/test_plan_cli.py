@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vhmpc_ros import cli
-from vhmpc_ros.cli_common import (
+from vhmpc_ros.core.params import Mission
+from vhmpc_ros.tools import cli
+from vhmpc_ros.tools.cli_common import (
     CliError,
     ProgressDisplay,
     command_parser,
@@ -24,7 +25,6 @@ from vhmpc_ros.cli_common import (
     parse_points,
     run_command,
 )
-from vhmpc_ros.params import Mission
 
 CONTRACT_TYPES = {
     "status": str,
@@ -145,7 +145,7 @@ def _env() -> dict[str, str]:
 @pytest.mark.parametrize("args", [["--waypoints", "1,2"], ["--nodes", "0"]])
 def test_bad_input_as_a_process_has_no_traceback(args: list[str], tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "vhmpc_ros.cli", "plan", *args],
+        [sys.executable, "-m", "vhmpc_ros.tools.cli", "plan", *args],
         capture_output=True,
         text=True,
         timeout=60,
@@ -233,7 +233,8 @@ def test_run_command_turns_value_errors_into_one_line(capsys: pytest.CaptureFixt
 def test_core_modules_import_without_rclpy() -> None:
     code = (
         "import sys; sys.modules['rclpy'] = None\n"
-        "import vhmpc_ros.planning, vhmpc_ros.plotting, vhmpc_ros.cli_common, vhmpc_ros.commands.plan\n"
+        "import vhmpc_ros.core.planning, vhmpc_ros.tools.plotting\n"
+        "import vhmpc_ros.tools.cli_common, vhmpc_ros.tools.commands.plan\n"
         "print('ok')"
     )
     proc = subprocess.run(

@@ -17,8 +17,8 @@ from sim_plant.plant import (
     Plant,
     plant_from_config,
 )
-from vhmpc_ros.model import Drag, hover_input
-from vhmpc_ros.params import Config, ConfigError, Limits, VehicleParams, load_config
+from vhmpc_ros.core.model import Drag, hover_input
+from vhmpc_ros.core.params import Config, ConfigError, Limits, VehicleParams, load_config
 
 VP = VehicleParams()
 LIM = Limits()

@@ -1,4 +1,4 @@
-"""The QoS profiles of vhmpc_ros.qos: the values of the topic table, and who matches whom."""
+"""The QoS profiles of vhmpc_ros.ros.qos: the values of the topic table, and who matches whom."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from rclpy.qos import (
     qos_profile_system_default,
 )
 
-from vhmpc_ros import qos
+from vhmpc_ros.ros import qos
 
 RELIABLE, BEST_EFFORT = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
 VOLATILE, TRANSIENT_LOCAL = DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIENT_LOCAL

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from vhmpc_ros.cli import main
+from vhmpc_ros.tools.cli import main
 
 SIM_FIELDS = {
     "success": bool,

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from vhmpc_ros import theory
-from vhmpc_ros.model import dynamics_casadi, dynamics_numpy, hover_input
-from vhmpc_ros.params import Limits, VehicleParams
+from vhmpc_ros.core.model import dynamics_casadi, dynamics_numpy, hover_input
+from vhmpc_ros.core.params import Limits, VehicleParams
+from vhmpc_ros.tools import theory
 
 VP = VehicleParams()
 

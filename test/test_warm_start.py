@@ -11,10 +11,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vhmpc_ros.controller import BUDGET_MARGIN_S, FAST_PROFILE, CommandSource, VhMpc
-from vhmpc_ros.lgl import lgl_diff_matrix
-from vhmpc_ros.model import dynamics_numpy
-from vhmpc_ros.params import Mission, load_config
+from vhmpc_ros.core.controller import BUDGET_MARGIN_S, FAST_PROFILE, CommandSource, VhMpc
+from vhmpc_ros.core.lgl import lgl_diff_matrix
+from vhmpc_ros.core.model import dynamics_numpy
+from vhmpc_ros.core.params import Mission, load_config
 
 MISSION = Mission(np.array([[6.0, 0.0, 2.0]]), np.array([10.0, 4.0, 2.0]))
 
@@ -124,7 +124,7 @@ def test_the_warm_budget_leaves_room_for_the_last_iteration_and_the_unpacking():
 def test_the_decayed_deviation_is_the_closed_loop_linearisation():
     from scipy.linalg import expm
 
-    from vhmpc_ros.feedback import TrackingFeedback
+    from vhmpc_ros.core.feedback import TrackingFeedback
 
     cfg = load_config()
     fb = TrackingFeedback(cfg.vehicle, cfg.limits)

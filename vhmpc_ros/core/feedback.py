@@ -12,8 +12,8 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import solve_continuous_are
 
-from vhmpc_ros.model import dynamics_casadi, hover_input
-from vhmpc_ros.params import NX, Limits, VehicleParams
+from vhmpc_ros.core.model import dynamics_casadi, hover_input
+from vhmpc_ros.core.params import NX, Limits, VehicleParams
 
 # Bryson's rule: the largest acceptable deviation of each state and input.
 STATE_SCALE = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 0.3, 0.3, 0.5, 2.0, 2.0, 2.0])

@@ -19,11 +19,11 @@ import time
 
 import numpy as np
 
-from vhmpc_ros.feedback import TrackingFeedback
-from vhmpc_ros.model import hover_input
-from vhmpc_ros.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, WaypointOcp
-from vhmpc_ros.params import NX, Config, Mission
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.feedback import TrackingFeedback
+from vhmpc_ros.core.model import hover_input
+from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.core.params import NX, Config, Mission
+from vhmpc_ros.core.trajectory import Trajectory
 
 MUMPS_OPTIONS = (
     # MUMPS' defaults allocate ten times the estimated workspace and rescale the
@@ -587,7 +587,7 @@ def _brake_state(x: np.ndarray) -> np.ndarray:
 
 def thesis_cost(sol: OcpSolution, gamma: float) -> float:
     """Return J = integral (1 + gamma ||u||) dt of a solution by its LGL quadrature."""
-    from vhmpc_ros.lgl import lgl_weights
+    from vhmpc_ros.core.lgl import lgl_weights
 
     traj = sol.trajectory
     w = lgl_weights(traj.nodes_per_phase)

@@ -3,7 +3,7 @@
 Subscribes to ``odom`` and ``waypoints``; publishes ``cmd_wrench`` (collective
 thrust and body torques, frame ``base_link``, stamped with the time each
 setpoint applies to), ``vhmpc/predicted_path``, ``vhmpc/active_target`` and
-``diagnostics``. The numerics are :class:`vhmpc_ros.controller.VhMpc`; this
+``diagnostics``. The numerics are :class:`vhmpc_ros.core.controller.VhMpc`; this
 module is the ROS plumbing around it.
 
 Realtime mode: a 100 Hz timer publishes ``VhMpc.command`` (the plan's u*(t) plus
@@ -57,11 +57,12 @@ from msg_adapters import (
     time_from_seconds,
     wrench_from_control,
 )
-from vhmpc_ros import qos
-from vhmpc_ros.controller import CommandSource, CycleReport, Phase, VhMpc
-from vhmpc_ros.feedback import TrackingFeedback
-from vhmpc_ros.model import hover_input, rk4_step
-from vhmpc_ros.node_common import (
+from vhmpc_ros.core.controller import CommandSource, CycleReport, Phase, VhMpc
+from vhmpc_ros.core.feedback import TrackingFeedback
+from vhmpc_ros.core.model import hover_input, rk4_step
+from vhmpc_ros.core.params import NX, Config, Mission, load_config
+from vhmpc_ros.ros import qos
+from vhmpc_ros.ros.node_common import (
     MPC_SPECS,
     PLANNER_SPECS,
     ClockMode,
@@ -71,7 +72,6 @@ from vhmpc_ros.node_common import (
     publish_if_up,
     run_node,
 )
-from vhmpc_ros.params import NX, Config, Mission, load_config
 
 MPC_STATUS = "planner: mpc"
 WAYPOINTS_STATUS = "planner: waypoints"

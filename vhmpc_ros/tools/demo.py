@@ -4,7 +4,7 @@
 domain of their own (localhost discovery only, a temporary log directory, each
 child in its own session), publishes the mission on ``waypoints`` from a
 watcher node in this process, shows progress, stops both nodes with SIGINT and
-returns the record of the flight as a :class:`vhmpc_ros.simulation.SimResult`,
+returns the record of the flight as a :class:`vhmpc_ros.tools.simulation.SimResult`,
 so the summary has the same fields as ``vhmpc sim``'s ``sim.json``.
 
 The watcher judges passage itself, from the plant's 100 Hz odometry: each
@@ -33,10 +33,10 @@ from typing import IO, Any
 
 import numpy as np
 
-from vhmpc_ros.controller import CommandSource, CycleReport, VhMpc
-from vhmpc_ros.ocp import SolveStatus
-from vhmpc_ros.params import Config, Mission
-from vhmpc_ros.simulation import SimResult
+from vhmpc_ros.core.controller import CommandSource, CycleReport, VhMpc
+from vhmpc_ros.core.ocp import SolveStatus
+from vhmpc_ros.core.params import Config, Mission
+from vhmpc_ros.tools.simulation import SimResult
 
 BOOTSTRAP_GUARD = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"  # inherited, it stops a child bootstrapping rclpy
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "vhmpc_ros_domains"  # shared with the test harness
@@ -125,7 +125,7 @@ def node_executable(name: str) -> list[str]:
     script = Path(sys.executable).parent / name
     if script.is_file() and os.access(script, os.X_OK):
         return [str(script)]
-    module = {"planner": "vhmpc_ros.planner_node", "plant": "sim_plant.plant_node"}[name]
+    module = {"planner": "vhmpc_ros.ros.planner_node", "plant": "sim_plant.plant_node"}[name]
     return [sys.executable, "-m", module]
 
 
@@ -268,7 +268,7 @@ class Watcher:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        from vhmpc_ros import qos
+        from vhmpc_ros.ros import qos
 
         self.cfg = cfg
         self.mission = mission

@@ -5,7 +5,7 @@ config (``config/vhmpc.yaml``, or the installed ``share/vhmpc_ros/config`` copy)
 with a :class:`ParamSpec` giving its description, range and whether it is
 read-only. A ``--ros-args --params-file`` or ``-p`` override is applied by rclpy
 when the parameter is declared; the values are then validated together by
-:func:`vhmpc_ros.params.validate`.
+:func:`vhmpc_ros.core.params.validate`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from vhmpc_ros.params import Config, ConfigError, validate
+from vhmpc_ros.core.params import Config, ConfigError, validate
 
 
 class ClockMode(enum.Enum):

@@ -18,8 +18,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from vhmpc_ros.params import Config, Mission, load_config
-from vhmpc_ros.planning import check_mission
+from vhmpc_ros.core.params import Config, Mission, load_config
+from vhmpc_ros.core.planning import check_mission
 
 USAGE_ERROR = 2  # exit status of bad input, as argparse uses
 RUNS_DIR = Path("runs")

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from vhmpc_ros.simulation import SimResult, active_waypoint_error  # noqa: E402
+from vhmpc_ros.tools.simulation import SimResult, active_waypoint_error  # noqa: E402
 
 
 def _sphere(ax, centre: np.ndarray, radius: float) -> None:

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vhmpc_ros import cli_common
+from vhmpc_ros.tools import cli_common
 
 PROFILES = ("none", "constant", "random", "sinusoid", "gust", "adversarial")
 
@@ -96,8 +96,8 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Fly the demo described by parsed arguments; return the exit status."""
-    from vhmpc_ros import sim_figures
-    from vhmpc_ros.demo import DemoError, DemoOptions, run_demo
+    from vhmpc_ros.tools import sim_figures
+    from vhmpc_ros.tools.demo import DemoError, DemoOptions, run_demo
 
     cfg = cli_common.load_config_arg(args.config)
     out = cli_common.output_dir(args.out, "demo")

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from vhmpc_ros.lgl import barycentric_weights, interpolate, lgl_nodes
+from vhmpc_ros.core.lgl import barycentric_weights, interpolate, lgl_nodes
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,8 +21,8 @@ import numpy as np
 
 from sim_plant.disturbances import DisturbanceFn, make_disturbance
 from sim_plant.plant import Plant, plant_from_config
-from vhmpc_ros.controller import CycleReport, VhMpc
-from vhmpc_ros.params import Config, Mission
+from vhmpc_ros.core.controller import CycleReport, VhMpc
+from vhmpc_ros.core.params import Config, Mission
 
 CONTROL_RATE_HZ = 100.0
 

@@ -20,8 +20,8 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from vhmpc_ros.lgl import barycentric_weights, interpolate
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.lgl import barycentric_weights, interpolate
+from vhmpc_ros.core.trajectory import Trajectory
 
 DPI = 120
 POSITION_LABELS = ("x [m]", "y [m]", "z [m]")

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from vhmpc_ros import theory
-from vhmpc_ros.cli_common import (
+from vhmpc_ros.tools import theory
+from vhmpc_ros.tools.cli_common import (
     ProgressDisplay,
     add_config_argument,
     add_out_argument,
@@ -29,7 +29,7 @@ from vhmpc_ros.cli_common import (
     run_command,
     write_json,
 )
-from vhmpc_ros.plotting import new_figure, save_figure
+from vhmpc_ros.tools.plotting import new_figure, save_figure
 
 COMMAND = "bounds"
 CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")

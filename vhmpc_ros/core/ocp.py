@@ -26,10 +26,10 @@ import time
 import casadi as ca
 import numpy as np
 
-from vhmpc_ros.lgl import interpolate, lgl_diff_matrix, lgl_nodes, lgl_weights
-from vhmpc_ros.model import dynamics_casadi, hover_input
-from vhmpc_ros.params import NU, NX, Limits, VehicleParams
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.lgl import interpolate, lgl_diff_matrix, lgl_nodes, lgl_weights
+from vhmpc_ros.core.model import dynamics_casadi, hover_input
+from vhmpc_ros.core.params import NU, NX, Limits, VehicleParams
+from vhmpc_ros.core.trajectory import Trajectory
 
 NORM_SMOOTHING = 1e-3  # eps in sqrt(||u||^2 + eps^2); changes ||u|| by < 1e-7 N at hover thrust
 

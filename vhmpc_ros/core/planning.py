@@ -18,12 +18,12 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from vhmpc_ros.controller import MUMPS_OPTIONS
-from vhmpc_ros.lgl import barycentric_weights, interpolate
-from vhmpc_ros.model import dynamics_numpy
-from vhmpc_ros.ocp import OcpSettings, OcpSolution, SolveStatus, WaypointOcp
-from vhmpc_ros.params import NU, NX, Config, Limits, Mission, VehicleParams
-from vhmpc_ros.trajectory import Trajectory
+from vhmpc_ros.core.controller import MUMPS_OPTIONS
+from vhmpc_ros.core.lgl import barycentric_weights, interpolate
+from vhmpc_ros.core.model import dynamics_numpy
+from vhmpc_ros.core.ocp import OcpSettings, OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.core.params import NU, NX, Config, Limits, Mission, VehicleParams
+from vhmpc_ros.core.trajectory import Trajectory
 
 DEFAULT_PLAN_NODES = 20  # N of the offline plan (README, "Offline plan": why 20)
 NODES_RANGE = (2, 60)  # what OcpSettings accepts

@@ -48,9 +48,9 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import minimize
 
-from vhmpc_ros.model import dynamics_casadi
-from vhmpc_ros.params import NX, Config, Limits, Mission
-from vhmpc_ros.planning import PlanProgress as Progress  # stage(name), step(count)
+from vhmpc_ros.core.model import dynamics_casadi
+from vhmpc_ros.core.params import NX, Config, Limits, Mission
+from vhmpc_ros.core.planning import PlanProgress as Progress  # stage(name), step(count)
 
 DEFAULT_SAMPLES = 100_000  # dense sample of the admissible box
 DEFAULT_REFINE = 8  # local maximisations started from the best sampled points
@@ -662,8 +662,8 @@ class PlanSolver:
         self._ocps: dict[tuple[int, bool], Any] = {}
 
     def _ocp(self, n_phases: int, warm: bool) -> Any:
-        from vhmpc_ros.controller import MUMPS_OPTIONS
-        from vhmpc_ros.ocp import OcpSettings, WaypointOcp
+        from vhmpc_ros.core.controller import MUMPS_OPTIONS
+        from vhmpc_ros.core.ocp import OcpSettings, WaypointOcp
 
         key = (n_phases, warm)
         if key not in self._ocps:
@@ -726,8 +726,8 @@ def nominal_flight_samples(
     of the distance and has no finite Lipschitz constant. ``profile`` is the
     controller's ``SolverProfile`` (default ``REFERENCE_PROFILE``: converged solves).
     """
-    from vhmpc_ros.controller import REFERENCE_PROFILE, CommandSource, VhMpc
-    from vhmpc_ros.simulation import run_closed_loop
+    from vhmpc_ros.core.controller import REFERENCE_PROFILE, CommandSource, VhMpc
+    from vhmpc_ros.tools.simulation import run_closed_loop
 
     nominal_cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
     plans: list[tuple[float, int, Any]] = []

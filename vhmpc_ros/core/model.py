@@ -14,7 +14,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from vhmpc_ros.params import NU, NX, VehicleParams
+from vhmpc_ros.core.params import NU, NX, VehicleParams
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,9 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     import importlib
 
     try:
-        module = importlib.import_module(f"vhmpc_ros.commands.{name}")
+        module = importlib.import_module(f"vhmpc_ros.tools.commands.{name}")
     except ModuleNotFoundError as exc:
-        if exc.name == f"vhmpc_ros.commands.{name}":
+        if exc.name == f"vhmpc_ros.tools.commands.{name}":
             print(f"vhmpc {name}: not built yet", file=sys.stderr)
             return 2
         raise

@@ -113,7 +113,7 @@ class Config:
     planner: dict[str, Any]
 
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "vhmpc.yaml"
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "vhmpc.yaml"
 
 
 def _installed_config_path() -> Path | None:

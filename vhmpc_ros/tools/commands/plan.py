@@ -12,7 +12,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from vhmpc_ros.cli_common import (
+from vhmpc_ros.core.ocp import SolveStatus
+from vhmpc_ros.core.planning import DEFAULT_PLAN_NODES, NODES_RANGE, PlanResult, plan_mission
+from vhmpc_ros.tools.cli_common import (
     ProgressDisplay,
     add_config_argument,
     add_mission_arguments,
@@ -26,9 +28,7 @@ from vhmpc_ros.cli_common import (
     run_command,
     write_json,
 )
-from vhmpc_ros.ocp import SolveStatus
-from vhmpc_ros.planning import DEFAULT_PLAN_NODES, NODES_RANGE, PlanResult, plan_mission
-from vhmpc_ros.plotting import write_plan_figures
+from vhmpc_ros.tools.plotting import write_plan_figures
 
 COMMAND = "plan"
 

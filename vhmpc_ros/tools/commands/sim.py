@@ -8,7 +8,8 @@ import sys
 
 import numpy as np
 
-from vhmpc_ros.cli_common import (
+from vhmpc_ros.core.params import Config, validate
+from vhmpc_ros.tools.cli_common import (
     ProgressDisplay,
     add_config_argument,
     add_mission_arguments,
@@ -23,7 +24,6 @@ from vhmpc_ros.cli_common import (
     solve_text,
     write_json,
 )
-from vhmpc_ros.params import Config, validate
 
 COMMAND = "sim"
 
@@ -69,8 +69,8 @@ def _configure(cfg: Config, args: argparse.Namespace) -> Config:
 
 
 def _run(argv: list[str]) -> int:
-    from vhmpc_ros import sim_figures
-    from vhmpc_ros.simulation import disturbance_from_args, run_closed_loop
+    from vhmpc_ros.tools import sim_figures
+    from vhmpc_ros.tools.simulation import disturbance_from_args, run_closed_loop
 
     args = build_parser().parse_args(argv)
     cfg = load_config_arg(args.config)

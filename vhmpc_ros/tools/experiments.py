@@ -34,9 +34,9 @@ import numpy as np
 
 from sim_plant.disturbances import make_disturbance
 from sim_plant.plant import plant_from_config
-from vhmpc_ros import theory
-from vhmpc_ros.params import NX, Config, Mission
-from vhmpc_ros.plotting import new_figure, save_figure
+from vhmpc_ros.core.params import NX, Config, Mission
+from vhmpc_ros.tools import theory
+from vhmpc_ros.tools.plotting import new_figure, save_figure
 
 THESIS_W_BOUND = 4.5  # the thesis' W_max (Case B)
 THESIS_W_PAIR = (3.5, 6.0)  # feasible / infeasible disturbances of Fig. 4.5 / 4.4
@@ -152,8 +152,8 @@ def first_segment_mission(cfg: Config) -> Mission:
 
 def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     """Fly one run and return its outcome as JSON-ready data (the worker function)."""
-    from vhmpc_ros.controller import FAST_PROFILE, REFERENCE_PROFILE, CommandSource, VhMpc
-    from vhmpc_ros.simulation import run_closed_loop
+    from vhmpc_ros.core.controller import FAST_PROFILE, REFERENCE_PROFILE, CommandSource, VhMpc
+    from vhmpc_ros.tools.simulation import run_closed_loop
 
     mpc = dataclasses.replace(cfg.mpc, horizon_mode=spec.horizon_mode, gamma=spec.gamma, solve_budget_s=0.0)
     run_cfg = dataclasses.replace(cfg, mpc=mpc)

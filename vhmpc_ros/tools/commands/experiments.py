@@ -14,9 +14,9 @@ import dataclasses
 import json
 from pathlib import Path
 
-from vhmpc_ros import experiments as exp
-from vhmpc_ros import theory
-from vhmpc_ros.cli_common import (
+from vhmpc_ros.tools import experiments as exp
+from vhmpc_ros.tools import theory
+from vhmpc_ros.tools.cli_common import (
     CliError,
     ProgressDisplay,
     add_config_argument,
@@ -28,7 +28,7 @@ from vhmpc_ros.cli_common import (
     run_command,
     write_json,
 )
-from vhmpc_ros.commands.bounds import add_sampling_arguments, positive_float, settings_from_args
+from vhmpc_ros.tools.commands.bounds import add_sampling_arguments, positive_float, settings_from_args
 
 COMMAND = "experiments"
 
