@@ -2,7 +2,9 @@
 
 The attitude maps body (FLU) to world (ENU): ``R = Rz(psi) Ry(theta) Rx(phi)``,
 so the quaternion is ``q = qz(psi) * qy(theta) * qx(phi)``, stored ``(x, y, z, w)``
-as in ``geometry_msgs/Quaternion``.
+as in ``geometry_msgs/Quaternion``.  The conversions are scipy's
+(``Rotation`` with the intrinsic sequence ``"ZYX"``, scalar-last quaternions);
+these functions add the validation and the angle order ``(phi, theta, psi)``.
 """
 
 from __future__ import annotations
@@ -11,11 +13,13 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from msg_adapters.validation import AdapterError
 
 QUATERNION_NORM_MIN = 1e-6  # below this a quaternion carries no attitude
-GIMBAL_LOCK_COS = 1e-9  # cos(theta) below this: roll and yaw are not separable
+EULER_SEQUENCE = "ZYX"  # intrinsic: yaw about z, then pitch about the new y, then roll about the new x
+GIMBAL_LOCK_ANGLE_RAD = 1e-7  # scipy's: a pitch this close to +-pi/2 is treated as the singularity
 
 Quaternion4 = tuple[float, float, float, float]
 
@@ -36,15 +40,8 @@ def quaternion_from_euler(phi: float, theta: float, psi: float) -> Quaternion4:
     angles = np.array([phi, theta, psi], dtype=float)
     if not np.all(np.isfinite(angles)):
         raise AdapterError(f"euler angles: non-finite value in {angles.tolist()}")
-    cr, sr = math.cos(angles[0] / 2), math.sin(angles[0] / 2)
-    cp, sp = math.cos(angles[1] / 2), math.sin(angles[1] / 2)
-    cy, sy = math.cos(angles[2] / 2), math.sin(angles[2] / 2)
-    return (
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-        cr * cp * cy + sr * sp * sy,
-    )
+    x, y, z, w = Rotation.from_euler(EULER_SEQUENCE, angles[::-1]).as_quat()
+    return float(x), float(y), float(z), float(w)
 
 
 def normalized_quaternion(q: Sequence[float], what: str = "quaternion") -> np.ndarray:
@@ -75,23 +72,17 @@ def normalized_quaternion(q: Sequence[float], what: str = "quaternion") -> np.nd
 
 def rotation_matrix_from_quaternion(q: Sequence[float]) -> np.ndarray:
     """Return the body-to-world rotation matrix (3, 3) of ``q = (x, y, z, w)`` (normalised first)."""
-    x, y, z, w = normalized_quaternion(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return Rotation.from_quat(normalized_quaternion(q)).as_matrix()
 
 
 def euler_from_quaternion(q: Sequence[float]) -> tuple[float, float, float]:
     """Return the ZYX Euler angles of a quaternion.
 
-    Pitch comes from ``atan2(-R20, hypot(R00, R10))`` rather than ``asin(-R20)``,
-    which keeps full precision near ``theta = +-pi/2``.  At the singularity
-    itself (``cos(theta) < GIMBAL_LOCK_COS``) roll is set to 0 and the whole
-    rotation about the vertical goes into yaw.
+    scipy's quaternion-to-Euler method (Bernardes and Viollet, 2022) keeps
+    full precision near ``theta = +-pi/2``.  At the singularity roll and yaw
+    are not separable: within ``GIMBAL_LOCK_ANGLE_RAD`` of it roll is set to 0
+    and the whole rotation about the vertical goes into yaw (scipy's rule; its
+    warning is suppressed, the attitude is kept to that angle).
 
     Parameters
     ----------
@@ -104,12 +95,9 @@ def euler_from_quaternion(q: Sequence[float]) -> tuple[float, float, float]:
         ``(phi, theta, psi)`` [rad] with ``phi, psi`` in ``[-pi, pi]`` and
         ``theta`` in ``[-pi/2, pi/2]``.
     """
-    r = rotation_matrix_from_quaternion(q)
-    cos_theta = math.hypot(r[0, 0], r[1, 0])
-    theta = math.atan2(-r[2, 0], cos_theta)
-    if cos_theta < GIMBAL_LOCK_COS:
-        return 0.0, theta, math.atan2(-r[0, 1], r[1, 1])
-    return math.atan2(r[2, 1], r[2, 2]), theta, math.atan2(r[1, 0], r[0, 0])
+    rotation = Rotation.from_quat(normalized_quaternion(q))
+    psi, theta, phi = rotation.as_euler(EULER_SEQUENCE, suppress_warnings=True)
+    return float(phi), float(theta), float(psi)
 
 
 def wrap_angle(angle_rad: float) -> float:
