@@ -105,18 +105,22 @@ def test_total_time_converges_as_n_grows(plans: dict[int, PlanResult]) -> None:
     assert 9.0 < totals[-1] < 10.5, totals  # the thesis mission takes about 10 s
 
 
-def test_hamiltonian_is_reported_per_phase_and_near_zero_on_average(plans: dict[int, PlanResult]) -> None:
+def test_hamiltonian_is_flat_and_zero_on_the_thesis_mission(plans: dict[int, PlanResult]) -> None:
     """Free final time, autonomous dynamics, time-free interior constraints: H = 0 in theory.
 
-    The LGL covector estimate oscillates from node to node (README), so only its phase
-    mean is held to that value; the spread is reported, not bounded.
+    Primary check: sum w H = 0 per phase (the duration's stationarity, exact for the raw
+    multipliers). The fitted costates (docs/theory.md) make H flat over the interior
+    nodes: measured spreads 0.04-0.11, |H| <= 0.058 (the 0.05 goal is missed in two phases).
     """
     res = plans[DEFAULT_PLAN_NODES]
     assert res.hamiltonian.shape == (5, DEFAULT_PLAN_NODES + 1)
+    assert res.costates.shape == (5, DEFAULT_PLAN_NODES + 1, 12)
     assert np.all(np.isfinite(res.hamiltonian))
-    np.testing.assert_allclose(res.hamiltonian_rel_spread, relative_spread(res.hamiltonian))
-    assert np.all(res.hamiltonian_rel_spread >= 0)
-    assert np.max(np.abs(np.mean(res.hamiltonian, axis=1))) < 0.1
+    np.testing.assert_allclose(res.hamiltonian_rel_spread, relative_spread(res.hamiltonian[:, 1:-1]))
+    assert np.max(np.abs(res.hamiltonian_weighted_mean)) < 1e-6
+    assert np.all(res.hamiltonian_rel_spread <= 0.2), res.hamiltonian_rel_spread
+    assert np.max(np.abs(res.hamiltonian[:, 1:-1])) < 0.07
+    assert np.max(relative_spread(res.hamiltonian_raw)) > 1.0  # what the fit removes
 
 
 def test_progress_receives_stages_and_every_iteration(

@@ -38,7 +38,7 @@ CONTRACT_TYPES = {
     "iterations": int,
     "nodes_per_phase": int,
 }
-FIGURES = {"trajectory_3d", "hamiltonian", "thrust", "torques", "positions", "angles"}
+FIGURES = {"trajectory_3d", "hamiltonian", "costates", "thrust", "torques", "positions", "angles"}
 
 
 def test_plan_of_the_thesis_mission_writes_the_contract_and_figures(

@@ -18,10 +18,11 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from vhmpc_ros.core import costates as cst
 from vhmpc_ros.core.controller import MUMPS_OPTIONS
 from vhmpc_ros.core.lgl import barycentric_weights, interpolate
-from vhmpc_ros.core.model import dynamics_numpy
-from vhmpc_ros.core.ocp import OcpSettings, OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.core.model import dynamics_casadi, dynamics_numpy
+from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, WaypointOcp
 from vhmpc_ros.core.params import NU, NX, Config, Limits, Mission, VehicleParams
 from vhmpc_ros.core.trajectory import Trajectory
 
@@ -32,6 +33,13 @@ OPEN_LOOP_RTOL = 1e-10
 OPEN_LOOP_ATOL = 1e-10
 OPEN_LOOP_STEPS_PER_SPACING = 2  # max_step = (smallest node spacing of the phase) / this
 DUPLICATE_DISTANCE_M = 1e-6  # consecutive points closer than this make a zero-length phase
+KNOT_CONTINUOUS_STATES = tuple(range(3, NX))  # not pinned at a waypoint knot: their costate is continuous
+HAMILTONIAN_ESTIMATOR = (
+    "least-squares member of the LGL costate family (raw -nu/w plus the null space of the interior "
+    "costate equations) closing the end-node costate equations, dH/du = 0, sum w H = 0 and the "
+    "knot continuity of the velocity, attitude and rate costates"
+)
+HAMILTONIAN_SPREAD_NODES = "interior nodes 1..N-1 of each phase (all nodes: hamiltonian_rel_spread_all)"
 
 
 class PlanProgress(Protocol):
@@ -59,11 +67,14 @@ class PlanResult:
     build_time_s: float
     waypoint_errors_m: np.ndarray  # (K-1,) ||p(t_k) - wp_k||
     final_state_error: float  # max abs over the 12 states at t_f
-    hamiltonian: np.ndarray  # (K, N+1) H at every node
-    hamiltonian_rel_spread: np.ndarray  # (K,) (max - min) / max(|mean|, 1)
+    hamiltonian: np.ndarray  # (K, N+1) H at every node, from the fitted costates
+    hamiltonian_rel_spread: np.ndarray  # (K,) (max - min) / max(|mean|, 1) over the interior nodes
     phase_open_loop_errors_m: np.ndarray  # (K,)
     phase_open_loop_errors_saturated_m: np.ndarray  # (K,) the same with u*(t) clipped to its bounds
     input_bound_overshoot: np.ndarray  # (4,) largest excess of u*(t) over its bounds between nodes
+    costates: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0, NX)))  # (K, N+1, 12)
+    hamiltonian_raw: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))  # -nu/w
+    hamiltonian_weighted_mean: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
     @property
     def trajectory(self) -> Trajectory | None:
@@ -88,6 +99,8 @@ class PlanResult:
             "waypoint_errors_m": _floats(self.waypoint_errors_m),
             "final_state_error": _float(self.final_state_error),
             "hamiltonian_rel_spread": _floats(self.hamiltonian_rel_spread),
+            "hamiltonian_spread_nodes": HAMILTONIAN_SPREAD_NODES,
+            "hamiltonian_weighted_mean": _floats(self.hamiltonian_weighted_mean),
             "phase_open_loop_errors_m": _floats(self.phase_open_loop_errors_m),
             "solve_time_s": _float(sol.solve_time_s),
             "iterations": int(sol.iterations),
@@ -102,7 +115,17 @@ class PlanResult:
             "phase_open_loop_errors_saturated_m": _floats(self.phase_open_loop_errors_saturated_m),
             "input_bound_overshoot": _floats(self.input_bound_overshoot),
             "hamiltonian_mean": _floats(np.mean(self.hamiltonian, axis=1)) if self.hamiltonian.size else [],
+            "hamiltonian_rel_spread_all": _floats(relative_spread(self.hamiltonian))
+            if self.hamiltonian.size
+            else [],
+            "hamiltonian_interior_max_abs": _floats(np.max(np.abs(self.hamiltonian[:, 1:-1]), axis=1))
+            if self.hamiltonian.shape[-1] > 2
+            else [],
+            "hamiltonian_estimator": HAMILTONIAN_ESTIMATOR,
             "hamiltonian": [_floats(row) for row in self.hamiltonian],
+            "hamiltonian_raw_rel_spread": _floats(relative_spread(self.hamiltonian_raw))
+            if self.hamiltonian_raw.size
+            else [],
             "knot_times_s": _floats(traj.knot_times_s) if traj is not None else [],
             "waypoints_m": [_floats(p) for p in self.mission.waypoints_m],
             "final_state": _floats(self.mission.final_state()),
@@ -334,13 +357,18 @@ def _verify(
     n_phases = ocp.settings.n_phases
     if traj is None or sol.lam_g is None:
         wp_err, final_err, ham = np.full(n_phases - 1, np.nan), np.nan, np.zeros((0, 0))
+        lam, ham_raw, ham_wmean = np.zeros((0, 0, NX)), np.zeros((0, 0)), np.full(n_phases, np.nan)
         spread = ol_err = ol_sat = np.full(n_phases, np.nan)
         overshoot = np.full(4, np.nan)
     else:
         wp_err = waypoint_errors(traj, mission)
         final_err = final_state_error(traj, mission)
-        ham = ocp.hamiltonian(sol, gamma)
-        spread = relative_spread(ham)
+        phases = phase_kkt(ocp, sol, gamma)
+        lam = np.stack(cst.fitted_costates(phases, KNOT_CONTINUOUS_STATES))
+        ham = np.stack([cst.hamiltonian(p, lam_k) for p, lam_k in zip(phases, lam)])
+        ham_raw = np.stack([cst.hamiltonian(p, cst.raw_costates(p)) for p in phases])
+        ham_wmean = np.array([cst.weighted_mean(p, h) for p, h in zip(phases, ham_raw)])
+        spread = relative_spread(ham[:, 1:-1]) if ham.shape[1] > 2 else relative_spread(ham)
         ol_err = phase_open_loop_errors(traj, cfg.vehicle)
         ol_sat = phase_open_loop_errors(traj, cfg.vehicle, saturate=cfg.limits)
         overshoot = input_bound_overshoot(traj, cfg.limits)
@@ -361,7 +389,64 @@ def _verify(
         phase_open_loop_errors_m=ol_err,
         phase_open_loop_errors_saturated_m=ol_sat,
         input_bound_overshoot=overshoot,
+        costates=lam,
+        hamiltonian_raw=ham_raw,
+        hamiltonian_weighted_mean=ham_wmean,
     )
+
+
+def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.PhaseKkt]:
+    """Return the per-phase primal values and multipliers of a solved ``WaypointOcp``.
+
+    The running cost is the one the NLP minimised: 1 + gamma sqrt(||u||^2 + eps^2)
+    plus the torque regularisation R ||tau / tau_max||^2.
+    """
+    traj = sol.trajectory
+    if traj is None or sol.lam_g is None or sol.lam_x is None:
+        raise ValueError("the solution has no trajectory or multipliers")
+    k_ph = ocp.settings.n_phases
+    nodes = list(ocp.phase_nodes)
+    if any(n != nodes[0] for n in nodes):
+        raise ValueError("phase_kkt needs the same N in every phase")
+    lam_x = np.asarray(sol.lam_x, float)
+    n_x = NX * ocp.n_state_cols
+    mu_states = lam_x[k_ph : k_ph + n_x].reshape(ocp.n_state_cols, NX)
+    mu_inputs = lam_x[k_ph + n_x :].reshape(-1, NU)
+    lim = ocp.limits
+    tau_scale = np.array([lim.torque_xy_max_nm, lim.torque_xy_max_nm, lim.torque_z_max_nm])
+    reg = ocp.settings.torque_regularization
+    f = dynamics_casadi(ocp.vehicle)
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    jac = ca.Function("f_jacobians", [x, u], [ca.jacobian(f(x, u), x), ca.jacobian(f(x, u), u)])
+    out: list[cst.PhaseKkt] = []
+    row = x_col = u_col = 0
+    for k, n in enumerate(nodes):
+        xs, us = traj.states[k], traj.controls[k]
+        jx = np.stack([np.asarray(jac(xs[i], us[i])[0]) for i in range(n + 1)])
+        ju = np.stack([np.asarray(jac(xs[i], us[i])[1]) for i in range(n + 1)])
+        norm = np.sqrt(np.sum(us**2, axis=1) + NORM_SMOOTHING**2)
+        running = 1.0 + gamma * norm + reg * np.sum((us[:, 1:4] / tau_scale) ** 2, axis=1)
+        grad_u = gamma * us / norm[:, None]
+        grad_u[:, 1:4] += 2.0 * reg * us[:, 1:4] / tau_scale**2
+        out.append(
+            cst.PhaseKkt(
+                duration_s=float(traj.durations_s[k]),
+                states=xs,
+                controls=us,
+                collocation_mult=np.asarray(sol.lam_g[row : row + (n + 1) * NX]).reshape(n + 1, NX),
+                state_bound_mult=mu_states[x_col : x_col + n + 1],
+                input_bound_mult=mu_inputs[u_col : u_col + n + 1],
+                rhs=dynamics_numpy(xs.T, us.T, ocp.vehicle).T,
+                jac_x=jx,
+                jac_u=ju,
+                running=running,
+                running_grad_u=grad_u,
+            )
+        )
+        row += (n + 1) * NX
+        x_col += n
+        u_col += n + 1
+    return out
 
 
 class _IterationMonitor(ca.Callback):

@@ -27,6 +27,9 @@ DPI = 120
 POSITION_LABELS = ("x [m]", "y [m]", "z [m]")
 ANGLE_LABELS = ("roll phi [rad]", "pitch theta [rad]", "yaw psi [rad]")
 TORQUE_LABELS = ("tau_x [N m]", "tau_y [N m]", "tau_z [N m]")
+COSTATE_LABELS = tuple(
+    f"lambda_{name}" for name in ("px", "py", "pz", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r")
+)
 
 
 # ---- figures and files
@@ -220,6 +223,22 @@ def hamiltonian_figure(traj: Trajectory, hamiltonian: np.ndarray, title: str = "
     return fig
 
 
+def costates_figure(traj: Trajectory, costates: np.ndarray, title: str = "Costates") -> Figure:
+    """Return the 12 costates at the nodes of each phase, one panel per state, knots marked."""
+    fig = new_figure(12.0, 9.0)
+    axes = fig.subplots(4, 3, sharex=True).ravel()
+    times = traj.node_times_s()
+    for i, ax in enumerate(axes):
+        for k in range(traj.n_phases):
+            ax.plot(times[k], costates[k, :, i], marker="o", markersize=2, color=f"C{k % 10}")
+        mark_times(ax, traj.knot_times_s[1:-1], label=None)
+        ax.set_ylabel(COSTATE_LABELS[i], fontsize=8)
+    for ax in axes[-3:]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(title)
+    return fig
+
+
 def phase_series_figure(
     traj: Trajectory,
     table: np.ndarray,
@@ -269,10 +288,12 @@ def write_plan_figures(
     tolerance_m: float | None = None,
     input_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     tilt_max_rad: float | None = None,
+    costates: np.ndarray | None = None,
 ) -> dict[str, Path]:
     """Write the thesis Fig. 3.1-3.6 set for one plan; return {name: path}.
 
-    Files: trajectory_3d, hamiltonian (when given), thrust, torques, positions, angles (.png).
+    Files: trajectory_3d, hamiltonian and costates (when given), thrust, torques,
+    positions, angles (.png).
     """
     out_dir = Path(out_dir)
     lo, hi = input_bounds if input_bounds is not None else (None, None)
@@ -294,4 +315,6 @@ def write_plan_figures(
     }
     if hamiltonian is not None and np.size(hamiltonian):
         figures["hamiltonian"] = hamiltonian_figure(traj, hamiltonian)
+    if costates is not None and np.size(costates):
+        figures["costates"] = costates_figure(traj, costates)
     return {name: save_figure(fig, out_dir / f"{name}.png") for name, fig in figures.items()}

@@ -91,6 +91,7 @@ def _run(argv: list[str]) -> int:
                 tolerance_m=cfg.mpc.waypoint_tolerance_m,
                 input_bounds=cfg.limits.input_bounds(),
                 tilt_max_rad=cfg.limits.tilt_max_rad,
+                costates=result.costates,
             )
     summary = result.summary()
     summary["figures"] = sorted(p.name for p in figures.values())
@@ -124,7 +125,9 @@ def format_summary(result: PlanResult, summary: dict[str, Any], path: Path) -> s
             f"    with u*(t) saturated to its bounds [m]: "
             f"{nums(summary['phase_open_loop_errors_saturated_m'], '.1e')} "
             f"(u*(t) overshoot between nodes: {nums(summary['input_bound_overshoot'], '.2g')})",
-            f"  Hamiltonian spread per phase: {nums(summary['hamiltonian_rel_spread'], '.2f')}",
+            f"  Hamiltonian per phase: sum w H / sum w {nums(summary['hamiltonian_weighted_mean'], '.1e')}; "
+            f"spread over the interior nodes {nums(summary['hamiltonian_rel_spread'], '.2f')}, "
+            f"max |H| there {nums(summary['hamiltonian_interior_max_abs'], '.3f')}",
         ]
     figures = f" and {len(summary['figures'])} figures" if summary["figures"] else ""
     lines.append(f"  wrote {path}{figures}")

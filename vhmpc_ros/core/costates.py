@@ -1,0 +1,214 @@
+"""Costate and Hamiltonian estimates of an LGL pseudospectral solution (covector mapping).
+
+The KKT multipliers nu_i of the collocation constraints of one LGL phase give the
+costate lambda_i = -nu_i / w_i. At the interior nodes they satisfy the discrete
+costate equation exactly,
+
+    (2/T) (D lambda)_i + f_x(i)' lambda_i + L_x(i) + (2 / (T w_i)) mu_x,i = 0,
+
+(mu_x the multipliers of active state bounds), together with dH/du = 0 at every node
+(plus the input-bound multipliers) and, for a free duration, sum_i w_i H_i = 0. The
+interior equations leave a family of solutions: 12(N+1) unknowns, 12(N-1) equations,
+whose extra directions alternate from node to node (the known null space of the LGL
+discrete costate system, Garg et al. 2010). The end-node costate equations, which the
+LGL KKT system does not impose when the end states are pinned, would close it.
+
+``fitted_costates`` picks from that family, by least squares, the member that best
+satisfies the end-node costate equations, dH/du = 0, sum_i w_i H_i = 0 and the
+continuity of the costates of the states not pinned at the knots between phases.
+``raw_costates`` is -nu/w as it comes. ``hamiltonian`` evaluates H = L + lambda' f.
+Everything here is numpy on per-phase tables, so it is tested on problems whose
+costates are known in closed form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from vhmpc_ros.core.lgl import lgl_diff_matrix, lgl_weights
+
+# Least-squares weights of the closing equations (rows in the units of each equation).
+END_EQUATION_WEIGHT = 1.0
+STATIONARITY_WEIGHT = 1.0
+WEIGHTED_SUM_WEIGHT = 100.0  # sum w H = 0 holds for the raw multipliers to solver tolerance: keep it
+KNOT_CONTINUITY_WEIGHT = 1.0
+NULL_SPACE_RTOL = 1e-9  # singular values below this fraction of the largest span the family
+
+
+@dataclasses.dataclass(frozen=True)
+class PhaseKkt:
+    """One LGL phase of a solved NLP: the primal values and the multipliers at its nodes.
+
+    Shapes: N+1 nodes, nx states, nu inputs. The multiplier sign convention is
+    CasADi's (the Lagrangian is cost + nu' g + mu' z), with the collocation residual
+    g_i = sum_j D_ij x_j - (T/2) f(x_i, u_i).
+    """
+
+    duration_s: float
+    states: np.ndarray  # (N+1, nx)
+    controls: np.ndarray  # (N+1, nu)
+    collocation_mult: np.ndarray  # (N+1, nx) nu_i
+    state_bound_mult: np.ndarray  # (N+1, nx) mu_x,i (zero where no bound is active)
+    input_bound_mult: np.ndarray  # (N+1, nu) mu_u,i
+    rhs: np.ndarray  # (N+1, nx) f(x_i, u_i)
+    jac_x: np.ndarray  # (N+1, nx, nx) df/dx
+    jac_u: np.ndarray  # (N+1, nx, nu) df/du
+    running: np.ndarray  # (N+1,) L(x_i, u_i)
+    running_grad_u: np.ndarray  # (N+1, nu) dL/du
+    running_grad_x: np.ndarray | None = None  # (N+1, nx) dL/dx (None: L does not depend on x)
+
+    @property
+    def degree(self) -> int:
+        """Return N."""
+        return int(self.states.shape[0] - 1)
+
+    @property
+    def nx(self) -> int:
+        """Return the state dimension."""
+        return int(self.states.shape[1])
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Return the LGL weights w_i."""
+        return lgl_weights(self.degree)
+
+
+def raw_costates(phase: PhaseKkt) -> np.ndarray:
+    """Return lambda_i = -nu_i / w_i, shape (N+1, nx)."""
+    return -phase.collocation_mult / phase.weights[:, None]
+
+
+def hamiltonian(phase: PhaseKkt, costates: np.ndarray) -> np.ndarray:
+    """Return H_i = L_i + lambda_i' f_i at every node, shape (N+1,)."""
+    return phase.running + np.sum(costates * phase.rhs, axis=1)
+
+
+def weighted_mean(phase: PhaseKkt, values: np.ndarray) -> float:
+    """Return sum_i w_i v_i / sum_i w_i (the quadrature mean over the phase)."""
+    w = phase.weights
+    return float(w @ values / np.sum(w))
+
+
+def costate_residual(phase: PhaseKkt, costates: np.ndarray, nodes: Sequence[int] | None = None) -> np.ndarray:
+    """Return the costate equation residual at the given nodes (all by default), shape (m, nx).
+
+    (2/T)(D lambda)_i + f_x(i)' lambda_i + L_x(i) + 2 mu_x,i / (T w_i): zero at the
+    interior nodes for the raw multipliers; at the end nodes the continuous costate
+    equation without the (pinned-state) bound multipliers.
+    """
+    matrix, offset = _costate_rows(phase, range(phase.degree + 1) if nodes is None else nodes)
+    return (matrix @ costates.ravel() - offset).reshape(-1, phase.nx)
+
+
+def fitted_costates(
+    phases: Sequence[PhaseKkt],
+    continuous: Sequence[int] = (),
+    free_duration: bool = True,
+) -> list[np.ndarray]:
+    """Return the costates of the interior-equation family that best close the system.
+
+    Parameters
+    ----------
+    phases : consecutive phases of one solution.
+    continuous : state indices whose costate is continuous across the knots between
+        phases (the states not pinned there), enforced in the least-squares sense.
+    free_duration : the phase durations are free, so sum_i w_i H_i = 0 is a condition.
+
+    Returns
+    -------
+    list of (N+1, nx) arrays
+        lambda = lambda_raw + Z c per phase, Z spanning the null space of the interior
+        costate equations, with c minimising the weighted residuals of the end-node
+        costate equations, dH/du + mu_u = 0, sum w H = 0 and the knot continuity.
+    """
+    raws = [raw_costates(p).ravel() for p in phases]
+    bases = [_interior_null_space(p) for p in phases]
+    offsets = np.concatenate([[0], np.cumsum([z.shape[1] for z in bases])]).astype(int)
+    rows: list[np.ndarray] = []
+    rhs: list[np.ndarray] = []
+
+    def add(k: int, matrix: np.ndarray, target: np.ndarray, weight: float) -> None:
+        block = np.zeros((matrix.shape[0], offsets[-1]))
+        block[:, offsets[k] : offsets[k + 1]] = weight * matrix @ bases[k]
+        rows.append(block)
+        rhs.append(weight * (target - matrix @ raws[k]))
+
+    for k, p in enumerate(phases):
+        end_m, end_b = _costate_rows(p, (0, p.degree))
+        add(k, end_m, end_b, END_EQUATION_WEIGHT)
+        stat_m, stat_b = _stationarity_rows(p)
+        add(k, stat_m, stat_b, STATIONARITY_WEIGHT)
+        if free_duration:
+            w = p.weights
+            add(k, (w[:, None] * p.rhs).reshape(1, -1), np.array([-w @ p.running]), WEIGHTED_SUM_WEIGHT)
+    for k in range(len(phases) - 1):
+        a = phases[k]
+        for c in continuous:
+            end, start = a.degree * a.nx + c, c
+            row = np.zeros((1, offsets[-1]))
+            row[0, offsets[k] : offsets[k + 1]] = KNOT_CONTINUITY_WEIGHT * bases[k][end]
+            row[0, offsets[k + 1] : offsets[k + 2]] = -KNOT_CONTINUITY_WEIGHT * bases[k + 1][start]
+            rows.append(row)
+            rhs.append(KNOT_CONTINUITY_WEIGHT * np.array([raws[k + 1][start] - raws[k][end]]))
+    if not rows or offsets[-1] == 0:
+        return [r.reshape(p.degree + 1, p.nx) for r, p in zip(raws, phases)]
+    coef, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    return [
+        (raw + z @ coef[offsets[k] : offsets[k + 1]]).reshape(p.degree + 1, p.nx)
+        for k, (raw, z, p) in enumerate(zip(raws, bases, phases))
+    ]
+
+
+def smoothed_costates(costates: np.ndarray) -> np.ndarray:
+    """Return the 1/4-1/2-1/4 average of neighbouring nodes (end nodes kept), PSOPT's smoothing."""
+    out = np.array(costates, float)
+    out[1:-1] = 0.25 * costates[:-2] + 0.5 * costates[1:-1] + 0.25 * costates[2:]
+    return out
+
+
+def _costate_rows(phase: PhaseKkt, nodes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Return (M, b) with M vec(lambda) - b the costate residual at ``nodes``."""
+    n1, nx = phase.degree + 1, phase.nx
+    d = lgl_diff_matrix(phase.degree)
+    w = phase.weights
+    t = phase.duration_s
+    nodes = list(nodes)
+    matrix = np.zeros((len(nodes) * nx, n1 * nx))
+    offset = np.zeros(len(nodes) * nx)
+    eye = np.eye(nx)
+    for r, i in enumerate(nodes):
+        block = slice(r * nx, (r + 1) * nx)
+        matrix[block] = np.kron((2.0 / t) * d[i], eye)
+        matrix[block, i * nx : (i + 1) * nx] += phase.jac_x[i].T
+        if phase.running_grad_x is not None:
+            offset[block] -= phase.running_grad_x[i]
+        if 0 < i < phase.degree:
+            offset[block] -= 2.0 * phase.state_bound_mult[i] / (t * w[i])
+    return matrix, offset
+
+
+def _stationarity_rows(phase: PhaseKkt) -> tuple[np.ndarray, np.ndarray]:
+    """Return (M, b) with M vec(lambda) - b = dH/du + 2 mu_u / (T w) at every node."""
+    n1, nx, nu = phase.degree + 1, phase.nx, phase.controls.shape[1]
+    w = phase.weights
+    matrix = np.zeros((n1 * nu, n1 * nx))
+    offset = np.zeros(n1 * nu)
+    for i in range(n1):
+        matrix[i * nu : (i + 1) * nu, i * nx : (i + 1) * nx] = phase.jac_u[i].T
+        offset[i * nu : (i + 1) * nu] = -phase.running_grad_u[i] - 2.0 * phase.input_bound_mult[i] / (
+            phase.duration_s * w[i]
+        )
+    return matrix, offset
+
+
+def _interior_null_space(phase: PhaseKkt) -> np.ndarray:
+    """Return an orthonormal basis (n1 nx, m) of the null space of the interior costate rows."""
+    matrix, _ = _costate_rows(phase, range(1, phase.degree))
+    if matrix.shape[0] == 0:
+        return np.eye(matrix.shape[1])
+    _, sv, vt = np.linalg.svd(matrix)
+    rank = int(np.sum(sv > NULL_SPACE_RTOL * sv[0]))
+    return vt[rank:].T
