@@ -1,4 +1,4 @@
-"""The ``vhmpc`` command line: plan, sim, demo, bench, bounds, experiments."""
+"""The ``vhmpc`` command line: plan, sim, demo, bench, bounds, experiments, montecarlo."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ COMMANDS = {
     "bench": "the solve-time benchmark against the baselines",
     "bounds": "Theorem 1-2 constants and bounds for our model",
     "experiments": "the comparative experiments of Section 4.3",
+    "montecarlo": "a seeded campaign of closed-loop flights: random missions, mismatch, disturbances",
 }
 
 

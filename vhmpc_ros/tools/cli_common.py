@@ -116,6 +116,30 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+def finite_float(text: str) -> float:
+    """Parse a finite number (an argparse type)."""
+    return _finite(text, "a number")
+
+
+def positive_float(text: str) -> float:
+    """Parse a finite number > 0 (an argparse type)."""
+    value = _finite(text, "a number")
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def parse_values(text: str, count: int, what: str) -> np.ndarray:
+    """Parse ``count`` comma-separated finite numbers; raise CliError saying what is wrong."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != count:
+        raise CliError(f"{what} needs {count} comma-separated numbers, got {len(parts)}")
+    try:
+        return np.array([_finite(p, "a number") for p in parts])
+    except argparse.ArgumentTypeError as exc:
+        raise CliError(f"{what}: {exc}") from None
+
+
 # ---- points and missions
 
 

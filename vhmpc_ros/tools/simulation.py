@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from sim_plant.disturbances import DisturbanceFn, make_disturbance
-from sim_plant.plant import Plant, plant_from_config
+from sim_plant.plant import Mismatch, Plant, plant_from_config
 from vhmpc_ros.core.controller import CycleReport, VhMpc
 from vhmpc_ros.core.params import Config, Mission
 
@@ -130,6 +130,13 @@ def disturbance_from_args(
         int(raw.get("seed", 0)) if seed is None else seed,
         float(raw.get("resample_period_s", 0.5)),
     )
+
+
+def config_with_mismatch(cfg: Config, mismatch: Mismatch) -> Config:
+    """Return the config with the plant's model mismatch replaced (the planner keeps the nominal model)."""
+    plant = dict(cfg.plant)
+    plant["mismatch"] = dataclasses.asdict(mismatch)
+    return dataclasses.replace(cfg, plant=plant)
 
 
 def run_closed_loop(

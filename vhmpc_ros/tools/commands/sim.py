@@ -15,11 +15,14 @@ from vhmpc_ros.tools.cli_common import (
     add_mission_arguments,
     add_out_argument,
     command_parser,
+    finite_float,
     int_in_range,
     load_config_arg,
     mission_from_args,
     nonnegative_float,
     output_dir,
+    parse_values,
+    positive_float,
     run_command,
     solve_text,
     write_json,
@@ -33,6 +36,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = command_parser(COMMAND, "In-process closed-loop VH-MPC simulation, no ROS (thesis Chapter 4).")
     add_config_argument(p)
     add_mission_arguments(p)
+    p.add_argument("--final-yaw-rad", type=finite_float, help="yaw of the final rest point [rad]")
+    p.add_argument(
+        "--initial-state",
+        metavar="X,...",
+        help="start state, 12 numbers x,y,z,vx,vy,vz,phi,theta,psi,p,q,r (default: rest at the origin); "
+        "attach negative values with '='",
+    )
+    p.add_argument("--mass-scale", type=positive_float, help="plant mass / planner mass (default: config)")
+    p.add_argument("--inertia-scale", type=positive_float, help="plant inertias / planner inertias")
+    p.add_argument("--linear-drag", type=nonnegative_float, help="plant's unmodelled drag F = -c v [N s/m]")
     p.add_argument("--horizon", choices=("variable", "fixed"), help="MPC horizon (default: config)")
     p.add_argument("--fixed-horizon-s", type=nonnegative_float, help="T_p of the fixed-horizon MPC [s]")
     p.add_argument("--gamma", type=nonnegative_float, help="weight of ||u|| in the cost (default: config)")
@@ -64,6 +77,18 @@ def _configure(cfg: Config, args: argparse.Namespace) -> Config:
     if args.no_feedback:
         changes["tracking_feedback"] = False
     cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(mpc, **changes))
+    mismatch = {
+        "mass_scale": args.mass_scale,
+        "inertia_scale": args.inertia_scale,
+        "linear_drag_n_per_mps": args.linear_drag,
+    }
+    mismatch = {k: v for k, v in mismatch.items() if v is not None}
+    if mismatch:
+        from sim_plant.plant import Mismatch
+        from vhmpc_ros.tools.simulation import config_with_mismatch
+
+        current = dict(cfg.plant.get("mismatch", {}) or {})
+        cfg = config_with_mismatch(cfg, Mismatch(**{**current, **mismatch}))
     validate(cfg)
     return cfg
 
@@ -74,7 +99,11 @@ def _run(argv: list[str]) -> int:
 
     args = build_parser().parse_args(argv)
     cfg = load_config_arg(args.config)
-    mission = mission_from_args(cfg.mission, args.waypoints, args.final, start_m=np.zeros(3))
+    x0 = None if args.initial_state is None else parse_values(args.initial_state, 12, "--initial-state")
+    start_m = np.zeros(3) if x0 is None else x0[0:3]
+    mission = mission_from_args(cfg.mission, args.waypoints, args.final, start_m=start_m)
+    if args.final_yaw_rad is not None:
+        mission = dataclasses.replace(mission, final_yaw_rad=args.final_yaw_rad)
     cfg = _configure(cfg, args)
     if not 0 < args.max_time_s <= 3600:
         raise ValueError("--max-time-s must be in (0, 3600]")
@@ -89,7 +118,7 @@ def _run(argv: list[str]) -> int:
         ctrl_reports.append(report)
 
     ctrl_reports: list = []
-    result = run_closed_loop(cfg, mission, disturbance, max_time_s=args.max_time_s, progress=progress)
+    result = run_closed_loop(cfg, mission, disturbance, max_time_s=args.max_time_s, x0=x0, progress=progress)
     display.close()
     summary = result.summary()
     summary["config"] = {
