@@ -3,6 +3,9 @@
 # ROS parameter-file format: `/**` applies to every node; nested keys become
 # dotted parameter names (vehicle.mass_kg).  Override with
 #   ros2 run vhmpc_ros planner --ros-args --params-file my.yaml
+# Every key is declared once in vhmpc_ros/core/params.py (type, range or choices, unit,
+# description, read-only); test/test_params.py checks this file against those defaults.
+# The mission block is the default mission of the in-process tools, not a node parameter.
 /**:
   ros__parameters:
     vehicle:

@@ -17,12 +17,13 @@ out of order or repeatedly (RK4 sub-stages, lockstep replay) gives the same answ
 from __future__ import annotations
 
 import abc
+import dataclasses
 import math
 from typing import Any, Protocol
 
 import numpy as np
 
-from vhmpc_ros.core.params import NX
+from vhmpc_ros.core.params import NX, ConfigError, DisturbanceSettings
 
 VELOCITY_SLICE = slice(3, 6)  # [vx, vy, vz] in the 12-state
 COMPONENTS: dict[str, np.ndarray] = {
@@ -419,3 +420,22 @@ def make_disturbance(
     cls, names = _PROFILE_KWARGS[profile]
     given = {"seed": int(seed), "resample_period_s": resample_period_s, **kw}
     return cls(bound, components, **{name: given[name] for name in names if name in given})
+
+
+def disturbance_from_settings(settings: DisturbanceSettings) -> Disturbance:
+    """Build the disturbance a ``disturbance`` parameter block describes (the one parser of that block).
+
+    The plant node, ``plant_from_config`` and the in-process tools all build
+    their disturbance here, so one config gives one disturbance everywhere.
+
+    Raises
+    ------
+    ConfigError
+        On a value make_disturbance refuses.
+    """
+    values = dataclasses.asdict(settings)
+    head = [values.pop(k) for k in ("profile", "bound", "components", "seed", "resample_period_s")]
+    try:
+        return make_disturbance(*head, **values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"plant disturbance: {exc}") from exc

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from sim_plant.disturbances import DisturbanceFn, NoDisturbance, make_disturbance
+from sim_plant.disturbances import DisturbanceFn, NoDisturbance, disturbance_from_settings
 from vhmpc_ros.core.model import Drag, dynamics_numpy, hover_input
-from vhmpc_ros.core.params import NU, NX, Config, ConfigError, Limits, VehicleParams
+from vhmpc_ros.core.params import NU, NX, Config, ConfigError, Limits, VehicleParams, check_settings
 
 MAX_STEP_S = 0.005  # the plant integrates at 5 ms or finer
 
@@ -287,9 +287,6 @@ class Plant:
         return trajectory
 
 
-_DISTURBANCE_KEYS = ("profile", "bound", "components", "seed", "resample_period_s")
-
-
 def plant_from_config(
     cfg: Config, x0: np.ndarray | None = None, disturbance: DisturbanceFn | None = None
 ) -> Plant:
@@ -298,10 +295,8 @@ def plant_from_config(
     Parameters
     ----------
     cfg : Config
-        Loaded configuration; ``cfg.plant`` holds ``integration_step_s``,
-        ``disturbance`` {profile, bound, components, seed, resample_period_s,
-        and profile options} and ``mismatch`` {mass_scale, inertia_scale,
-        linear_drag_n_per_mps, angular_drag_nm_per_radps}.
+        Loaded configuration; ``cfg.plant`` holds ``integration_step_s``, the
+        ``disturbance`` block and the ``mismatch`` block.
     x0 : (12,) array, optional
         Initial state; at rest at the origin by default.
     disturbance : callable, optional
@@ -314,34 +309,21 @@ def plant_from_config(
     Raises
     ------
     ConfigError
-        On a missing, unknown or out-of-range value.
+        On an out-of-range value.
     """
     section = cfg.plant
+    check_settings(section, "plant: ")
     try:
-        mismatch = Mismatch(**dict(section.get("mismatch", {}) or {}))
-    except TypeError as exc:
-        raise ConfigError(f"plant.mismatch: {exc}") from exc
+        mismatch = Mismatch(**dataclasses.asdict(section.mismatch))
     except ValueError as exc:
         raise ConfigError(f"plant.{exc}") from exc
     if disturbance is None:
-        raw = dict(section.get("disturbance", {}) or {})
-        options = {k: v for k, v in raw.items() if k not in _DISTURBANCE_KEYS}
-        try:
-            disturbance = make_disturbance(
-                str(raw.get("profile", "none")),
-                raw.get("bound", 0.0),
-                str(raw.get("components", "all")),
-                int(raw.get("seed", 0)),
-                raw.get("resample_period_s", 0.5),
-                **options,
-            )
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"plant.disturbance: {exc}") from exc
+        disturbance = disturbance_from_settings(section.disturbance)
     try:
         return Plant(
             mismatch.vehicle(cfg.vehicle),
             cfg.limits,
-            step_s=section.get("integration_step_s", MAX_STEP_S),
+            step_s=section.integration_step_s,
             disturbance=disturbance,
             drag=mismatch.drag(),
             x0=x0,

@@ -27,7 +27,6 @@ its true state and parameters, as an autopilot's own position hold would).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -51,17 +50,13 @@ from msg_adapters import (
 from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
 from vhmpc_ros.core.feedback import TrackingFeedback
 from vhmpc_ros.core.model import hover_input
-from vhmpc_ros.core.params import NX, ConfigError, load_config
+from vhmpc_ros.core.params import NX, load_config
 from vhmpc_ros.ros import qos
 from vhmpc_ros.ros.node_common import (
-    PLANT_SPECS,
     ClockMode,
-    choice_guard,
-    declare_model_parameters,
-    declare_specified,
+    declare_settings,
     publish_if_up,
     run_node,
-    unflatten,
 )
 
 DIAGNOSTIC_NAME = "plant: simulation"
@@ -75,15 +70,13 @@ class PlantNode(Node):
     def __init__(self) -> None:
         super().__init__("plant")
         base = load_config()
-        cfg = declare_model_parameters(self, base, with_mpc=False)
-        section = declare_specified(self, "", base.plant, PLANT_SPECS)
-        self.add_on_set_parameters_callback(choice_guard(PLANT_SPECS))
-        self.cfg = dataclasses.replace(cfg, plant=unflatten(section))
-        self.mode = ClockMode(section["clock_mode"])
-        self.step_s = 1.0 / section["odom_rate_hz"]
+        self.cfg = declare_settings(self, base, ("vehicle", "limits", "plant"))
+        section = self.cfg.plant
+        self.mode = ClockMode(section.clock_mode)
+        self.step_s = 1.0 / section.odom_rate_hz
         x0 = np.zeros(NX)
-        x0[0:3] = _position(section["initial_position_m"], "initial_position_m")
-        x0[8] = section["initial_yaw_rad"]
+        x0[0:3] = section.initial_position_m  # three finite numbers: checked by declare_settings
+        x0[8] = section.initial_yaw_rad
         self.plant = plant_from_config(self.cfg, x0=x0)
         self.failsafe = TrackingFeedback(self.plant.vehicle, self.cfg.limits)
         self.hover_u = hover_input(self.plant.vehicle)
@@ -114,26 +107,26 @@ class PlantNode(Node):
         self._wait_start_s = time.monotonic()
         self._last_send_s = -np.inf
 
-        self.odom_pub = self.create_publisher(Odometry, section["odom_topic"], qos.ODOM)
+        self.odom_pub = self.create_publisher(Odometry, section.odom_topic, qos.ODOM)
         self.disturbance_pub = self.create_publisher(
-            Float64MultiArray, section["disturbance_topic"], qos.DIAGNOSTICS
+            Float64MultiArray, section.disturbance_topic, qos.DIAGNOSTICS
         )
         self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", qos.DIAGNOSTICS)
         self.clock_pub = (
             self.create_publisher(ClockMsg, "/clock", qos.CLOCK) if self.mode is ClockMode.LOCKSTEP else None
         )
-        self.create_subscription(WrenchStamped, section["cmd_topic"], self._on_setpoint, qos.CMD_WRENCH)
-        self.create_subscription(PointStamped, section["target_topic"], self._on_target, qos.PREDICTED_PATH)
+        self.create_subscription(WrenchStamped, section.cmd_topic, self._on_setpoint, qos.CMD_WRENCH)
+        self.create_subscription(PointStamped, section.target_topic, self._on_target, qos.PREDICTED_PATH)
         tick = self._realtime_tick if self.mode is ClockMode.REALTIME else self._lockstep_tick
         self.create_timer(self.step_s, tick, clock=self._wall)
-        self.create_timer(section["diagnostics_period_s"], self._publish_diagnostics, clock=self._wall)
+        self.create_timer(section.diagnostics_period_s, self._publish_diagnostics, clock=self._wall)
         if self.mode is ClockMode.LOCKSTEP:
             self._publish_step()
-        dist = self.cfg.plant["disturbance"]
+        dist = self.cfg.plant.disturbance
         self.get_logger().info(
             f"plant node up: {self.mode.value} clock, step {self.step_s * 1e3:.1f} ms, "
-            f"disturbance {dist['profile']} W={dist['bound']:g} ({dist['components']}), "
-            f"setpoint timeout {section['setpoint_timeout_s']:g} s"
+            f"disturbance {dist.profile} W={dist.bound:g} ({dist.components}), "
+            f"setpoint timeout {section.setpoint_timeout_s:g} s"
         )
 
     # ---- time
@@ -319,7 +312,7 @@ class PlantNode(Node):
         else:
             level, message = DiagnosticLevel.OK, "following setpoints"
         age = np.inf if self._setpoint_wall_s is None else time.monotonic() - self._setpoint_wall_s
-        dist = self.cfg.plant["disturbance"]
+        dist = self.cfg.plant.disturbance
         values = {
             "clock_mode": self.mode.value,
             "sim_time_s": self.plant.time_s,
@@ -332,8 +325,8 @@ class PlantNode(Node):
             "late_setpoints": self.late_setpoints,
             "setpoint_age_s": age,
             "max_disturbance_norm": self.plant.max_disturbance_norm,
-            "disturbance_profile": dist["profile"],
-            "disturbance_bound": float(dist["bound"]),
+            "disturbance_profile": dist.profile,
+            "disturbance_bound": dist.bound,
             "resends": self.resends,
             "skipped_s": self.skipped_s,
         }
@@ -342,13 +335,6 @@ class PlantNode(Node):
             self.diag_pub,
             diagnostics_from_report(DIAGNOSTIC_NAME, level, message, values, self._stamp_s()),
         )
-
-
-def _position(value: list[float], name: str) -> np.ndarray:
-    p = np.asarray(value, dtype=float)
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise ConfigError(f"{name} must be three finite numbers, got {value!r}")
-    return p
 
 
 def main(args: list[str] | None = None) -> int:

@@ -18,7 +18,15 @@ from sim_plant.plant import (
     plant_from_config,
 )
 from vhmpc_ros.core.model import Drag, hover_input
-from vhmpc_ros.core.params import Config, ConfigError, Limits, VehicleParams, load_config
+from vhmpc_ros.core.params import (
+    Config,
+    ConfigError,
+    Limits,
+    PlantSettings,
+    VehicleParams,
+    load_config,
+    settings_from_mapping,
+)
 
 VP = VehicleParams()
 LIM = Limits()
@@ -33,9 +41,12 @@ def _rest(position_m: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_rad: flo
 
 
 def _config_with_plant(**plant: object) -> Config:
+    """Return the default config with plant parameters replaced (nested blocks merged key by key)."""
     cfg = load_config()
-    section = {**cfg.plant, **plant}
-    return dataclasses.replace(cfg, plant=section)
+    section = dataclasses.asdict(cfg.plant)
+    for key, value in plant.items():
+        section[key] = {**section[key], **value} if isinstance(value, dict) else value
+    return dataclasses.replace(cfg, plant=settings_from_mapping(PlantSettings, section))
 
 
 def test_hover_is_an_equilibrium() -> None:
@@ -235,7 +246,7 @@ def test_bad_duration_is_rejected(duration_s: float) -> None:
 def test_plant_from_default_config() -> None:
     cfg = load_config()
     plant = plant_from_config(cfg)
-    assert plant.step_s == cfg.plant["integration_step_s"]
+    assert plant.step_s == cfg.plant.integration_step_s
     assert plant.vehicle == cfg.vehicle
     assert plant.drag == Drag()
     np.testing.assert_array_equal(plant.state, np.zeros(12))
@@ -269,4 +280,4 @@ def test_plant_from_config_builds_disturbance_and_mismatch() -> None:
 )
 def test_plant_from_config_rejects_bad_values(plant_section: dict) -> None:
     with pytest.raises(ConfigError):
-        plant_from_config(_config_with_plant(**plant_section))
+        plant_from_config(_config_with_plant(**plant_section))  # an unknown key fails in the parser

@@ -1,9 +1,30 @@
-"""Parameters of the vehicle, its limits and the method, loaded from config/."""
+"""Parameters of the vehicle, its limits, the method and the nodes: one declaration each.
+
+Every parameter is one field of a settings dataclass below, declared with
+:func:`param`: its name (the field), type (the annotation), default, range or
+choices, unit, description and whether it may change at run time. That one
+declaration drives
+
+- the ROS parameters of both nodes (``vhmpc_ros.ros.node_common.declare_settings``
+  declares every field with a ``ParameterDescriptor`` built from it),
+- validation (:func:`validate`: every range and choice, then the cross-field
+  rules such as ``thrust_min_n < m g < thrust_max_n``),
+- the parameter table of ``docs/architecture.md`` (``python -m vhmpc_ros.core.params``),
+- and ``config/vhmpc.yaml``, whose values test/test_params.py checks against
+  the defaults here, key by key in both directions.
+
+To add a parameter: add a field with :func:`param` to the section's dataclass
+and the same key with the same value to ``config/vhmpc.yaml``; the nodes
+declare it and validation checks it with no other change.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import typing
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -19,14 +40,158 @@ class ConfigError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
+class ParamInfo:
+    """What one parameter means and which values it accepts (its type is the field's annotation)."""
+
+    description: str
+    unit: str = ""
+    low: float | None = None  # closed range [low, high]; None: unbounded on that side
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    read_only: bool = True  # structural: fixed once the node is up
+    length: int | None = None  # a list of this many numbers
+
+    def text(self) -> str:
+        """Return the description with its unit, as a ROS descriptor states it."""
+        return f"{self.description} [{self.unit}]" if self.unit else self.description
+
+    def check(self, name: str, value: Any) -> None:
+        """Raise ConfigError unless ``value`` is finite, in range and one of the choices."""
+        if self.choices and value not in self.choices:
+            raise ConfigError(f"{name} must be one of {list(self.choices)}, got {value!r}")
+        if isinstance(value, bool) or isinstance(value, str):
+            return
+        numbers = np.asarray(value, dtype=float).reshape(-1)
+        if self.length is not None and numbers.size != self.length:
+            raise ConfigError(f"{name} must be {self.length} numbers, got {value!r}")
+        if not np.all(np.isfinite(numbers)):
+            raise ConfigError(f"{name} must be finite, got {value!r}")
+        if self.low is not None and np.any(numbers < self.low):
+            raise ConfigError(f"{name} must be >= {self.low:g}, got {value!r}")
+        if self.high is not None and np.any(numbers > self.high):
+            raise ConfigError(f"{name} must be <= {self.high:g}, got {value!r}")
+
+
+def param(
+    default: Any,
+    description: str,
+    unit: str = "",
+    low: float | None = None,
+    high: float | None = None,
+    choices: tuple[str, ...] = (),
+    read_only: bool = True,
+    length: int | None = None,
+) -> Any:
+    """Declare one parameter: a dataclass field with its default and :class:`ParamInfo`."""
+    info = ParamInfo(description, unit, low, high, choices, read_only, length)
+    return dataclasses.field(default=default, metadata={"param": info})
+
+
+def section(cls: type) -> Any:
+    """Declare a nested block of parameters (``disturbance.*``) holding ``cls``'s defaults."""
+    return dataclasses.field(default_factory=cls)
+
+
+@dataclasses.dataclass(frozen=True)
+class Declaration:
+    """One parameter as the table holds it: dotted name inside its section, type, default, info."""
+
+    name: str
+    kind: type
+    default: Any
+    info: ParamInfo
+
+
+@functools.cache
+def declarations(cls: type) -> tuple[Declaration, ...]:
+    """Return every parameter of a settings dataclass, nested blocks flattened to dotted names."""
+    hints = typing.get_type_hints(cls)
+    out: list[Declaration] = []
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if dataclasses.is_dataclass(kind):
+            out += [dataclasses.replace(d, name=f"{f.name}.{d.name}") for d in declarations(kind)]
+        elif "param" in f.metadata:
+            origin = typing.get_origin(kind) or kind
+            out.append(Declaration(f.name, origin, f.default, f.metadata["param"]))
+    return tuple(out)
+
+
+def value_at(settings: Any, dotted: str) -> Any:
+    """Return the value of ``settings`` at a dotted name (``disturbance.bound``)."""
+    for part in dotted.split("."):
+        settings = getattr(settings, part)
+    return settings
+
+
+def _coerce(kind: type, name: str, value: Any) -> Any:
+    """Return value as the declared type; raise ConfigError on a wrong type."""
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    if kind is tuple:
+        if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__iter__"):
+            raise ConfigError(f"{name} must be a list of numbers, got {value!r}")
+        return tuple(_coerce(float, name, v) for v in value)
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    if kind is int:
+        if float(value) != int(value):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return int(value)
+    return float(value)
+
+
+def settings_from_mapping(cls: type, values: Mapping[str, Any], prefix: str = "") -> Any:
+    """Build a settings dataclass from nested mappings; missing keys keep their defaults.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key or a value of the wrong type (ranges are :func:`check_settings`'s).
+    """
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(values) - set(known)
+    if unknown:
+        raise ConfigError(f"unknown parameters {sorted(prefix + k for k in unknown)}")
+    out: dict[str, Any] = {}
+    for name, value in values.items():
+        kind = hints[name]
+        if dataclasses.is_dataclass(kind):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{prefix}{name} must be a block of parameters, got {value!r}")
+            out[name] = settings_from_mapping(kind, value, f"{prefix}{name}.")
+        else:
+            out[name] = _coerce(typing.get_origin(kind) or kind, prefix + name, value)
+    return cls(**out)
+
+
+def check_settings(settings: Any, prefix: str = "") -> None:
+    """Raise ConfigError if any parameter of ``settings`` is outside its declared range or choices."""
+    for d in declarations(type(settings)):
+        d.info.check(prefix + d.name, value_at(settings, d.name))
+
+
+# ---- the sections of config/vhmpc.yaml
+
+_CLOCK_MODE_CHOICES = ("realtime", "lockstep")
+
+
+@dataclasses.dataclass(frozen=True)
 class VehicleParams:
     """Rigid-body constants of the quadrotor (thesis Chapter 2)."""
 
-    mass_kg: float = 0.468
-    inertia_xx_kgm2: float = 4.856e-3
-    inertia_yy_kgm2: float = 4.856e-3
-    inertia_zz_kgm2: float = 8.801e-3
-    gravity_mps2: float = 9.81
+    mass_kg: float = param(0.468, "vehicle mass m", "kg", 1e-3, 1e3)
+    inertia_xx_kgm2: float = param(4.856e-3, "moment of inertia Ixx", "kg m^2", 1e-7, 1e2)
+    inertia_yy_kgm2: float = param(4.856e-3, "moment of inertia Iyy", "kg m^2", 1e-7, 1e2)
+    inertia_zz_kgm2: float = param(8.801e-3, "moment of inertia Izz", "kg m^2", 1e-7, 1e2)
+    gravity_mps2: float = param(9.81, "gravity g, acting along world -z (ENU)", "m/s^2", 0.1, 100.0)
 
     @property
     def hover_thrust_n(self) -> float:
@@ -38,11 +203,13 @@ class VehicleParams:
 class Limits:
     """Input and attitude bounds."""
 
-    thrust_max_n: float = 2.5 * 0.468 * 9.81
-    thrust_min_n: float = 0.0
-    torque_xy_max_nm: float = 0.3
-    torque_z_max_nm: float = 0.1
-    tilt_max_rad: float = 1.2
+    thrust_max_n: float = param(11.47716, "largest collective thrust Fz (2.5 m g)", "N", 0.0, 1e4)
+    thrust_min_n: float = param(0.0, "smallest collective thrust Fz", "N", 0.0, 1e4)
+    torque_xy_max_nm: float = param(0.3, "bound on |tau_x| and |tau_y|", "N m", 1e-6, 1e2)
+    torque_z_max_nm: float = param(0.1, "bound on |tau_z|", "N m", 1e-6, 1e2)
+    tilt_max_rad: float = param(
+        1.2, "bound on |roll| and |pitch|, clear of the Euler singularity", "rad", 1e-3, 1.57
+    )
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (lower, upper) bounds of u = [Fz, tau_x, tau_y, tau_z]."""
@@ -64,21 +231,181 @@ class Limits:
 class MpcParams:
     """Settings of the (variable-horizon) MPC, thesis Chapter 4."""
 
-    cycle_period_s: float = 0.1
-    waypoint_tolerance_m: float = 0.5
-    gamma: float = 1e-4
-    nodes_per_phase: int = 12
-    lookahead_phases: int = 0
-    horizon_mode: str = "variable"
-    fixed_horizon_s: float = 3.0
-    phase_duration_min_s: float = 0.02
-    phase_duration_max_s: float = 30.0
-    solve_budget_s: float = 0.09
-    plan_max_age_s: float = 0.5
-    tracking_feedback: bool = True
-    capture_speed_mps: float = 0.5
-    torque_regularization: float = 0.1
-    capture_hold_s: float = 1.0
+    cycle_period_s: float = param(0.1, "MPC cycle delta t: one re-solve per period", "s", 1e-3, 10.0)
+    waypoint_tolerance_m: float = param(0.5, "waypoint tolerance rho: passage within this", "m", 1e-3, 100.0)
+    gamma: float = param(1e-4, "weight gamma of ||u|| in the cost integral(1 + gamma ||u||) dt", "", 0.0, 1e3)
+    nodes_per_phase: int = param(8, "LGL polynomial degree N per phase (N+1 nodes)", "", 2, 60)
+    lookahead_phases: int = param(0, "phases (waypoints) planned ahead; 0 = all remaining", "", 0, 50)
+    horizon_mode: str = param(
+        "variable",
+        "'variable' (VH-MPC, free phase durations) or 'fixed' (fixed-horizon MPC, Case A)",
+        choices=("variable", "fixed"),
+    )
+    fixed_horizon_s: float = param(3.0, "prediction horizon T_p of the fixed-horizon MPC", "s", 1e-2, 1e2)
+    phase_duration_min_s: float = param(0.02, "smallest phase duration", "s", 1e-4, 1e2)
+    phase_duration_max_s: float = param(30.0, "largest phase duration", "s", 1e-2, 1e4)
+    solve_budget_s: float = param(
+        0.03,
+        "wall-time budget of one warm solve, guess to plan (a cold one "
+        "gets 0.8 cycle); 0 = none (forced in lockstep)",
+        "s",
+        0.0,
+        10.0,
+    )
+    plan_max_age_s: float = param(
+        0.5, "a previous plan is reused after a failed solve while younger than this", "s", 0.0, 10.0
+    )
+    tracking_feedback: bool = param(True, "add LQR feedback toward the plan's x*(t) between solves")
+    capture_speed_mps: float = param(
+        0.5, "final state captured within rho and below this speed", "m/s", 0.0, 100.0
+    )
+    capture_hold_s: float = param(1.0, "in-process runs keep flying this long after capture", "s", 0.0, 100.0)
+    torque_regularization: float = param(
+        0.1,
+        "weight of the convex term (T/2) sum w_i ||tau_i/tau_max||^2 added to the running cost",
+        "",
+        0.0,
+        1e3,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerSettings:
+    """Parameters of the ``planner`` node alone (its ROS names have no prefix)."""
+
+    clock_mode: str = param(
+        "realtime",
+        "clock mode: 'realtime' (against the wall clock) or 'lockstep' "
+        "(the plant publishes /clock and steps only once answered; also "
+        "use_sim_time:=true)",
+        choices=_CLOCK_MODE_CHOICES,
+    )
+    control_rate_hz: float = param(
+        100.0, "rate of cmd_wrench in realtime mode (lockstep answers every odom)", "Hz", 1.0, 1000.0
+    )
+    odom_timeout_s: float = param(
+        0.3,
+        "odometry older than this is stale: no new plan, hover fallback",
+        "s",
+        1e-3,
+        10.0,
+        read_only=False,
+    )
+    latency_compensation: bool = param(
+        True,
+        "solve from the state predicted over the expected solve latency (realtime mode)",
+        read_only=False,
+    )
+    latency_window: int = param(20, "recent solves whose median is the expected solve latency", "", 1, 1000)
+    initial_latency_s: float = param(0.05, "expected solve latency before any solve was timed", "s", 0.0, 1.0)
+    path_samples_per_phase: int = param(10, "poses per phase in vhmpc/predicted_path", "", 2, 200)
+    odom_topic: str = param("odom", "odometry input (nav_msgs/Odometry)")
+    waypoints_topic: str = param("waypoints", "waypoint list input (geometry_msgs/PoseArray)")
+    cmd_topic: str = param("cmd_wrench", "setpoint output (geometry_msgs/WrenchStamped)")
+    path_topic: str = param("vhmpc/predicted_path", "predicted path output (nav_msgs/Path)")
+    target_topic: str = param("vhmpc/active_target", "active waypoint output (geometry_msgs/PointStamped)")
+
+
+@dataclasses.dataclass(frozen=True)
+class DisturbanceSettings:
+    """The plant's bounded disturbance w(t) (``disturbance.*``; thesis eq. 4.3)."""
+
+    bound: float = param(0.0, "W: ||w(t)||_2 <= W at every instant", "", 0.0, 1e3)
+    profile: str = param(
+        "none",
+        "disturbance profile",
+        choices=("none", "constant", "random", "sinusoid", "gust", "adversarial"),
+    )
+    components: str = param(
+        "all", "components w acts on: all 12, or the velocity derivatives", choices=("all", "translational")
+    )
+    seed: int = param(0, "seed of the disturbance's random generator", "", 0, 2**31 - 1)
+    resample_period_s: float = param(0.5, "period of the random profile", "s", 1e-3, 1e3)
+    frequency_hz: float = param(0.5, "frequency of the sinusoid profile", "Hz", 1e-4, 1e3)
+    phase_rad: float = param(0.0, "phase of the sinusoid profile", "rad", -1e3, 1e3)
+    rotating: bool = param(False, "sinusoid profile: rotate a constant-magnitude vector")
+    gust_duration_s: float = param(1.0, "duration of one gust (gust profile)", "s", 1e-3, 1e3)
+    mean_gap_s: float = param(2.0, "mean gap between gusts (gust profile)", "s", 1e-3, 1e4)
+
+    def with_overrides(
+        self,
+        bound: float | None = None,
+        profile: str | None = None,
+        components: str | None = None,
+        seed: int | None = None,
+    ) -> DisturbanceSettings:
+        """Return these settings with command-line overrides; a bound alone means the random profile."""
+        changes = {"bound": bound, "profile": profile, "components": components, "seed": seed}
+        out = dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+        if profile is None and bound is not None and bound > 0 and out.profile == "none":
+            out = dataclasses.replace(out, profile="random")
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class MismatchSettings:
+    """Differences between the simulated plant and the planner's nominal model (``mismatch.*``)."""
+
+    mass_scale: float = param(1.0, "true mass / nominal mass", "", 0.1, 10.0)
+    inertia_scale: float = param(1.0, "true inertia / nominal inertia", "", 0.1, 10.0)
+    linear_drag_n_per_mps: float = param(0.0, "linear drag F_D = -c v", "N s/m", 0.0, 100.0)
+    angular_drag_nm_per_radps: float = param(0.0, "angular drag tau_D = -c omega", "N m s/rad", 0.0, 100.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantSettings:
+    """Parameters of the ``plant`` node and of every in-process plant (their ROS names have no prefix)."""
+
+    clock_mode: str = param(
+        "realtime",
+        "clock mode: 'realtime' (integrate against the wall clock) or "
+        "'lockstep' (publish /clock, step only once the planner answered)",
+        choices=_CLOCK_MODE_CHOICES,
+    )
+    integration_step_s: float = param(0.005, "RK4 step of the integration", "s", 1e-5, 0.005)
+    odom_rate_hz: float = param(
+        100.0, "odometry rate = setpoint sampling rate (lockstep: step rate)", "Hz", 1.0, 1000.0
+    )
+    setpoint_timeout_s: float = param(
+        0.5,
+        "realtime: cmd_wrench older than this engages the level-hover failsafe",
+        "s",
+        1e-3,
+        10.0,
+        read_only=False,
+    )
+    lockstep_timeout_s: float = param(
+        5.0,
+        "lockstep: wall time without the planner's answer after which "
+        "the failsafe engages and the plant runs on in real time",
+        "s",
+        1e-2,
+        600.0,
+        read_only=False,
+    )
+    lockstep_resend_s: float = param(
+        0.1,
+        "lockstep: wall time after which an unanswered step's odometry and clock are sent again",
+        "s",
+        1e-3,
+        10.0,
+    )
+    diagnostics_period_s: float = param(0.5, "wall time between plant diagnostics", "s", 1e-2, 60.0)
+    initial_position_m: tuple[float, ...] = param(
+        (0.0, 0.0, 0.0),
+        "initial position x, y, z in odom, at rest (the thesis starts at the origin)",
+        "m",
+        length=3,
+    )
+    initial_yaw_rad: float = param(0.0, "initial yaw", "rad", -math.pi, math.pi)
+    odom_topic: str = param("odom", "odometry output (nav_msgs/Odometry)")
+    cmd_topic: str = param("cmd_wrench", "setpoint input (geometry_msgs/WrenchStamped)")
+    target_topic: str = param("vhmpc/active_target", "active waypoint input, for the adversarial disturbance")
+    disturbance_topic: str = param(
+        "plant/disturbance", "debug output: w applied at the last step (std_msgs/Float64MultiArray)"
+    )
+    disturbance: DisturbanceSettings = section(DisturbanceSettings)
+    mismatch: MismatchSettings = section(MismatchSettings)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,14 +430,38 @@ class Mission:
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """Everything the core needs, as loaded from one parameter file."""
+    """Everything the core, the nodes and the tools need, as loaded from one parameter file."""
 
     vehicle: VehicleParams
     limits: Limits
     mpc: MpcParams
     mission: Mission
-    plant: dict[str, Any]
-    planner: dict[str, Any]
+    plant: PlantSettings = dataclasses.field(default_factory=PlantSettings)
+    planner: PlannerSettings = dataclasses.field(default_factory=PlannerSettings)
+
+
+# Where each section lives: its YAML block (the shared ``/**`` or a node's) and its ROS name prefix.
+SECTIONS: dict[str, tuple[str, str]] = {
+    "vehicle": ("/**", "vehicle."),
+    "limits": ("/**", "limits."),
+    "mpc": ("/**", "mpc."),
+    "planner": ("planner", ""),
+    "plant": ("plant", ""),
+}
+
+
+def section_types() -> dict[str, type]:
+    """Return the settings dataclass of every section of :data:`SECTIONS`."""
+    hints = typing.get_type_hints(Config)
+    return {name: hints[name] for name in SECTIONS}
+
+
+def all_declarations() -> Iterator[tuple[str, str, Declaration]]:
+    """Yield (section, ROS parameter name, declaration) of every parameter, in table order."""
+    for name, cls in section_types().items():
+        prefix = SECTIONS[name][1]
+        for d in declarations(cls):
+            yield name, prefix + d.name, d
 
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "vhmpc.yaml"
@@ -137,91 +488,97 @@ def default_config_path() -> Path:
     raise ConfigError(f"default config not found at {DEFAULT_CONFIG_PATH}")
 
 
-def _section(raw: dict[str, Any], key: str) -> dict[str, Any]:
+def _block(raw: dict[str, Any], key: str) -> dict[str, Any]:
     block = raw.get(key, {}) or {}
     return dict(block.get("ros__parameters", {}) or {})
 
 
-def _build(cls: type, values: dict[str, Any]) -> Any:
-    known = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(values) - set(known)
-    if unknown:
-        raise ConfigError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
-    out = {}
-    for name, value in values.items():
-        default = known[name].default
-        if isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise ConfigError(f"{name} must be true or false, got {value!r}")
-        elif isinstance(default, (int, float)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"{name} must be a number, got {value!r}")
-            if not math.isfinite(float(value)):
-                raise ConfigError(f"{name} must be finite, got {value!r}")
-            value = type(default)(value)
-        out[name] = value
-    return cls(**out)
+def _where(name: str) -> str:
+    """Return the prefix naming a section's parameters in messages (the ROS name, with the node)."""
+    prefix = SECTIONS[name][1]
+    return prefix if prefix else f"{name}: "
 
 
 def validate(cfg: Config) -> None:
-    """Raise ConfigError if a value is out of its physical range."""
+    """Raise ConfigError if a value is outside its declared range or the values do not fit together."""
+    for name in SECTIONS:
+        check_settings(getattr(cfg, name), _where(name))
     v, lim, mpc = cfg.vehicle, cfg.limits, cfg.mpc
-    for name in ("mass_kg", "inertia_xx_kgm2", "inertia_yy_kgm2", "inertia_zz_kgm2", "gravity_mps2"):
-        if getattr(v, name) <= 0:
-            raise ConfigError(f"vehicle.{name} must be positive")
     if not 0 <= lim.thrust_min_n < v.hover_thrust_n < lim.thrust_max_n:
         raise ConfigError("limits must satisfy 0 <= thrust_min_n < m g < thrust_max_n")
-    if lim.torque_xy_max_nm <= 0 or lim.torque_z_max_nm <= 0:
-        raise ConfigError("torque limits must be positive")
-    if not 0 < lim.tilt_max_rad < math.pi / 2:
-        raise ConfigError("limits.tilt_max_rad must be in (0, pi/2)")
-    if not 0 < mpc.cycle_period_s <= 10:
-        raise ConfigError("mpc.cycle_period_s must be in (0, 10]")
-    if mpc.waypoint_tolerance_m <= 0:
-        raise ConfigError("mpc.waypoint_tolerance_m must be positive")
-    if mpc.gamma < 0:
-        raise ConfigError("mpc.gamma must be >= 0")
-    if not 2 <= mpc.nodes_per_phase <= 60:
-        raise ConfigError("mpc.nodes_per_phase must be in [2, 60]")
-    if mpc.lookahead_phases < 0:
-        raise ConfigError("mpc.lookahead_phases must be >= 0 (0 = all)")
-    if mpc.horizon_mode not in ("variable", "fixed"):
-        raise ConfigError("mpc.horizon_mode must be 'variable' or 'fixed'")
-    if not 0 < mpc.phase_duration_min_s < mpc.phase_duration_max_s:
-        raise ConfigError("need 0 < phase_duration_min_s < phase_duration_max_s")
+    if not mpc.phase_duration_min_s < mpc.phase_duration_max_s:
+        raise ConfigError("need mpc.phase_duration_min_s < mpc.phase_duration_max_s")
     wps = cfg.mission.waypoints_m
     if wps.ndim != 2 or wps.shape[1] != 3 or not np.all(np.isfinite(wps)):
         raise ConfigError("mission.waypoints_m must be finite x,y,z triples")
+    final = cfg.mission.final_position_m
+    if final.shape != (3,) or not np.all(np.isfinite(final)) or not math.isfinite(cfg.mission.final_yaw_rad):
+        raise ConfigError("mission.final_position_m and final_yaw_rad must be finite")
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a parameter file (ROS params format); None loads the default."""
+    """Load and validate a parameter file (ROS params format); None loads the default.
+
+    A key the file leaves out keeps the declared default; an unknown key, a
+    wrong type or a value out of range raises ConfigError.
+    """
     path = Path(path) if path is not None else default_config_path()
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"cannot read config {path}: {exc}") from exc
-    base = _section(raw, "/**")
-    planner = _section(raw, "planner")
-    plant = _section(raw, "plant")
-    # A node section may override a shared block, as ROS would.
+    if not isinstance(raw, dict):
+        raise ConfigError(f"config {path} is not a mapping of node names")
+    blocks = {key: _block(raw, key) for key in ("/**", "planner", "plant")}
+    # A node section may override a shared block, as ROS would for that node.
     for key in ("vehicle", "limits", "mpc", "mission"):
-        for node_block in (planner,):
-            if key in node_block:
-                base.setdefault(key, {}).update(node_block.pop(key))
-    mission_raw = dict(base.get("mission", {}))
+        if key in blocks["planner"]:
+            blocks["/**"].setdefault(key, {}).update(blocks["planner"].pop(key))
+    sections: dict[str, Any] = {}
+    for name, cls in section_types().items():
+        block = SECTIONS[name][0]
+        values = blocks[block].get(name, {}) if block == "/**" else blocks[block]
+        sections[name] = settings_from_mapping(cls, values or {}, _where(name))
+    mission_raw = dict(blocks["/**"].get("mission", {}) or {})
     try:
         wps = np.asarray(mission_raw.pop("waypoints_m", []), dtype=float).reshape(-1, 3)
         final = np.asarray(mission_raw.pop("final_position_m", [0, 0, 0]), dtype=float).reshape(3)
-    except ValueError as exc:
+        yaw = float(mission_raw.pop("final_yaw_rad", 0.0))
+    except (TypeError, ValueError) as exc:
         raise ConfigError(f"mission: {exc}") from exc
-    cfg = Config(
-        vehicle=_build(VehicleParams, dict(base.get("vehicle", {}))),
-        limits=_build(Limits, dict(base.get("limits", {}))),
-        mpc=_build(MpcParams, dict(base.get("mpc", {}))),
-        mission=Mission(wps, final, float(mission_raw.pop("final_yaw_rad", 0.0))),
-        plant=plant,
-        planner=planner,
-    )
+    if mission_raw:
+        raise ConfigError(f"unknown parameters {sorted('mission.' + k for k in mission_raw)}")
+    cfg = Config(mission=Mission(wps, final, yaw), **sections)
     validate(cfg)
     return cfg
+
+
+def parameter_table() -> str:
+    """Return every parameter as a Markdown table (docs/architecture.md holds this output)."""
+    lines = [
+        "| parameter | node | type | default | range or choices | unit | run time | description |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, full, d in all_declarations():
+        node = {"vehicle": "planner, plant", "limits": "planner, plant", "mpc": "planner"}.get(name, name)
+        if d.info.choices:
+            accepted = " \\| ".join(d.info.choices)
+        elif d.info.low is not None or d.info.high is not None:
+            low = "-inf" if d.info.low is None else f"{d.info.low:g}"
+            high = "inf" if d.info.high is None else f"{d.info.high:g}"
+            accepted = f"[{low}, {high}]"
+        else:
+            accepted = ""
+        default = list(d.default) if isinstance(d.default, tuple) else d.default
+        kind = f"{d.info.length} floats" if d.kind is tuple else d.kind.__name__
+        writable = "" if d.info.read_only else "writable"
+        description = d.info.description.replace("|", "\\|")
+        lines.append(
+            f"| `{full}` | {node} | {kind} | `{default}` | {accepted} | {d.info.unit} | {writable} "
+            f"| {description} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(parameter_table(), end="")

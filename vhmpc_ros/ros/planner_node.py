@@ -63,12 +63,8 @@ from vhmpc_ros.core.model import hover_input, rk4_step
 from vhmpc_ros.core.params import NX, Config, Mission, load_config
 from vhmpc_ros.ros import qos
 from vhmpc_ros.ros.node_common import (
-    MPC_SPECS,
-    PLANNER_SPECS,
     ClockMode,
-    choice_guard,
-    declare_model_parameters,
-    declare_specified,
+    declare_settings,
     publish_if_up,
     run_node,
 )
@@ -169,12 +165,9 @@ class PlannerNode(Node):
     def __init__(self) -> None:
         super().__init__("planner")
         base = load_config()
-        cfg = declare_model_parameters(self, base, with_mpc=True)
-        section = declare_specified(self, "", base.planner, PLANNER_SPECS)
-        self.add_on_set_parameters_callback(
-            choice_guard({**{f"mpc.{k}": v for k, v in MPC_SPECS.items()}, **PLANNER_SPECS})
-        )
-        self.mode = ClockMode(section["clock_mode"])
+        cfg = declare_settings(self, base, ("vehicle", "limits", "mpc", "planner"))
+        section = cfg.planner
+        self.mode = ClockMode(section.clock_mode)
         if self.mode is ClockMode.LOCKSTEP:
             if cfg.mpc.solve_budget_s > 0:
                 # A wall-time limit would make a lockstep flight depend on the machine's load.
@@ -199,10 +192,8 @@ class PlannerNode(Node):
         self.missions_rejected = 0
         self.mission_id = 0
         self._mission_start_s = math.nan
-        self._solve_times: collections.deque[float] = collections.deque(maxlen=section["latency_window"])
-        self._first_solve_times: collections.deque[float] = collections.deque(
-            maxlen=section["latency_window"]
-        )
+        self._solve_times: collections.deque[float] = collections.deque(maxlen=section.latency_window)
+        self._first_solve_times: collections.deque[float] = collections.deque(maxlen=section.latency_window)
         self.cycles = 0
         self.odom_fallbacks = 0
         self.deadline_misses = 0
@@ -214,19 +205,19 @@ class PlannerNode(Node):
         # Controller time is ROS time minus an epoch, keeping plan times small.
         self._epoch_s = 0.0 if self.mode is ClockMode.LOCKSTEP else self.get_clock().now().nanoseconds * 1e-9
 
-        self.cmd_pub = self.create_publisher(WrenchStamped, section["cmd_topic"], qos.CMD_WRENCH)
-        self.path_pub = self.create_publisher(Path, section["path_topic"], qos.PREDICTED_PATH)
-        self.target_pub = self.create_publisher(PointStamped, section["target_topic"], qos.PREDICTED_PATH)
+        self.cmd_pub = self.create_publisher(WrenchStamped, section.cmd_topic, qos.CMD_WRENCH)
+        self.path_pub = self.create_publisher(Path, section.path_topic, qos.PREDICTED_PATH)
+        self.target_pub = self.create_publisher(PointStamped, section.target_topic, qos.PREDICTED_PATH)
         self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", qos.DIAGNOSTICS)
-        self.create_subscription(Odometry, section["odom_topic"], self._on_odom, qos.ODOM)
+        self.create_subscription(Odometry, section.odom_topic, self._on_odom, qos.ODOM)
         self.create_subscription(
-            PoseArray, section["waypoints_topic"], self._on_waypoints, qos.WAYPOINTS_SUBSCRIPTION
+            PoseArray, section.waypoints_topic, self._on_waypoints, qos.WAYPOINTS_SUBSCRIPTION
         )
         self._cycle_due = threading.Event()
         self._solver_thread: threading.Thread | None = None
         self.crashed: BaseException | None = None  # an unexpected error in the solver thread
         if self.mode is ClockMode.REALTIME:
-            self.create_timer(1.0 / section["control_rate_hz"], self._on_control_tick)
+            self.create_timer(1.0 / section.control_rate_hz, self._on_control_tick)
             self.create_timer(cfg.mpc.cycle_period_s, self._cycle_due.set)
             self._solver_thread = threading.Thread(target=self._solve_loop, name="vhmpc_solver", daemon=True)
             self._solver_thread.start()
@@ -234,7 +225,7 @@ class PlannerNode(Node):
         self.get_logger().info(
             f"planner node up: {self.mode.value} clock, {mpc.horizon_mode} horizon, N={mpc.nodes_per_phase}, "
             f"dt={mpc.cycle_period_s:g} s, rho={mpc.waypoint_tolerance_m:g} m, gamma={mpc.gamma:g}; "
-            f"waiting for waypoints on '{section['waypoints_topic']}'"
+            f"waiting for waypoints on '{section.waypoints_topic}'"
         )
 
     # ---- time
@@ -381,7 +372,7 @@ class PlannerNode(Node):
 
     def _expected_latency_s(self, first: bool) -> float:
         times = self._first_solve_times if first else self._solve_times
-        return float(np.median(times)) if times else float(self.section["initial_latency_s"])
+        return float(np.median(times)) if times else float(self.section.initial_latency_s)
 
     def _plan_start(self, controller: VhMpc, now_s: float, first: bool) -> tuple[float, np.ndarray, float]:
         """Return (start time, initial state, compensated latency) of the next plan."""
@@ -471,7 +462,7 @@ class PlannerNode(Node):
         stamp = time_from_seconds(max(self._ros_s(now_s), 0.0))
         if report is not None and report.source is CommandSource.SOLVED and ctrl.plan is not None:
             plan = ctrl.plan
-            times, states, _ = plan.sample(int(self.section["path_samples_per_phase"]))
+            times, states, _ = plan.sample(int(self.section.path_samples_per_phase))
             try:
                 path = path_from_plan(times - plan.t0_s, states, time_from_seconds(self._ros_s(plan.t0_s)))
                 self._publish(self.path_pub, path)

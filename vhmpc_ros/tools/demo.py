@@ -152,12 +152,8 @@ def node_arguments(name: str, options: DemoOptions, cfg: Config) -> list[str]:
 
 def disturbance_choice(options: DemoOptions, cfg: Config) -> tuple[float, str]:
     """Return (W, profile): the options over the config's; a bound alone means the random profile."""
-    raw = dict(cfg.plant.get("disturbance", {}) or {})
-    bound = float(raw.get("bound", 0.0)) if options.disturbance_bound is None else options.disturbance_bound
-    profile = options.profile or str(raw.get("profile", "none"))
-    if options.profile is None and profile == "none" and bound > 0:
-        profile = "random"
-    return bound, profile
+    settings = cfg.plant.disturbance.with_overrides(options.disturbance_bound, options.profile)
+    return settings.bound, settings.profile
 
 
 @dataclasses.dataclass

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from sim_plant.disturbances import make_disturbance
+from sim_plant.disturbances import disturbance_from_settings
 from sim_plant.plant import plant_from_config
 from vhmpc_ros.core.params import NX, Config, Mission
 from vhmpc_ros.tools import theory
@@ -157,8 +157,10 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
 
     mpc = dataclasses.replace(cfg.mpc, horizon_mode=spec.horizon_mode, gamma=spec.gamma, solve_budget_s=0.0)
     run_cfg = dataclasses.replace(cfg, mpc=mpc)
-    resample = float((cfg.plant.get("disturbance", {}) or {}).get("resample_period_s", 0.5))
-    disturbance = make_disturbance(spec.profile, spec.w, spec.components, spec.seed, resample)
+    settings = dataclasses.replace(
+        cfg.plant.disturbance, profile=spec.profile, bound=spec.w, components=spec.components, seed=spec.seed
+    )
+    disturbance = disturbance_from_settings(settings)
     plant = plant_from_config(run_cfg, x0=np.zeros(NX), disturbance=disturbance)
     first = spec.mission.targets()[0]
     start_distance = float(np.linalg.norm(first - plant.state[0:3]))

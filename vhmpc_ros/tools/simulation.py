@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from sim_plant.disturbances import DisturbanceFn, make_disturbance
+from sim_plant.disturbances import DisturbanceFn, disturbance_from_settings
 from sim_plant.plant import Mismatch, Plant, plant_from_config
 from vhmpc_ros.core.controller import CycleReport, VhMpc
-from vhmpc_ros.core.params import Config, Mission
+from vhmpc_ros.core.params import Config, MismatchSettings, Mission, check_settings
 
 CONTROL_RATE_HZ = 100.0
 
@@ -117,26 +117,20 @@ def _finite_or_none(v: float) -> float | None:
 def disturbance_from_args(
     cfg: Config, bound: float | None, profile: str | None, components: str | None, seed: int | None
 ) -> DisturbanceFn:
-    """Return the disturbance of the config's plant section with command-line overrides."""
-    raw = dict(cfg.plant.get("disturbance", {}) or {})
-    bound = float(raw.get("bound", 0.0)) if bound is None else bound
-    profile = str(raw.get("profile", "none")) if profile is None else profile
-    if profile == "none" and bound > 0 and "profile" not in raw:
-        profile = "random"
-    return make_disturbance(
-        profile,
-        bound,
-        str(raw.get("components", "all")) if components is None else components,
-        int(raw.get("seed", 0)) if seed is None else seed,
-        float(raw.get("resample_period_s", 0.5)),
-    )
+    """Return the disturbance of the config's plant section with command-line overrides.
+
+    A bound given without a profile selects the ``random`` profile when the
+    config's is ``none`` (as ``vhmpc demo`` does). Raises ConfigError on a bad value.
+    """
+    settings = cfg.plant.disturbance.with_overrides(bound, profile, components, seed)
+    check_settings(settings, "disturbance.")
+    return disturbance_from_settings(settings)
 
 
 def config_with_mismatch(cfg: Config, mismatch: Mismatch) -> Config:
     """Return the config with the plant's model mismatch replaced (the planner keeps the nominal model)."""
-    plant = dict(cfg.plant)
-    plant["mismatch"] = dataclasses.asdict(mismatch)
-    return dataclasses.replace(cfg, plant=plant)
+    settings = MismatchSettings(**dataclasses.asdict(mismatch))
+    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, mismatch=settings))
 
 
 def run_closed_loop(

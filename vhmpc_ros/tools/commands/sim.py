@@ -87,7 +87,7 @@ def _configure(cfg: Config, args: argparse.Namespace) -> Config:
         from sim_plant.plant import Mismatch
         from vhmpc_ros.tools.simulation import config_with_mismatch
 
-        current = dict(cfg.plant.get("mismatch", {}) or {})
+        current = dataclasses.asdict(cfg.plant.mismatch)
         cfg = config_with_mismatch(cfg, Mismatch(**{**current, **mismatch}))
     validate(cfg)
     return cfg
