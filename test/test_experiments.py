@@ -46,6 +46,29 @@ def test_bounds_json_has_every_constant_with_value_and_method(bounds_dir: Path) 
     assert (bounds_dir / "bounds.png").stat().st_size > 0
 
 
+def test_bounds_mark_certified_values_and_the_certified_box_holds_the_flight(bounds_dir: Path) -> None:
+    doc = json.loads((bounds_dir / "bounds.json").read_text())
+    status = {name: doc[name]["status"] for name in (*CONTRACT, *bounds_cmd.CERTIFIED, *bounds_cmd.THEOREM_2)}
+    assert status["sup_u"] == "certified" and status["L_f_certified"] == "certified"
+    assert status["M_certified"] == status["L_H_certified"] == status["w_max_certified"] == "certified"
+    assert status["L_f"] == status["M"] == status["L_H"] == status["L_t"] == status["L_J"] == "estimate"
+    assert doc["L_f_certified"]["value"] >= doc["L_f"]["value"]
+    assert doc["M_certified"]["value"] >= doc["M"]["value"]
+    assert doc["L_H_certified"]["details"]["log10_value"] >= math.log10(doc["L_H"]["value"])
+    assert doc["w_max_certified"]["details"]["log10_value"] <= math.log10(doc["w_max"]["value"])
+    visited = doc["extras"]["visited_states"]
+    assert visited["inside_certified_box"]
+    assert max(visited["abs_max"][6:8]) > 1.2  # the flight tilts past the OCP bound between nodes
+    assert not visited["inside_admissible_set"]
+    upper = np.array(doc["extras"]["certified_box"]["state_upper"])
+    assert np.all(upper[3:] >= np.array(visited["abs_max"])[3:])
+    # Theorem 2 on the cost minimised: at W = 0 J* falls by at least dt, whatever gamma.
+    assert doc["extras"]["cost_change_bound_at_w_0"] == pytest.approx(-doc["dt_s"])
+    assert 0 < doc["L_J"]["value"] < 10
+    report = (bounds_dir / "report.md").read_text()
+    assert "| L_f_certified |" in report and "certified |" in report and "`vhmpc bounds --scenario" in report
+
+
 def test_bounds_bad_input_is_one_line_and_status_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert bounds_cmd.main(["--rho", "-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -11,7 +11,7 @@ from scipy.linalg import expm
 
 from vhmpc_ros.core.model import dynamics_casadi, dynamics_numpy, hover_input
 from vhmpc_ros.core.params import Limits, VehicleParams
-from vhmpc_ros.tools import theory
+from vhmpc_ros.tools import intervals, theory
 
 VP = VehicleParams()
 
@@ -207,11 +207,122 @@ def test_theorem_1_bound_by_hand() -> None:
 def test_theorem_2_bounds_by_hand() -> None:
     # (L_t / L_H rho + L_t M dt) / (sup_u t_max) = (2/4 * 0.5 + 2 * 10 * 0.1) / (5 * 3)
     assert theory.gamma_bound(2.0, 4.0, 10.0, 5.0, 3.0, 0.5, 0.1) == pytest.approx(0.15)
-    # The sufficient variant: (dt - L_t dev) / (sup_u t_max) = (0.1 - 0.05) / 2
-    assert theory.gamma_bound_sufficient(1.0, 0.05, 2.0, 1.0, 0.1) == pytest.approx(0.025)
-    assert theory.gamma_bound_sufficient(10.0, 0.05, 2.0, 1.0, 0.1) < 0
 
 
 def test_estimate_json_has_value_and_method() -> None:
     doc = theory.Estimate(float("inf"), "m", {"a": np.float64(1.5), "b": [np.nan, np.int64(2)]}).to_json()
-    assert doc == {"value": None, "method": "m", "details": {"a": 1.5, "b": [None, 2]}}
+    assert doc == {"value": None, "status": "estimate", "method": "m", "details": {"a": 1.5, "b": [None, 2]}}
+    assert theory.Estimate(1.0, "m", certified=True).to_json()["status"] == "certified"
+
+
+# ---- certified bounds (interval arithmetic)
+
+
+def test_interval_sin_cos_contain_every_sampled_value() -> None:
+    rng = np.random.default_rng(11)
+    lo = rng.uniform(-7.0, 7.0, 400)
+    hi = lo + rng.uniform(0.0, 4.0, 400)
+    box = intervals.Interval(lo, hi)
+    t = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 2001)[None, :]
+    for fn, ref in ((intervals.i_sin, np.sin), (intervals.i_cos, np.cos)):
+        out = fn(box)
+        vals = ref(t)
+        assert np.all(out.lo <= vals.min(axis=1)) and np.all(out.hi >= vals.max(axis=1))
+        # Tight: within the sampling resolution of the true range.
+        assert np.max(vals.min(axis=1) - out.lo) < 1e-5 and np.max(out.hi - vals.max(axis=1)) < 1e-5
+
+
+def test_interval_products_quotients_and_squares_by_hand() -> None:
+    a = intervals.Interval(np.array([-1.0, 2.0]), np.array([3.0, 4.0]))
+    b = intervals.Interval(np.array([-2.0, 0.5]), np.array([-1.0, 1.0]))
+    prod = intervals.i_mul(a, b)
+    np.testing.assert_allclose(prod.lo, [-6.0, 1.0])
+    np.testing.assert_allclose(prod.hi, [2.0, 4.0])
+    quot = intervals.i_div(a, b)
+    np.testing.assert_allclose(quot.lo, [-3.0, 2.0])
+    np.testing.assert_allclose(quot.hi, [1.0, 8.0])
+    sq = intervals.i_sq(a)
+    np.testing.assert_allclose(sq.lo, [0.0, 4.0], atol=1e-300)
+    np.testing.assert_allclose(sq.hi, [9.0, 16.0])
+    assert np.all(prod.lo <= [-6.0, 1.0]) and np.all(prod.hi >= [2.0, 4.0])  # outward, never inward
+    through_zero = intervals.i_inv(intervals.Interval(np.array([-1.0]), np.array([1.0])))
+    assert through_zero.lo[0] == -np.inf and through_zero.hi[0] == np.inf
+
+
+def test_certified_bounds_of_a_pendulum_by_hand() -> None:
+    # f = [x2, -sin(x1)], df/dx = [[0, 1], [-cos x1, 0]]: ||df/dx||_2 = max(1, |cos x1|) = 1,
+    # sup ||f|| over |x1| <= a <= pi/2, |x2| <= b is sqrt(b^2 + sin(a)^2).
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    f = ca.Function("pendulum", [x, u], [ca.vertcat(x[1], -ca.sin(x[0]) + 0 * u)])
+    a, b = 1.0, 2.0
+    cb = intervals.certified_sup(f, np.array([-a, -b, 0.0]), np.array([a, b, 0.0]), 2, {0: 8})
+    assert cb.sup_jacobian == pytest.approx(1.0, rel=1e-9) and cb.sup_jacobian >= 1.0
+    assert cb.sup_f == pytest.approx(math.sqrt(b**2 + math.sin(a) ** 2), rel=1e-9)
+    assert cb.sup_f >= math.sqrt(b**2 + math.sin(a) ** 2)
+    np.testing.assert_allclose(cb.entry_bound, [[0.0, 1.0], [1.0, 0.0]], rtol=1e-9)
+
+
+def test_certified_quadrotor_constants_dominate_dense_sampling() -> None:
+    f = dynamics_casadi(VP)
+    aset = theory.quadrotor_admissible_set(Limits())
+    l_f, m_f = theory.certified_constants(f, aset)
+    assert l_f.certified and m_f.certified and l_f.to_json()["status"] == "certified"
+    sampled_l = theory.lipschitz_constant(f, aset, samples=20_000, seed=4, refine=2)
+    sampled_m = theory.sup_norm(f, aset, samples=20_000, seed=5, refine=2)
+    assert sampled_l.to_json()["status"] == "estimate"
+    assert sampled_l.value <= l_f.value and sampled_m.value <= m_f.value
+    # Not vacuous: within 20 % of the best sampled value (measured 170.2 against 148.3; 217.2 / 214.4).
+    assert l_f.value < 1.2 * sampled_l.value and m_f.value < 1.05 * sampled_m.value
+
+
+def test_covering_box_contains_the_states_and_keeps_positions_pinned() -> None:
+    aset = theory.quadrotor_admissible_set(Limits())
+    states = np.zeros((3, 12))
+    states[0, 7] = 1.28  # tilted past the OCP bound, as between collocation nodes
+    states[1, 3] = -16.0
+    states[2, 0] = 40.0  # positions are irrelevant to f
+    assert not theory.box_contains(aset, states)
+    box = theory.covering_box(aset, states, margin=0.02)
+    assert theory.box_contains(box, states)
+    assert box.state_upper[7] == pytest.approx(1.28 * 1.02) and box.state_lower[3] == pytest.approx(-16.32)
+    assert box.state_upper[6] == aset.state_upper[6] and np.all(box.state_upper[:3] == 0)
+
+
+# ---- Theorem 2 on the cost actually minimised
+
+
+def test_cost_decrease_condition_by_hand() -> None:
+    assert theory.cost_change_bound(2.0, 0.01, 0.1) == pytest.approx(-0.08)
+    assert theory.cost_change_bound(2.0, 0.0, 0.1) == pytest.approx(-0.1)  # W = 0: decrease, any gamma
+    w = theory.cost_decrease_disturbance_bound(7.0, 3.0, 0.1)
+    assert 3.0 * theory.lemma2_deviation(w, 7.0, 0.1) == pytest.approx(0.1)  # L_J dev = dt at the bound
+    assert theory.cost_decrease_disturbance_bound(0.0, 2.0, 0.1) == pytest.approx(0.5)
+    assert theory.cost_decrease_disturbance_bound(1.0, 0.0, 0.1) == math.inf
+
+
+def test_cost_decrease_holds_on_the_double_integrator_minimum_time() -> None:
+    """J* = t_f* = v + 2 sqrt(x + v^2/2) (u = -1 first) is known in closed form: the bound must hold.
+
+    One cycle flies the optimal u = -1 for dt (J* falls by exactly dt), then a deviation of
+    norm dev; J*(x_k+1) <= J*(x_k) - dt + L_J dev with L_J estimated by the package's
+    estimator on a grid of the region, and nearly attained along the gradient.
+    """
+    dt, dev = 0.1, 0.02
+    grid = np.array([[x, v] for x in np.linspace(0.8, 2.4, 17) for v in np.linspace(-0.2, 1.2, 15)])
+    l_j = theory.final_time_lipschitz(_double_integrator_min_time, grid, step=1e-5).value
+    rng = np.random.default_rng(8)
+    worst = -math.inf
+    for _ in range(200):
+        x0 = np.array([rng.uniform(1.0, 2.0), rng.uniform(0.0, 1.0)])
+        nominal = np.array([x0[0] + x0[1] * dt - dt**2 / 2, x0[1] - dt])
+        assert _double_integrator_min_time(nominal) == pytest.approx(_double_integrator_min_time(x0) - dt)
+        direction = rng.standard_normal(2)
+        if rng.random() < 0.5:  # half of the draws along the gradient: the worst direction
+            direction = _double_integrator_gradient(nominal)
+        measured = nominal + dev * direction / np.linalg.norm(direction)
+        change = _double_integrator_min_time(measured) - _double_integrator_min_time(x0)
+        bound = theory.cost_change_bound(l_j, dev, dt)
+        assert change <= bound + 1e-12
+        worst = max(worst, change - bound)
+    assert worst > -0.2 * l_j * dev  # the bound is nearly attained

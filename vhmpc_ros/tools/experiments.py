@@ -404,7 +404,7 @@ class ExperimentsResult:
                 },
                 "case_c": {
                     "gamma_max": g_max,
-                    "gamma_sufficient_at_w_0": self.bounds.get("extras", {}).get("gamma_sufficient_at_w_0"),
+                    "w_max_decrease": (self.bounds.get("w_max_decrease") or {}).get("value"),
                     "levels": c_rows,
                     "runs": self.case_c,
                 },
@@ -413,7 +413,8 @@ class ExperimentsResult:
         )
 
 
-_CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")
+_CONTRACT = ("L_f", "L_f_certified", "M", "M_certified", "L_H", "L_H_certified", "L_t", "L_J", "sup_u",
+             "t_max_s", "w_max", "w_max_certified", "w_max_decrease", "gamma_max")  # fmt: skip
 
 
 def _case_a_summary(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -594,11 +595,6 @@ def _figure_case_c(rows: list[dict[str, Any]], result: ExperimentsResult, path: 
         ax_j.plot(g, [r["j_decrease_fraction_mean"] for r in sub], "o-", label=f"W = {w:.3g}")
     for ax in (ax_c, ax_j):
         ax.axvline(result.bound("gamma_max"), color="tab:red", label="Theorem 2 gamma_max")
-        suff = result.bounds.get("extras", {}).get("gamma_sufficient_at_w_0")
-        if suff is not None and suff > 0:
-            ax.axvline(
-                suff, color="tab:green", linestyle="--", label="sufficient (dt - L_t dev) / (sup_u t*)"
-            )
         ax.axvline(THESIS_GAMMA, color="0.5", linestyle=":", label="thesis 1e-4")
         ax.set_xscale("log")
         ax.set_xlabel("gamma")
@@ -650,11 +646,14 @@ def format_report(doc: dict[str, Any]) -> str:
     b = doc["bounds"]
     ex = doc.get("bounds_extras", {})
     lines = ["# Section 4.3 experiments: theory against observation", ""]
-    lines += ["## Bounds (first segment)", "", "| constant | value | method |", "|---|---|---|"]
+    lines += ["## Bounds", "", "| constant | value | status | method |", "|---|---|---|---|"]
     for name in _CONTRACT:
         entry = b.get(name) or {}
         method = str(entry.get("method", "")).replace("|", "\\|")  # pipes of norms would split the cell
-        lines.append(f"| {name} | {_g(entry.get('value'), '.4g')} | {method} |")
+        log10 = (entry.get("details") or {}).get("log10_value")
+        value = entry.get("value")
+        text = f"1e{log10:.1f}" if log10 is not None and (value is None or value == 0) else _g(value, ".4g")
+        lines.append(f"| {name} | {text} | {entry.get('status', '-')} | {method} |")
     if ex:
         lines += [
             "",
@@ -662,9 +661,10 @@ def format_report(doc: dict[str, Any]) -> str:
             f"{_g(ex.get('w_max_with_L_f_along_plans'))}; L_H with re-planning "
             f"{_g((ex.get('L_H_replanned') or {}).get('value'))} gives "
             f"{_g(ex.get('w_max_with_L_H_replanned'))}; "
-            f"both give {_g(ex.get('w_max_with_both'))}. A gamma that provably makes J* decrease "
-            f"(keeping the elapsed cycle's cost in the proof of Theorem 2): "
-            f"{_g(ex.get('gamma_sufficient_at_w_0'))} at W = 0.",
+            f"both give {_g(ex.get('w_max_with_both'))}. Theorem 2 on the cost minimised: J* decreases "
+            f"for every gamma when W < {_g((b.get('w_max_decrease') or {}).get('value'))} "
+            f"(L_J = {_g((b.get('L_J') or {}).get('value'))}, L_f certified = "
+            f"{_g((b.get('L_f_certified') or {}).get('value'))}).",
         ]
     st = doc["settings"]
     lines += [

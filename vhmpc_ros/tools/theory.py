@@ -13,23 +13,28 @@ time) when
 The thesis gives neither the constants nor how to obtain them. Here:
 
 - ``L_f``, ``M``: sup of ||df/dx||_2 and of ||f||_2 over an explicit admissible box
-  of states and inputs, by a dense seeded sample, the box's corners and a local
-  maximisation from the best candidates (a lower estimate of the true sup that
-  converges to it as the sample grows).
-- The states for L_H and L_t are where the MPC re-solves: cycle states of a
+  of states and inputs, estimated by a dense seeded sample, the box's corners and a
+  local maximisation (a lower estimate of the sup), and bounded from above
+  (``L_f_certified``, ``M_certified``) by interval arithmetic over a box widened to
+  contain every state the nominal flight and its plans visit (``certified_constants``).
+- The states for L_H, L_t and L_J are where the MPC re-solves: cycle states of a
   nominal (W = 0) closed-loop flight, each re-solved to tol 1e-8 (``converged_samples``).
 - ``L_H`` (Lemma 1): the sensitivity of the position reached at the active target's
   knot to such a state, when the plan's control u*(t) is applied open loop over
   the remaining time: ||S Phi(t_k, t_j)||_2 with Phi the state-transition matrix of
   the variational equation along the model's trajectory and S the position rows;
-  the maximum over the sampled states.
-- ``L_t`` (Lemma 3): the gradient norm of the optimal final time t_f*(x), from
-  finite differences of warm-started re-solves at the same states (one-sided at
-  the tilt bound).
+  the maximum over the sampled states. ``L_H_certified``: Gronwall's exp(L_f T).
+- ``L_t`` (Lemma 3) and ``L_J``: the gradient norms of the optimal final time t_f*(x)
+  and of the optimal cost J*(x), from finite differences of warm-started re-solves
+  at the same states (one-sided at the tilt bound).
 - ``sup_u``: the largest ||u|| over the input box (a vertex: the norm is convex).
 - ``t_max_s``: the largest optimal time-to-go met in all those solves.
-- ``gamma_bound_sufficient``: a condition on gamma that does make J* decrease
-  (the thesis' Theorem 2 bound is necessary for its own sufficient condition).
+- ``cost_change_bound``, ``cost_decrease_disturbance_bound``: Theorem 2 restated on
+  the cost actually minimised, J*(x_k+1) <= J*(x_k) - dt + L_J dev (docs/theory.md);
+  the thesis' gamma bound (``gamma_bound``) is necessary for its own sufficient condition.
+
+Each ``Estimate`` says whether it is ``certified`` (a proven upper bound) or an
+``estimate`` (sampled).
 
 The generic estimators take any dynamics ``f(x, u)`` (a CasADi Function or a numpy
 function of (nx, n) and (nu, n) arrays), so they are tested on systems whose
@@ -51,6 +56,7 @@ from scipy.optimize import minimize
 from vhmpc_ros.core.model import dynamics_casadi
 from vhmpc_ros.core.params import NX, Config, Limits, Mission
 from vhmpc_ros.core.planning import PlanProgress as Progress  # stage(name), step(count)
+from vhmpc_ros.tools.intervals import certified_sup
 
 DEFAULT_SAMPLES = 100_000  # dense sample of the admissible box
 DEFAULT_REFINE = 8  # local maximisations started from the best sampled points
@@ -59,6 +65,9 @@ DEFAULT_SPEED_MAX_MPS = 15.0  # |v_i| of the admissible box (the thesis plan pea
 DEFAULT_RATE_MAX_RADPS = 10.0  # |p|, |q|, |r| of the box (the nominal first-segment flight peaks at 9.1)
 DEFAULT_FD_STEP = 1e-2  # central-difference step of t_f*(x) [SI units of each state]
 VARIATIONAL_STEP_S = 0.005  # RK4 step of the variational equation [s]
+DEFAULT_CERTIFY_SPLITS = {6: 16, 7: 16, 8: 16}  # pieces of phi, theta, psi for the interval bounds
+CERTIFY_MARGIN = 0.02  # the certified box exceeds the visited states by this fraction
+PLAN_DENSE_SAMPLES = 60  # per phase, where the sampled plans are checked between nodes
 
 Dynamics = Any  # ca.Function f(x, u) -> xdot, or a numpy callable on column batches
 
@@ -70,10 +79,21 @@ class Estimate:
     value: float
     method: str
     details: dict[str, Any] = dataclasses.field(default_factory=dict)
+    certified: bool = False  # a proven upper bound (True) or a sampled estimate (False)
+
+    @property
+    def status(self) -> str:
+        """Return "certified" or "estimate"."""
+        return "certified" if self.certified else "estimate"
 
     def to_json(self) -> dict[str, Any]:
-        """Return {"value", "method", "details"} (the bounds.json entry)."""
-        return {"value": _json_float(self.value), "method": self.method, "details": _jsonable(self.details)}
+        """Return {"value", "status", "method", "details"} (the bounds.json entry)."""
+        return {
+            "value": _json_float(self.value),
+            "status": self.status,
+            "method": self.method,
+            "details": _jsonable(self.details),
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,7 +376,63 @@ def sup_input_norm(input_lower: np.ndarray, input_upper: np.ndarray) -> Estimate
         float(np.linalg.norm(far)),
         "exact: ||u||_2 is convex, so its max over the input box is at the vertex max_i |u_i|",
         {"vertex": far.tolist()},
+        certified=True,
     )
+
+
+def certified_constants(
+    f: ca.Function, aset: AdmissibleSet, splits: dict[int, int] | None = None
+) -> tuple[Estimate, Estimate]:
+    """Return certified upper bounds of L_f = sup ||df/dx||_2 and M = sup ||f||_2 over the box.
+
+    Interval arithmetic over the CasADi expressions of f and df/dx (``intervals``) on
+    sub-boxes cut along the attitude angles (the only dimensions that enter f
+    non-linearly besides products with the rates and the thrust); ||df/dx||_2 is
+    bounded by the spectral norm of the entrywise bound of |df/dx| (<= its Frobenius
+    norm). Every state and input of the box is covered, so the values dominate every
+    sample of ``lipschitz_constant`` and ``sup_norm``.
+    """
+    splits = dict(DEFAULT_CERTIFY_SPLITS if splits is None else splits)
+    cb = certified_sup(f, aset.lower, aset.upper, aset.nx, splits)
+    where = f"over {cb.sub_boxes} sub-boxes of the box (pieces per dimension of [x; u]: {cb.splits})"
+    details = {"box": aset.describe(), "sub_boxes": cb.sub_boxes, "splits": cb.splits}
+    l_f = Estimate(
+        cb.sup_jacobian,
+        "certified: interval arithmetic on df/dx, ||df/dx||_2 <= ||B||_2 with B the entrywise bound of "
+        f"|df/dx| {where}",
+        {**details, "frobenius_bound": cb.sup_jacobian_frobenius, "entry_bound": cb.entry_bound.tolist()},
+        certified=True,
+    )
+    m_f = Estimate(
+        cb.sup_f,
+        f"certified: interval arithmetic on f, ||f||_2 <= ||entrywise bound of |f| ||_2 {where}",
+        details,
+        certified=True,
+    )
+    return l_f, m_f
+
+
+def covering_box(aset: AdmissibleSet, states: np.ndarray, margin: float = CERTIFY_MARGIN) -> AdmissibleSet:
+    """Return the box widened (symmetrically, per state) to contain the given states with a margin.
+
+    Positions stay pinned (f does not depend on them); a state dimension is widened
+    to (1 + margin) times the largest |x_i| met when that exceeds the box.
+    """
+    states = np.atleast_2d(np.asarray(states, float))
+    reach = np.max(np.abs(states), axis=0) * (1.0 + margin)
+    upper = aset.state_upper.copy()
+    lower = aset.state_lower.copy()
+    widen = np.arange(aset.nx) >= 3  # not the positions
+    upper = np.where(widen & (reach > upper), reach, upper)
+    lower = np.where(widen & (-reach < lower), -reach, lower)
+    note = aset.note + f"; widened to contain the nominal flights' states (margin {margin:g})"
+    return AdmissibleSet(lower, upper, aset.input_lower, aset.input_upper, note)
+
+
+def box_contains(aset: AdmissibleSet, states: np.ndarray) -> bool:
+    """Return True when every state (row) lies in the box's state bounds (positions ignored)."""
+    states = np.atleast_2d(np.asarray(states, float))[:, 3:]
+    return bool(np.all(states >= aset.state_lower[3:]) and np.all(states <= aset.state_upper[3:]))
 
 
 # ---- Lemma 1: sensitivity of the reached target to the initial state
@@ -592,24 +668,36 @@ def gamma_bound(
     return (lipschitz_t / lipschitz_h * rho_m + lipschitz_t * sup_f * dt_s) / (sup_u * t_max_s)
 
 
-def gamma_bound_sufficient(
-    lipschitz_t: float, deviation: float, sup_u: float, t_max_s: float, dt_s: float
-) -> float:
-    """Return (dt - L_t dev) / (sup||u|| t*_max): gamma below it makes J* decrease.
+def cost_change_bound(lipschitz_j: float, deviation: float, dt_s: float) -> float:
+    """Return -dt + L_J dev, an upper bound of J*(x_k+1) - J*(x_k) (docs/theory.md, Theorem 2').
 
-    The thesis' proof of Theorem 2 bounds J*(t_k+1) - J*(t_k) by (4.11) after dropping
-    the cost of the elapsed cycle, then bounds the needed decrease of t_f* from above
-    with Lemma 3, which turns the sufficient condition into a necessary one. Keeping
-    the elapsed cost (at least dt) and using Lemma 3 in the direction that bounds the
-    growth of t_f* over the nominal, t_f*(x_k+1) - t_f*(x_k) <= L_t ||x_k+1 - x^_k+1||
-    <= L_t dev (the principle of optimality gives t_f*(x^_k+1) = t_f*(x_k)), gives
-
-        J*(t_k+1) - J*(t_k) <= L_t dev + gamma sup||u|| t*_max - dt,
-
-    negative when gamma is below the returned value; dev is the Lemma 2 deviation
-    (rho / L_H at W = W_max). Negative when no gamma >= 0 suffices.
+    J* is the optimal cost actually minimised (gamma ||u|| and the torque term
+    included), L_J its Lipschitz constant, dev = ||x_k+1 - x^_k+1|| the deviation of
+    the measured state from the predicted one. The principle of optimality gives
+    J*(x^_k+1) <= J*(x_k) - int_0^dt L dt <= J*(x_k) - dt (L >= 1), and
+    J*(x_k+1) <= J*(x^_k+1) + L_J dev. Negative: J* decreases.
     """
-    return (dt_s - lipschitz_t * deviation) / (sup_u * t_max_s)
+    return lipschitz_j * deviation - dt_s
+
+
+def cost_decrease_disturbance_bound(lipschitz_f: float, lipschitz_j: float, dt_s: float) -> float:
+    """Return the W below which Lemma 2 keeps L_J dev < dt: J* decreases every cycle.
+
+    dev = (W / L_f)(exp(L_f dt) - 1), so W < dt L_f / (L_J (exp(L_f dt) - 1));
+    dt / (L_J dt) = 1 / L_J in the limit L_f -> 0; inf when L_J = 0.
+    """
+    if lipschitz_j <= 0:
+        return math.inf
+    if lipschitz_f <= 0:
+        return 1.0 / lipschitz_j
+    return dt_s * lipschitz_f / (lipschitz_j * math.expm1(lipschitz_f * dt_s))
+
+
+def log10_disturbance_bound(lipschitz_f: float, log_lipschitz_h: float, rho_m: float, dt_s: float) -> float:
+    """Return log10 W_max of eq. 4.9 with L_H given by its natural log (for L_H = exp(L_f T))."""
+    x = lipschitz_f * dt_s
+    log_expm1 = x + math.log1p(-math.exp(-x)) if x > 0 else -math.inf
+    return (math.log(lipschitz_f) - log_lipschitz_h - log_expm1 + math.log(rho_m)) / math.log(10.0)
 
 
 # ---- the quadrotor: scenarios, samples along the flight, re-solves
@@ -708,6 +796,7 @@ class FlightSamples:
     cycles: int
     flight_time_s: float
     path_extent: dict[str, float]
+    states: np.ndarray | None = None  # (n, 12) every state of the flight (plant steps)
 
 
 def nominal_flight_samples(
@@ -760,7 +849,7 @@ def nominal_flight_samples(
         "rate_max_radps": float(np.max(np.abs(x[:, 9:12]))),
     }
     flight = sim.capture_time_s if sim.captured else float(sim.times_s[-1])
-    return FlightSamples(samples, len(plans), float(flight), extent)
+    return FlightSamples(samples, len(plans), float(flight), extent, np.asarray(x))
 
 
 def converged_samples(planner: PlanSolver, samples: Sequence[PlanSample]) -> tuple[list[PlanSample], int]:
@@ -885,33 +974,75 @@ def compute_bounds(
     _stage(progress, "L_H: open-loop sensitivity at the sampled cycles")
     l_h = reachable_set_lipschitz(f, samples, nu=4, seed=st.seed)
 
-    _stage(progress, "L_t: re-solves around the sampled cycles")
+    _stage(progress, "certified L_f and M (interval arithmetic)")
+    plan_states = np.vstack([s.plan.sample(PLAN_DENSE_SAMPLES)[1] for s in samples])  # predictions only
+    visited = flight.states
+    # Between two recorded steps a state can exceed both by at most about half their difference
+    # (the slope is bounded over a 5 ms step): the box covers that too, then the margin.
+    between = np.max(np.abs(visited), axis=0) + 0.5 * np.max(np.abs(np.diff(visited, axis=0)), axis=0)
+    cert_box = covering_box(aset, np.vstack([visited, between]))
+    l_f_cert, m_cert = certified_constants(f, cert_box)
+    l_f_cert_ocp, m_cert_ocp = certified_constants(f, aset)
+    remaining = max(s.target_time_s - s.time_s for s in samples)
+    log_l_h_cert = l_f_cert.value * remaining  # Gronwall: ||Phi(t_k, t_j)|| <= exp(L_f (t_k - t_j))
+
+    _stage(progress, "L_t and L_J: re-solves around the sampled cycles")
     counter = [0]
 
     def tick() -> None:
         counter[0] += 1
         _step(progress, counter[0])
 
-    l_t, t_max, l_h_replan = _final_time_estimates(planner, samples, st.fd_step, tick)
+    l_t, t_max, l_h_replan, l_j = _final_time_estimates(planner, samples, st.fd_step, tick)
 
     w_max = disturbance_bound(l_f.value, l_h.value, rho, dt)
     gamma_max = gamma_bound(l_t.value, l_h.value, m_f.value, sup_u.value, t_max.value, rho, dt)
     gamma = cfg.mpc.gamma
+    log10_w_cert = log10_disturbance_bound(l_f_cert.value, log_l_h_cert, rho, dt)
+    w_decrease = cost_decrease_disturbance_bound(l_f_cert.value, l_j.value, dt)
     estimates = {
         "L_f": l_f,
+        "L_f_certified": l_f_cert,
         "M": m_f,
+        "M_certified": m_cert,
         "L_H": l_h,
+        "L_H_certified": Estimate(
+            math.exp(log_l_h_cert) if log_l_h_cert < 700 else math.inf,
+            "certified for the open-loop reading of Lemma 1 while the trajectories stay in the certified "
+            "box: "
+            "Gronwall, ||S Phi(t_k, t_j)||_2 <= exp(L_f,certified (t_k - t_j)) with the longest sampled time "
+            "to the active target",
+            {"log10_value": log_l_h_cert / math.log(10.0), "remaining_s": remaining},
+            certified=True,
+        ),
         "L_t": l_t,
+        "L_J": l_j,
         "sup_u": sup_u,
         "t_max_s": t_max,
         "w_max": Estimate(
             w_max,
-            f"Theorem 1 (eq. 4.9): (L_f / L_H) (exp(L_f dt) - 1)^-1 rho with rho = {rho:g} m, dt = {dt:g} s",
+            f"Theorem 1 (eq. 4.9): (L_f / L_H) (exp(L_f dt) - 1)^-1 rho with rho = {rho:g} m, dt = {dt:g} s, "
+            "from the estimates of L_f and L_H",
             {"lemma2_deviation_at_w_max": lemma2_deviation(w_max, l_f.value, dt)},
+        ),
+        "w_max_certified": Estimate(
+            10.0**log10_w_cert,
+            "Theorem 1 (eq. 4.9) with L_f,certified and L_H,certified (W_max falls as either grows, so this "
+            "is a certified lower bound of the admissible W under the theorem's assumptions)",
+            {"log10_value": log10_w_cert},
+            certified=True,
+        ),
+        "w_max_decrease": Estimate(
+            w_decrease,
+            "Theorem 2 on the cost actually minimised (docs/theory.md): J* decreases every cycle when "
+            "L_J (W / L_f)(exp(L_f dt) - 1) < dt, i.e. W < dt L_f / (L_J (exp(L_f dt) - 1)), with "
+            "L_f,certified and the estimate of L_J; any gamma and torque regularisation (they enter via L_J)",
+            {"lipschitz_f": l_f_cert.value, "lipschitz_j": l_j.value},
         ),
         "gamma_max": Estimate(
             gamma_max,
-            f"Theorem 2: (L_t / L_H rho + L_t M dt) / (sup||u|| t*_max) with rho = {rho:g} m, dt = {dt:g} s",
+            f"Theorem 2 as the thesis states it: (L_t / L_H rho + L_t M dt) / (sup||u|| t*_max) with rho = "
+            f"{rho:g} m, dt = {dt:g} s (a necessary, not a sufficient, condition: docs/theory.md)",
             {"gamma_config": gamma, "config_within_bound": bool(gamma <= gamma_max)},
         ),
     }
@@ -919,6 +1050,21 @@ def compute_bounds(
     deviation = rho / l_h.value if l_h.value > 0 else 0.0
     extras = {
         "admissible_set": aset.describe(),
+        "certified_box": cert_box.describe(),
+        "visited_states": {
+            "count": int(visited.shape[0]),
+            "source": "every integration step of the plant (RK4) along the nominal closed-loop flight",
+            "between_steps_abs_max": between.tolist(),
+            "abs_max": np.max(np.abs(visited), axis=0).tolist(),
+            "flight_abs_max": np.max(np.abs(flight.states), axis=0).tolist(),
+            "plans_abs_max": np.max(np.abs(plan_states), axis=0).tolist(),
+            "plans_source": f"{PLAN_DENSE_SAMPLES} points per phase of each sampled plan's polynomials",
+            "plans_inside_certified_box": box_contains(cert_box, plan_states),
+            "inside_admissible_set": box_contains(aset, visited),
+            "inside_certified_box": box_contains(cert_box, visited),
+        },
+        "L_f_certified_on_admissible_set": l_f_cert_ocp.value,
+        "M_certified_on_admissible_set": m_cert_ocp.value,
         "nominal_flight": {
             "flight_time_s": flight.flight_time_s,
             "cycles_solved": flight.cycles,
@@ -935,20 +1081,20 @@ def compute_bounds(
         "w_max_with_L_H_replanned": disturbance_bound(l_f.value, l_h_replan.value, rho, dt),
         "w_max_with_both": disturbance_bound(l_f_plan, l_h_replan.value, rho, dt),
         "w_max_limit_L_f_to_0": rho / (l_h.value * dt) if l_h.value > 0 else None,
-        "gamma_sufficient_at_w_max": gamma_bound_sufficient(
-            l_t.value, deviation, sup_u.value, t_max.value, dt
-        ),
-        "gamma_sufficient_at_w_0": gamma_bound_sufficient(l_t.value, 0.0, sup_u.value, t_max.value, dt),
+        "w_max_decrease_with_L_f_along_plans": cost_decrease_disturbance_bound(l_f_plan, l_j.value, dt),
+        "cost_change_bound_at_w_max": cost_change_bound(l_j.value, deviation, dt),
+        "cost_change_bound_at_w_0": cost_change_bound(l_j.value, 0.0, dt),
     }
     return BoundsResult(estimates, scenario, rho, dt, extras)
 
 
 def _final_time_estimates(
     planner: PlanSolver, samples: Sequence[PlanSample], fd_step: float, tick: Callable[[], None]
-) -> tuple[Estimate, Estimate, Estimate]:
-    """Return (L_t, t*_max, L_H re-planned) from re-solves at and around the sampled states."""
+) -> tuple[Estimate, Estimate, Estimate, Estimate]:
+    """Return (L_t, t*_max, L_H re-planned, L_J) from re-solves at and around the sampled states."""
     final_times: list[float] = []
     grads: list[float] = []
+    cost_grads: list[float] = []
     replan_ratios: list[float] = []
     per_point: list[dict[str, Any]] = []
     failed = one_sided = 0
@@ -963,9 +1109,14 @@ def _final_time_estimates(
         final_times.append(float(np.sum(base_traj.durations_s)))
         t_rem = float(base_traj.durations_s[0])  # time to the active target from x_j
 
-        def final_time(x: np.ndarray, s: PlanSample = s, base: Any = base, t_rem: float = t_rem) -> float:
+        costs: dict[bytes, float] = {}
+
+        def final_time(
+            x: np.ndarray, s: PlanSample = s, base: Any = base, t_rem: float = t_rem, costs: dict = costs
+        ) -> float:
             sol = planner.solve(x, s.target, warm_from=base, t0_s=s.time_s)
             tick()
+            costs[x.tobytes()] = float(sol.cost) if sol.status.usable else math.nan
             if not sol.status.usable:
                 return math.nan
             tr = sol.trajectory
@@ -980,12 +1131,18 @@ def _final_time_estimates(
             return final_times[-1]
 
         est = final_time_lipschitz(final_time, s.state[None, :], fd_step, lower, upper)
+        # The same differences of the optimal cost J*(x), from the same re-solves (no new solve).
+        est_j = final_time_lipschitz(
+            lambda x, c=costs: c[x.tobytes()], s.state[None, :], fd_step, lower, upper
+        )
+        cost_grads.append(est_j.value)
         failed += est.details["failed_coordinates"]
         one_sided += est.details["one_sided_coordinates"]
         grads.append(est.value)
         per_point.append({"time_s": s.time_s, "target": s.target, "t_f_s": final_times[-1],
                           "remaining_s": float(np.sum(base_traj.durations_s)), "gradient_norm": est.value,
-                          "gradient": est.details["gradients"][0]})  # fmt: skip
+                          "gradient": est.details["gradients"][0], "cost_gradient_norm": est_j.value,
+                          "cost_gradient": est_j.details["gradients"][0]})  # fmt: skip
     l_t = Estimate(
         float(np.nanmax(grads)) if grads else math.nan,
         f"max over {len(per_point)} cycle states of the nominal flight of the 2-norm of the finite-"
@@ -1010,7 +1167,13 @@ def _final_time_estimates(
         "time (0 when it arrives no later), divided by the perturbation, over the same re-solves",
         {"evaluations": len(replan_ratios)},
     )
-    return l_t, t_max, l_h_replan
+    l_j = Estimate(
+        float(np.nanmax(cost_grads)) if cost_grads else math.nan,
+        "max over the same cycle states of the 2-norm of the finite-difference gradient of the optimal "
+        "cost J*(x) (the NLP objective: time, gamma ||u|| and the torque term), from the re-solves of L_t",
+        {"median_gradient_norm": float(np.nanmedian(cost_grads)) if cost_grads else None},
+    )
+    return l_t, t_max, l_h_replan, l_j
 
 
 def _lipschitz_along_plans(f: Dynamics, samples: Sequence[PlanSample]) -> float:

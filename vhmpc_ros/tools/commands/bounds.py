@@ -2,8 +2,11 @@
 
 Estimates L_f and M over the admissible box, L_H and L_t along a nominal VH-MPC
 flight of the scenario, sup||u|| and t*_max, then W_max (Theorem 1, eq. 4.9) and
-gamma_max (Theorem 2). Writes ``bounds.json`` (each constant as {value, method,
-details}) and ``bounds.png`` to ``--out``. Exit status: 0 on success, 1 when the
+gamma_max (Theorem 2), with certified upper bounds of L_f, M and L_H and the
+cost-decrease condition of Theorem 2 restated on the cost minimised (L_J). Writes
+``bounds.json`` (each constant as {value, status, method, details}, status
+``certified`` or ``estimate``), ``report.md`` (the figures quoted in docs/theory.md)
+and ``bounds.png`` to ``--out``. Exit status: 0 on success, 1 when the
 nominal flight gives nothing to sample, 2 on bad input.
 """
 
@@ -33,6 +36,9 @@ from vhmpc_ros.tools.plotting import new_figure, save_figure
 
 COMMAND = "bounds"
 CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")
+CERTIFIED = ("L_f_certified", "M_certified", "L_H_certified", "w_max_certified")
+THEOREM_2 = ("L_J", "w_max_decrease")
+REPORTED = CONTRACT[:4] + CERTIFIED[:3] + ("L_J",) + CONTRACT[4:] + CERTIFIED[3:] + THEOREM_2[1:]
 
 
 def positive_float(text: str) -> float:
@@ -129,6 +135,7 @@ def _run(argv: list[str]) -> int:
     doc = result.to_json()
     doc["figures"] = [write_bounds_figure(doc, out / "bounds.png").name]
     path = write_json(out / "bounds.json", doc)
+    (out / "report.md").write_text(report_markdown(doc, " ".join(["vhmpc", COMMAND, *argv_for_report(argv)])))
     print(format_summary(doc, path))
     return 0
 
@@ -169,8 +176,9 @@ def format_summary(doc: dict[str, Any], path: Path) -> str:
     ex = doc["extras"]
     head = f"vhmpc {COMMAND}: scenario {doc['scenario']['name']}"
     lines = [f"{head}, rho = {doc['rho_m']:g} m, dt = {doc['dt_s']:g} s"]
-    for name in CONTRACT:
-        lines.append(f"  {name:9s} = {_fmt(doc[name]['value']):>10s}   {doc[name]['method']}")
+    for name in REPORTED:
+        entry = doc[name]
+        lines.append(f"  {name:15s} = {_value_text(entry):>10s}  {entry['status']:9s}  {entry['method']}")
     flight = ex["nominal_flight"]
     lines += [
         f"  nominal flight {flight['flight_time_s']:.2f} s; path extent "
@@ -178,9 +186,83 @@ def format_summary(doc: dict[str, Any], path: Path) -> str:
         f"  less conservative: L_f along the plans {_fmt(ex['L_f_along_plans'])} -> W_max "
         f"{_fmt(ex['w_max_with_L_f_along_plans'])}; L_H re-planned {_fmt(ex['L_H_replanned']['value'])} "
         f"-> W_max {_fmt(ex['w_max_with_L_H_replanned'])}; both -> {_fmt(ex['w_max_with_both'])}",
-        f"  gamma sufficient for a J* decrease: {_fmt(ex['gamma_sufficient_at_w_0'])} at W = 0, "
-        f"{_fmt(ex['gamma_sufficient_at_w_max'])} at W_max (config gamma {ex['gamma_config']:g})",
+        f"  Theorem 2 on the cost minimised: J* change <= {_fmt(ex['cost_change_bound_at_w_0'])} at W = 0, "
+        f"{_fmt(ex['cost_change_bound_at_w_max'])} at W_max (config gamma {ex['gamma_config']:g})",
+        f"  visited states inside the admissible box: {ex['visited_states']['inside_admissible_set']}, "
+        f"inside the certified box: {ex['visited_states']['inside_certified_box']}",
         f"  wrote {path}",
+    ]
+    return "\n".join(lines)
+
+
+def _value_text(entry: dict[str, Any]) -> str:
+    """Return the value, or 10^x from details.log10_value when it over- or underflows."""
+    log10 = entry.get("details", {}).get("log10_value")
+    value = entry["value"]
+    if log10 is not None and (value is None or value == 0.0 or not math.isfinite(value)):
+        return f"1e{log10:.1f}"
+    return _fmt(value)
+
+
+def argv_for_report(argv: list[str] | None) -> list[str]:
+    """Return the command-line arguments as they reproduce the run (without --out and --quiet)."""
+    out, skip = [], False
+    for arg in list(argv or []):
+        if skip:
+            skip = False
+            continue
+        if arg == "--out":
+            skip = True
+            continue
+        if arg.startswith("--out=") or arg == "--quiet":
+            continue
+        out.append(arg)
+    return out
+
+
+def report_markdown(doc: dict[str, Any], command: str) -> str:
+    """Return report.md: every constant and bound with its status, and the box checks."""
+    ex = doc["extras"]
+    visited = ex["visited_states"]
+    box, cert = ex["admissible_set"], ex["certified_box"]
+    lines = [
+        f"# vhmpc bounds: scenario {doc['scenario']['name']}",
+        "",
+        f"Command: `{command}`; rho = {doc['rho_m']:g} m, dt = {doc['dt_s']:g} s, "
+        f"gamma = {ex['gamma_config']:g}.",
+        "",
+        "| quantity | value | status |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {name} | {_value_text(doc[name])} | {doc[name]['status']} |" for name in REPORTED]
+    rows = (
+        ("L_f certified, admissible box", ex["L_f_certified_on_admissible_set"], "certified"),
+        ("M certified, admissible box", ex["M_certified_on_admissible_set"], "certified"),
+        ("L_f along the flown plans", ex["L_f_along_plans"], "estimate"),
+        ("L_H re-planned", ex["L_H_replanned"]["value"], "estimate"),
+        ("W_max with L_f along the plans", ex["w_max_with_L_f_along_plans"], "estimate"),
+        ("W_max with L_H re-planned", ex["w_max_with_L_H_replanned"], "estimate"),
+        ("W_max with both", ex["w_max_with_both"], "estimate"),
+        ("Theorem 2 W bound, L_f along the plans", ex["w_max_decrease_with_L_f_along_plans"], "estimate"),
+        ("J* change bound at W = 0 (-dt)", ex["cost_change_bound_at_w_0"], "estimate"),
+        ("J* change bound at W_max", ex["cost_change_bound_at_w_max"], "estimate"),
+    )
+    lines += [f"| {name} | {_fmt(value)} | {status} |" for name, value, status in rows]
+    tilt = max(visited["abs_max"][6:8])
+    lines += [
+        "",
+        f"Visited states ({visited['count']}: {visited['source']}): largest |tilt| {tilt:.4g} rad, "
+        f"|v_i| {max(visited['abs_max'][3:6]):.4g} m/s, |rate| {max(visited['abs_max'][9:12]):.4g} rad/s; "
+        f"inside the admissible box (tilt {box['state_upper'][6]:.4g} rad): "
+        f"{visited['inside_admissible_set']}; inside the certified box "
+        f"(tilt {cert['state_upper'][6]:.4g} rad, "
+        f"|v_i| {cert['state_upper'][3]:.4g} m/s, |rate| {cert['state_upper'][9]:.4g} rad/s): "
+        f"{visited['inside_certified_box']}.",
+        "",
+        f"The sampled plans' polynomials ({visited['plans_source']}; predictions, not flown) reach |phi| "
+        f"{visited['plans_abs_max'][6]:.4g}, |theta| {visited['plans_abs_max'][7]:.4g} rad; inside the "
+        f"certified box: {visited['plans_inside_certified_box']}.",
+        "",
     ]
     return "\n".join(lines)
 
