@@ -61,6 +61,9 @@ class DemoOptions:
     config_path: Path | None = None  # None: the package's config/vhmpc.yaml
     timeout_s: float = 120.0  # wall time allowed from the mission's publication to the end
     startup_timeout_s: float = 60.0  # wall time allowed for both nodes to come up
+    # Where the nodes run: None on this host; a vhmpc_ros.tools.netlink.TwoHosts puts the plant
+    # (and this process's watcher) and the planner on two hosts joined by its emulated link.
+    hosts: Any = None
 
 
 # ---- processes
@@ -116,8 +119,10 @@ def adopt_environment(env: dict[str, str]) -> None:
     """Give this process the ROS settings of the children (before its own ``rclpy.init``)."""
     for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR"):
         os.environ[name] = env[name]
-    for name in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS"):
+    for name in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS", "FASTDDS_BUILTIN_TRANSPORTS"):
         os.environ.pop(name, None)
+        if name in env:
+            os.environ[name] = env[name]
 
 
 def node_executable(name: str) -> list[str]:
@@ -201,11 +206,12 @@ class NodeProcess:
 def start_node(
     name: str, options: DemoOptions, cfg: Config, env: dict[str, str], log_dir: Path
 ) -> NodeProcess:
-    """Start one node process in a new session."""
+    """Start one node process in a new session (on its host when ``options.hosts`` places it)."""
     log_path = log_dir / f"{name}.log"
+    prefix = [] if options.hosts is None else options.hosts.exec_prefix(name)
     with open(log_path, "wb") as log:
         popen = subprocess.Popen(
-            [*node_executable(name), *node_arguments(name, options, cfg)],
+            [*prefix, *node_executable(name), *node_arguments(name, options, cfg)],
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -431,10 +437,15 @@ def run_demo(
     lease = lease_domain()
     ros_log_dir = Path(tempfile.mkdtemp(prefix="vhmpc_demo_roslog_"))
     env = child_environment(lease.domain_id, ros_log_dir)
+    if options.hosts is not None:
+        env = options.hosts.environment(env)
     nodes: list[NodeProcess] = []
     watcher: Watcher | None = None
     codes: dict[str, int] = {}
+    on_host = contextlib.ExitStack()  # the watcher joins the plant's host, if there are two
     try:
+        if options.hosts is not None:
+            on_host.enter_context(options.hosts.enter("plant"))
         bound, profile = disturbance_choice(options, cfg)
         mode = "lockstep" if options.lockstep else "realtime"
         say(f"vhmpc demo: {mode} clock, disturbance {profile} W = {bound:g}, ROS_DOMAIN_ID {lease.domain_id}")
@@ -482,6 +493,7 @@ def run_demo(
         codes = {node.name: node.stop() for node in nodes}
         if watcher is not None:
             watcher.close()
+        on_host.close()
         lease.release()
         shutil.rmtree(ros_log_dir, ignore_errors=True)
     return _record(flight, watcher, codes, cfg, mission, options, timed_out, time.perf_counter() - wall_start)

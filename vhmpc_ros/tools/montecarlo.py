@@ -384,16 +384,18 @@ def campaign_summary(records: list[dict[str, Any]], ranges: Ranges) -> dict[str,
         n_ok = sum(1 for r in group if r["success"])
         return {"runs": len(group), "completed": n_ok, "rate": n_ok / len(group) if group else None}
 
-    def by(key: Callable[[dict[str, Any]], Any], values: Any) -> dict[str, Any]:
-        return {str(v): rate([r for r in records if key(r) == v]) for v in values}
+    def by(key: Callable[[dict[str, Any]], Any], values: Any, only_disturbed: bool = False) -> dict[str, Any]:
+        group = [r for r in records if r["draw"]["bound"] > 0 or not only_disturbed]
+        return {str(v): rate([r for r in group if key(r) == v]) for v in values}
 
     return {
         "runs": len(records),
         "completed": len(ok),
         "completion_rate": len(ok) / len(records),
         "by_bound": by(lambda r: r["draw"]["bound"], ranges.bounds),
-        "by_profile": by(lambda r: r["draw"]["profile"], ranges.profiles),
-        "by_components": by(lambda r: r["draw"]["components"], ranges.components),
+        # The profile and components of a W = 0 run change nothing: counted over W > 0 only.
+        "by_profile": by(lambda r: r["draw"]["profile"], ranges.profiles, only_disturbed=True),
+        "by_components": by(lambda r: r["draw"]["components"], ranges.components, only_disturbed=True),
         "failure_kinds": dict(collections.Counter(r["cause_kind"] for r in records if not r["success"])),
         "time_ratio": _stats(ratios),
         "solve_ms": _stats(solve_ms),
@@ -497,10 +499,13 @@ def write_report(campaign: dict[str, Any], figures: list[Path], out: Path) -> Pa
         f"Command: `{campaign['command']}`",
         "",
         f"**{s['completed']} of {s['runs']} runs completed ({100 * s['completion_rate']:.1f} %).** "
-        f"Seed {campaign['seed']}; load average at start {campaign['loadavg_start']}, "
+        f"Seed {campaign['seed']}; load average at start {campaign['loadavg_start']}, at the end "
+        f"{campaign.get('loadavg_end')}, "
         f"wall time {campaign['wall_time_s']:.0f} s.",
         "",
         "Draws: " + ", ".join(f"{k} = {v}" for k, v in ranges.items()),
+        "",
+        "Profiles and components are counted over the runs with W > 0 (with W = 0 they change nothing).",
         "",
         "| group | runs | completed | rate |",
         "|---|---|---|---|",

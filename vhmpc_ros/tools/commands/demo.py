@@ -55,9 +55,65 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="T",
         help="wall time allowed for the flight [s] (default 120)",
     )
+    add_two_host_arguments(p)
     cli_common.add_config_argument(p)
     cli_common.add_out_argument(p, "demo")
     return p
+
+
+def add_two_host_arguments(p: argparse.ArgumentParser) -> None:
+    """Add ``--two-hosts`` and the emulated link's delay, loss and seed."""
+    p.add_argument(
+        "--two-hosts",
+        action="store_true",
+        help="plant and planner in two network namespaces joined by an emulated link (root)",
+    )
+    p.add_argument(
+        "--link-delay-ms", type=cli_common.nonnegative_float, default=0.0, metavar="D",
+        help="one-way delay of the link, each direction [ms] (default 0)",
+    )  # fmt: skip
+    p.add_argument(
+        "--link-loss", type=cli_common.nonnegative_float, default=0.0, metavar="P",
+        help="fraction of frames the link drops, each direction, in [0, 1) (default 0)",
+    )  # fmt: skip
+    p.add_argument(
+        "--link-seed", type=cli_common.int_in_range(0, 2**31 - 1), default=0, help="seed of the link's losses"
+    )
+
+
+def fly(options: Any, cfg: Any, out: Path, args: argparse.Namespace) -> tuple[Any, dict[str, Any] | None]:
+    """Fly the demo, on two hosts when asked (the link is torn down whatever happens); return the record
+    and the link's counts (None on one host)."""
+    import dataclasses
+
+    from vhmpc_ros.tools.demo import run_demo
+
+    if not args.two_hosts:
+        return run_demo(options, cfg, out), None
+    from vhmpc_ros.tools.netlink import LinkSpec, TwoHosts
+
+    spec = LinkSpec(args.link_delay_ms * 1e-3, args.link_loss, args.link_seed)
+    print(
+        f"vhmpc demo: two hosts, link one-way delay {args.link_delay_ms:g} ms, loss "
+        f"{100 * args.link_loss:g} % each way (seed {args.link_seed})"
+    )
+    with TwoHosts(spec) as hosts:
+        try:
+            record = run_demo(dataclasses.replace(options, hosts=hosts), cfg, out)
+        finally:
+            hosts.close()  # the link's final counts
+            link = hosts.stats()
+            print(link_text(link))
+    return record, link
+
+
+def link_text(link: dict[str, Any]) -> str:
+    """Return one line of the link's frame counts."""
+    dirs = "; ".join(
+        f"{name} {c['forwarded']} forwarded, {c['dropped']} dropped"
+        for name, c in link.get("directions", {}).items()
+    )
+    return f"link: {link.get('forwarded', 0)} frames forwarded, {link.get('dropped', 0)} dropped ({dirs})"
 
 
 def _json_safe(value: Any) -> Any:
@@ -97,7 +153,8 @@ def format_summary(summary: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     """Fly the demo described by parsed arguments; return the exit status."""
     from vhmpc_ros.tools import sim_figures
-    from vhmpc_ros.tools.demo import DemoError, DemoOptions, run_demo
+    from vhmpc_ros.tools.demo import DemoError, DemoOptions
+    from vhmpc_ros.tools.netlink import LinkError
 
     cfg = cli_common.load_config_arg(args.config)
     out = cli_common.output_dir(args.out, "demo")
@@ -109,9 +166,13 @@ def run(args: argparse.Namespace) -> int:
         config_path=Path(args.config).resolve() if args.config else None,
         timeout_s=args.timeout_s,
     )
+    if not 0 <= args.link_loss < 1:
+        raise cli_common.CliError(f"--link-loss must be in [0, 1), got {args.link_loss:g}")
+    if (args.link_delay_ms or args.link_loss) and not args.two_hosts:
+        raise cli_common.CliError("--link-delay-ms and --link-loss need --two-hosts")
     try:
-        record = run_demo(options, cfg, out)
-    except DemoError as exc:
+        record, link = fly(options, cfg, out, args)
+    except (DemoError, LinkError) as exc:
         print(f"vhmpc demo: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
@@ -120,6 +181,8 @@ def run(args: argparse.Namespace) -> int:
     summary = record.result.summary()
     summary.update(record.extra)
     summary["success"] = record.success
+    if link is not None:
+        summary["link"] = link
     figures = sim_figures.write_all(record.result, cfg.mpc.waypoint_tolerance_m, out)  # as vhmpc sim's
     summary["figures"] = [f.name for f in figures]
     summary = _json_safe(summary)
