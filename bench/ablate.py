@@ -56,8 +56,7 @@ def fly_variant(overrides: dict[str, Any], max_iter: int, seeds: list[int]) -> l
     flights = [(0.0, 0)] + [(w, s) for w in (1.0, 2.0) for s in seeds]
     out = []
     for bound, seed in flights:
-        ctrl = VhMpc(cfg)
-        ctrl.profile = profile
+        ctrl = VhMpc(cfg, profile=profile)
         dist = disturbance_from_args(cfg, bound, "random" if bound > 0 else "none", "all", seed)
         result = run_closed_loop(cfg, cfg.mission, disturbance=dist, max_time_s=30.0, controller=ctrl)
         summary = result.summary()

@@ -9,7 +9,7 @@
   (``set_initial`` of every state, control and stage duration, rockit's documented
   way) while the stage count stays the same; a new stage count starts cold.
 
-Both plug into ``VhMpc`` through ``solver()``, so the mission bookkeeping, passage
+Both are solver backends (``vhmpc_ros.core.backends``) of ``VhMpc``, so the mission bookkeeping, passage
 detection, commands (with the same tracking feedback) and fallbacks are the
 product's; only the optimisation differs.
 """
@@ -22,6 +22,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from vhmpc_ros.core.backends import SolverBackend, make_backend, register_backend
 from vhmpc_ros.core.controller import VhMpc
 from vhmpc_ros.core.lgl import lgl_diff_matrix, lgl_nodes, lgl_weights
 from vhmpc_ros.core.model import dynamics_casadi, hover_input
@@ -316,53 +317,52 @@ class RockitOcp:
         return plan, samples
 
 
-class NaiveMpc(VhMpc):
-    """VhMpc whose every solve is the naive Opti problem."""
+class NaiveBackend(SolverBackend):
+    """Every solve is the naive Opti problem, built at solve time and cold-started."""
 
-    def solver(self, n_phases: int, terminal: str, warm: bool = True) -> NaiveOcp:
-        """Return the naive problem of this window (built at solve time)."""
-        key = (n_phases, terminal, False)
-        if key not in self._solvers:
-            self._solvers[key] = NaiveOcp(
-                self.cfg.vehicle, self.cfg.limits, self._settings(n_phases, terminal)
+    name = "naive"
+    uses_warm_start = False
+
+    def build(self, cfg: Config, settings: OcpSettings) -> NaiveOcp:
+        """Return the naive problem of this window with IPOPT's default options."""
+        return NaiveOcp(cfg.vehicle, cfg.limits, _default_settings(settings))
+
+
+class RockitBackend(SolverBackend):
+    """rockit's problems, one per stage count and terminal, each warm-started from its own solves."""
+
+    name = "rockit"
+    uses_warm_start = False  # rockit warm-starts itself (set_initial)
+
+    def __init__(self) -> None:
+        self._built: dict[tuple[int, str], RockitOcp] = {}
+
+    def build(self, cfg: Config, settings: OcpSettings) -> RockitOcp:
+        """Return (transcribing once) the rockit problem of this window, cold and warm solves alike."""
+        key = (settings.n_phases, settings.terminal)
+        if key not in self._built:
+            self._built[key] = RockitOcp(
+                cfg.vehicle, cfg.limits, _default_settings(settings), cfg.mpc.gamma, cfg.mpc.nodes_per_phase
             )
-        return self._solvers[key]
-
-    def _settings(self, n_phases: int, terminal: str) -> OcpSettings:
-        return OcpSettings(
-            n_phases=n_phases,
-            nodes_per_phase=self.mpc.nodes_per_phase,
-            terminal=terminal,
-            duration_min_s=self.mpc.phase_duration_min_s,
-            duration_max_s=self.mpc.phase_duration_max_s,
-            torque_regularization=self.mpc.torque_regularization,
-        )
-
-    def _guess(self, t_s: float, ocp: object, x0: np.ndarray) -> Trajectory | None:
-        return None
+        return self._built[key]
 
 
-class RockitMpc(NaiveMpc):
-    """VhMpc whose solves are rockit's, one problem per stage count, built in prepare()."""
+def _default_settings(settings: OcpSettings) -> OcpSettings:
+    """Return the window's structure with the solver settings at their defaults (no tuning)."""
+    return OcpSettings(
+        n_phases=settings.n_phases,
+        nodes_per_phase=settings.nodes_per_phase,
+        terminal=settings.terminal,
+        duration_min_s=settings.duration_min_s,
+        duration_max_s=settings.duration_max_s,
+        torque_regularization=settings.torque_regularization,
+    )
 
-    def solver(self, n_phases: int, terminal: str, warm: bool = True) -> RockitOcp:
-        """Return (building once) the rockit problem of this window."""
-        key = (n_phases, terminal, False)
-        if key not in self._solvers:
-            self._solvers[key] = RockitOcp(
-                self.cfg.vehicle,
-                self.cfg.limits,
-                self._settings(n_phases, terminal),
-                self.mpc.gamma,
-                self.mpc.nodes_per_phase,
-            )
-        return self._solvers[key]
+
+register_backend("naive", NaiveBackend)
+register_backend("rockit", RockitBackend)
 
 
 def make_controller(method: str, cfg: Config) -> VhMpc:
     """Return the controller of a baseline method ('naive' or 'rockit')."""
-    if method == "naive":
-        return NaiveMpc(cfg)
-    if method == "rockit":
-        return RockitMpc(cfg)
-    raise ValueError(f"unknown baseline {method!r}")
+    return VhMpc(cfg, backend=make_backend(method))

@@ -35,7 +35,7 @@ def time_prepare() -> dict[str, float]:
     second.reuse_solvers(first)
     second.prepare()
     reused = time.perf_counter() - start
-    return {"fresh": fresh, "reused": reused, "nlps": float(len(first._solvers))}
+    return {"fresh": fresh, "reused": reused, "nlps": float(len(first.problems))}
 
 
 def time_decay(repeats: int) -> dict[str, float]:

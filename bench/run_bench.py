@@ -74,11 +74,9 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
 
             ctrl = make_controller(method, cfg)
         else:
-            ctrl = VhMpc(cfg)
-            if method == "reference":
-                from vhmpc_ros.core.controller import REFERENCE_PROFILE
+            from vhmpc_ros.core.controller import FAST_PROFILE, REFERENCE_PROFILE
 
-                ctrl.profile = REFERENCE_PROFILE
+            ctrl = VhMpc(cfg, profile=REFERENCE_PROFILE if method == "reference" else FAST_PROFILE)
         disturbance = disturbance_from_args(
             cfg, bound, "random" if bound > 0 else "none", "all", DISTURBANCE_SEED
         )

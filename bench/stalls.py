@@ -37,14 +37,14 @@ def hunt(
             for seed in seeds:
                 ctrl = VhMpc(cfg, cfg.mission)
                 ctrl.prepare()
-                for ocp in ctrl._solvers.values():
+                for ocp in ctrl.problems:
                     ocp.solve = _recording(ocp, found, warm, per_iteration_ms, bound, seed)
                 dist = disturbance_from_args(cfg, bound, "random", "all", seed)
                 run_closed_loop(cfg, cfg.mission, disturbance=dist, max_time_s=30.0, controller=ctrl)
                 if release:
                     # The recording wrappers make reference cycles (NLP -> wrapper -> NLP):
                     # free the flown NLPs here, not inside a solve of the next flight.
-                    for ocp in ctrl._solvers.values():
+                    for ocp in ctrl.problems:
                         ocp.__dict__.pop("solve", None)
                     gc.collect()
     return found, warm[0]

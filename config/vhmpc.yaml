@@ -30,7 +30,7 @@
       waypoint_tolerance_m: 0.5    # rho
       gamma: 1.0e-4                # weight on ||u|| in integral(1 + gamma ||u||) dt
       nodes_per_phase: 8           # N: N+1 LGL nodes per phase (README: why 8)
-      lookahead_phases: 0          # K; 0 = all remaining phases
+      lookahead_phases: 0          # K; 0 = all remaining phases, a sliding window on long missions
       horizon_mode: variable       # variable | fixed
       fixed_horizon_s: 3.0         # T_p of the fixed-horizon MPC (Case A)
       phase_duration_min_s: 0.02
@@ -44,6 +44,7 @@
       # running cost. With gamma = 1e-4 the torques are otherwise nearly singular
       # (chattering arcs) and IPOPT needs 3-10x more iterations (README, Solver).
       torque_regularization: 0.1
+      solver_backend: ipopt        # NLP solver of every cycle (docs/performance.md)
 
 planner:
   ros__parameters:

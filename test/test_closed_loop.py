@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sim_plant import make_disturbance
-from vhmpc_ros.core.controller import CommandSource, Phase, VhMpc, segment_closest_approach
+from vhmpc_ros.core.controller import FAST_PROFILE, CommandSource, Phase, VhMpc, segment_closest_approach
 from vhmpc_ros.core.ocp import OcpSolution, SolveStatus, WaypointOcp
 from vhmpc_ros.core.params import Mission, load_config
 from vhmpc_ros.core.trajectory import Trajectory
@@ -224,11 +224,9 @@ def test_new_mission_replans_from_current_state():
 
 def test_solver_failures_are_counted_by_status():
     cfg = deterministic_config()
-    ctrl = VhMpc(cfg)
     # Three iterations a cycle: the first segment's warm solves stop at the limit.
-    ctrl.profile = dataclasses.replace(
-        ctrl.profile, max_iter=3, early_stop_violation=0.0, rescue_violation=0.0
-    )
+    profile = dataclasses.replace(FAST_PROFILE, max_iter=3, early_stop_violation=0.0, rescue_violation=0.0)
+    ctrl = VhMpc(cfg, profile=profile)
     mission = Mission(np.zeros((0, 3)), np.array([4.0, 0.0, 2.0]))
     summary = run_closed_loop(cfg, mission, max_time_s=1.0, controller=ctrl).summary()
     statuses = summary["solver_failure_statuses"]
@@ -247,8 +245,8 @@ def test_a_flown_controller_is_freed_without_the_cyclic_garbage_collector():
     ctrl = VhMpc(cfg)
     mission = Mission(np.array([[2.0, 0.0, 1.0]]), np.array([3.0, 1.0, 1.0]))
     result = run_closed_loop(cfg, mission, max_time_s=0.5, controller=ctrl)
-    assert result.reports and ctrl._solvers
-    refs = [weakref.ref(ctrl)] + [weakref.ref(ocp) for ocp in ctrl._solvers.values()]
+    assert result.reports and ctrl.problems
+    refs = [weakref.ref(ctrl)] + [weakref.ref(ocp) for ocp in ctrl.problems]
     gc.disable()
     try:
         del ctrl, result

@@ -25,9 +25,7 @@ def _config(**mpc):
 
 
 def _controller(cfg, **profile) -> VhMpc:
-    ctrl = VhMpc(cfg, MISSION)
-    ctrl.profile = dataclasses.replace(FAST_PROFILE, **profile)
-    return ctrl
+    return VhMpc(cfg, MISSION, profile=dataclasses.replace(FAST_PROFILE, **profile))
 
 
 def _knocked(x: np.ndarray) -> np.ndarray:
@@ -55,7 +53,7 @@ def test_the_deviation_decays_along_the_first_phase_instead_of_jumping_at_node_0
     x = _knocked(ctrl.plan.state_at(t))
     ocp = ctrl.solver(*ctrl._window(), warm=True)
     smooth = ctrl._guess(t, ocp, x)
-    ctrl.profile = dataclasses.replace(ctrl.profile, smooth_guess=False)
+    ctrl._profile = dataclasses.replace(ctrl.profile, smooth_guess=False)  # the same NLP, no decay
     pinned = ctrl._guess(t, ocp, x)
     # Both start at the measured state and keep the plan's knots and durations.
     np.testing.assert_array_equal(smooth.states[0, 0], x)
@@ -146,14 +144,13 @@ def test_a_new_mission_reuses_the_built_nlps_when_the_settings_match():
     cfg = _config()
     first = _controller(cfg)
     first.prepare()
-    built = dict(first._solvers)
+    built = first.problems
     other = Mission(np.array([[-3.0, 2.0, 1.0]]), np.array([0.0, 5.0, 3.0]))  # as many phases
-    second = VhMpc(cfg, other)
-    second.profile = first.profile
+    second = VhMpc(cfg, other, profile=first.profile)
     assert second.reuse_solvers(first)
     second.prepare()
-    assert all(second._solvers[key] is ocp for key, ocp in built.items())
+    assert second.problems == built
     assert second.cycle(0.0, np.zeros(12)).source is CommandSource.SOLVED
     # Other settings, other NLPs.
     third = VhMpc(_config(nodes_per_phase=6), other)
-    assert not third.reuse_solvers(first) and third._solvers == {}
+    assert not third.reuse_solvers(first) and third.problems == ()

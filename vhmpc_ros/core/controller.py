@@ -19,23 +19,23 @@ import time
 
 import numpy as np
 
+from vhmpc_ros.core.backends import (
+    MUMPS_OPTIONS,  # noqa: F401 - re-exported (planning, theory)
+    OcpProblem,
+    SolverBackend,
+    make_backend,
+)
 from vhmpc_ros.core.feedback import TrackingFeedback
 from vhmpc_ros.core.model import hover_input
-from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus
 from vhmpc_ros.core.params import NX, Config, Mission
 from vhmpc_ros.core.trajectory import Trajectory
 
-MUMPS_OPTIONS = (
-    # MUMPS' defaults allocate ten times the estimated workspace and rescale the
-    # matrix on every factorisation; both cost more than the factorisation itself
-    # at this size (measured: 4.5 -> 2.2 ms per IPOPT iteration). 5 % extra workspace
-    # made every solve's first factorisation fail and restart with 10 %: start at 10
-    # (measured: -0.7 ms per solve; README, Performance).
-    ("ipopt.mumps_mem_percent", 10),
-    ("ipopt.mumps_permuting_scaling", 0),
-    ("ipopt.mumps_scaling", 0),
-)
-
+# With mpc.lookahead_phases = 0, a mission with more targets left than this is solved
+# in a sliding window of this many phases, ending at the window's last target with
+# WINDOW_TERMINAL (docs/performance.md: how both were chosen).
+WINDOW_PHASES = 50
+WINDOW_TERMINAL = "position"
 
 # What a solve takes beyond IPOPT's own wall-time limit: the iteration running when
 # the limit passes, building the guess and unpacking the plan (README, Performance).
@@ -170,7 +170,7 @@ class Seed:
     trajectory: Trajectory
     first_target: int
     multipliers: tuple[np.ndarray, np.ndarray]
-    ocp: WaypointOcp
+    ocp: OcpProblem
 
 
 def _continuable(sol: OcpSolution) -> bool:
@@ -185,14 +185,24 @@ def _continuable(sol: OcpSolution) -> bool:
 class VhMpc:
     """The variable-horizon (or, for comparison, fixed-horizon) MPC."""
 
-    profile: SolverProfile = FAST_PROFILE  # set on an instance before its first solve to change it
-
-    def __init__(self, cfg: Config, mission: Mission | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        mission: Mission | None = None,
+        *,
+        profile: SolverProfile = FAST_PROFILE,
+        backend: SolverBackend | None = None,
+    ) -> None:
+        """Set up for cfg; ``backend`` None: the one named by ``cfg.mpc.solver_backend``."""
         self.cfg = cfg
         self.mpc = cfg.mpc
+        self._profile = profile
+        self.backend = backend if backend is not None else make_backend(cfg.mpc.solver_backend)
         self.feedback = TrackingFeedback(cfg.vehicle, cfg.limits) if cfg.mpc.tracking_feedback else None
         self._hover_feedback = TrackingFeedback(cfg.vehicle, cfg.limits)
-        self._solvers: dict[tuple[int, str, bool], WaypointOcp] = {}
+        self._solvers: dict[tuple[int, str, bool], OcpProblem] = {}
+        self.window_phases = WINDOW_PHASES
+        self.window_terminal = WINDOW_TERMINAL
         self.mission: Mission | None = None
         self.phase = Phase.IDLE
         self.plan: Trajectory | None = None
@@ -213,6 +223,16 @@ class VhMpc:
         self.capture_time_s: float | None = None
         if mission is not None:
             self.set_mission(mission)
+
+    @property
+    def profile(self) -> SolverProfile:
+        """Return how this controller's NLPs are built and solved (fixed at construction)."""
+        return self._profile
+
+    @property
+    def problems(self) -> tuple[OcpProblem, ...]:
+        """Return the NLPs built so far."""
+        return tuple(self._solvers.values())
 
     # ---- mission
     def set_mission(self, mission: Mission) -> None:
@@ -252,10 +272,11 @@ class VhMpc:
         if self.mpc.horizon_mode == "fixed":
             # The conventional scheme: reach the active target at rest, x(t + T_p) = x_f.
             return 1, "rest"
-        k = remaining if self.mpc.lookahead_phases == 0 else min(self.mpc.lookahead_phases, remaining)
-        return k, "rest" if k == remaining else "position"
+        limit = self.mpc.lookahead_phases if self.mpc.lookahead_phases > 0 else self.window_phases
+        k = min(limit, remaining)
+        return k, "rest" if k == remaining else self.window_terminal
 
-    def solver(self, n_phases: int, terminal: str, warm: bool = True) -> WaypointOcp:
+    def solver(self, n_phases: int, terminal: str, warm: bool = True) -> OcpProblem:
         """Return (building once) the NLP for this window."""
         key = (n_phases, terminal, warm)
         ocp = self._solvers.get(key)
@@ -275,10 +296,6 @@ class VhMpc:
             later = prof.nodes_later_phases
             if later is not None:
                 later = min(later, self.mpc.nodes_per_phase)
-            options = (
-                ("ipopt.acceptable_iter", prof.acceptable_iter),
-                ("ipopt.acceptable_constr_viol_tol", prof.acceptable_constr_viol_tol),
-            )
             settings = OcpSettings(
                 n_phases=n_phases,
                 nodes_per_phase=self.mpc.nodes_per_phase,
@@ -290,12 +307,14 @@ class VhMpc:
                 warm_start=warm,
                 tol=prof.tol if warm else prof.cold_tol,
                 acceptable_tol=prof.acceptable_tol,
+                acceptable_iter=prof.acceptable_iter if warm else 5,
+                acceptable_constr_viol_tol=prof.acceptable_constr_viol_tol if warm else 1e-2,
                 max_iter=prof.max_iter if warm else prof.cold_max_iter,
                 max_wall_time_s=budget,
                 torque_regularization=self.mpc.torque_regularization,
-                extra_options=MUMPS_OPTIONS + (options if warm else prof.cold_options) + prof.extra_options,
+                extra_options=(() if warm else prof.cold_options) + prof.extra_options,
             )
-            ocp = WaypointOcp(self.cfg.vehicle, self.cfg.limits, settings)
+            ocp = self.backend.build(self.cfg, settings)
             self._solvers[key] = ocp
         return ocp
 
@@ -306,9 +325,11 @@ class VhMpc:
         not on the mission (waypoints enter as bounds, gamma as a parameter), so a
         new mission with the same settings needs no new build.
         """
-        mine = (self.cfg.vehicle, self.cfg.limits, self.mpc, self.profile)
-        if (other.cfg.vehicle, other.cfg.limits, other.mpc, other.profile) != mine:
+        mine = (self.cfg.vehicle, self.cfg.limits, self.mpc, self.profile, self.window_phases)
+        theirs = (other.cfg.vehicle, other.cfg.limits, other.mpc, other.profile, other.window_phases)
+        if theirs != mine or type(other.backend) is not type(self.backend):
             return False
+        self.backend = other.backend
         self._solvers = other._solvers
         return True
 
@@ -333,9 +354,10 @@ class VhMpc:
         else:
             final = np.zeros(NX)
             final[0:3] = pos[-1]
+            final[8] = self.mission.final_yaw_rad
         return interior, final
 
-    def _guess(self, t_s: float, ocp: WaypointOcp, x0: np.ndarray) -> Trajectory | None:
+    def _guess(self, t_s: float, ocp: OcpProblem, x0: np.ndarray) -> Trajectory | None:
         """Return the previous plan from the active target on, shifted to t and re-gridded."""
         if self._seed is None:
             return None
@@ -368,7 +390,7 @@ class VhMpc:
         states[0, 0] = x0
         return Trajectory(t_s, durations, states, controls)
 
-    def _extended_plan(self, ocp: WaypointOcp, plan: Trajectory, j: int, k_new: int) -> Trajectory:
+    def _extended_plan(self, ocp: OcpProblem, plan: Trajectory, j: int, k_new: int) -> Trajectory:
         """Return the plan with straight-line phases appended up to the new window's targets.
 
         With a limited look-ahead the window slides on at each passage, so the new
@@ -387,7 +409,7 @@ class VhMpc:
             np.concatenate([plan.controls, extra.controls[have:]]),
         )
 
-    def _warm_multipliers(self, ocp: WaypointOcp) -> tuple[np.ndarray, np.ndarray] | None:
+    def _warm_multipliers(self, ocp: OcpProblem) -> tuple[np.ndarray, np.ndarray] | None:
         """Return the seed's multipliers mapped onto this window's NLP."""
         seed = self._seed
         if seed is None:
@@ -419,7 +441,7 @@ class VhMpc:
         ocp = self.solver(k, terminal, warm=warm)
         interior, final = self._targets(k, terminal)
         start = time.perf_counter()
-        guess = self._guess(t_s, ocp, x) if warm else None
+        guess = self._guess(t_s, ocp, x) if warm and self.backend.uses_warm_start else None
         mult = self._warm_multipliers(ocp) if guess is not None else None
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
         elapsed = time.perf_counter() - start

@@ -32,6 +32,8 @@ from vhmpc_ros.core.params import NU, NX, Limits, VehicleParams
 from vhmpc_ros.core.trajectory import Trajectory
 
 NORM_SMOOTHING = 1e-3  # eps in sqrt(||u||^2 + eps^2); changes ||u|| by < 1e-7 N at hover thrust
+TERMINALS = ("rest", "stop", "position")
+_STOP_STATES = np.array([i for i in range(NX) if i != 8])  # every state but the heading psi
 
 
 class SolveStatus(enum.Enum):
@@ -88,13 +90,17 @@ class OcpSettings:
     n_phases: int
     nodes_per_phase: int = 12  # N of the first phase (of every phase unless nodes_later_phases)
     nodes_later_phases: int | None = None  # N of phases 2..K; None: nodes_per_phase
-    terminal: str = "rest"  # "rest": all 12 final states fixed; "position": position only
+    # "rest": all 12 final states fixed; "stop": at rest at the final position with the
+    # heading free; "position": position only.
+    terminal: str = "rest"
     fixed_duration_s: float | None = None  # one fixed horizon for all phases (fixed-horizon MPC)
     duration_min_s: float = 0.02
     duration_max_s: float = 30.0
     warm_start: bool = False
     tol: float = 1e-8
     acceptable_tol: float = 1e-5
+    acceptable_iter: int = 5  # acceptable iterates in a row that end a solve (1: the first)
+    acceptable_constr_viol_tol: float = 1e-2
     max_iter: int = 3000
     max_wall_time_s: float | None = None  # IPOPT wall-time limit per solve
     torque_regularization: float = 0.0  # weight of (T/2) sum w_i ||tau_i / tau_max||^2
@@ -107,8 +113,8 @@ class OcpSettings:
             raise ValueError(f"nodes_per_phase N must be in [2, 60], got {self.nodes_per_phase}")
         if self.nodes_later_phases is not None and not 2 <= self.nodes_later_phases <= 60:
             raise ValueError(f"nodes_later_phases must be in [2, 60], got {self.nodes_later_phases}")
-        if self.terminal not in ("rest", "position"):
-            raise ValueError(f"terminal must be 'rest' or 'position', got {self.terminal!r}")
+        if self.terminal not in TERMINALS:
+            raise ValueError(f"terminal must be one of {TERMINALS}, got {self.terminal!r}")
         if not 0 < self.duration_min_s < self.duration_max_s:
             raise ValueError("need 0 < duration_min_s < duration_max_s")
 
@@ -191,7 +197,8 @@ class WaypointOcp:
             "ipopt.sb": "yes",
             "ipopt.tol": s.tol,
             "ipopt.acceptable_tol": s.acceptable_tol,
-            "ipopt.acceptable_iter": 5,
+            "ipopt.acceptable_iter": s.acceptable_iter,
+            "ipopt.acceptable_constr_viol_tol": s.acceptable_constr_viol_tol,
             "ipopt.max_iter": s.max_iter,
             "ipopt.fixed_variable_treatment": "make_parameter",
             "ipopt.linear_solver": "mumps",
@@ -240,6 +247,8 @@ class WaypointOcp:
             x_lo[0:3, self._x_start[k]] = x_hi[0:3, self._x_start[k]] = interior_targets[k - 1]
         if s.terminal == "rest":
             x_lo[:, -1] = x_hi[:, -1] = final_state
+        elif s.terminal == "stop":
+            x_lo[_STOP_STATES, -1] = x_hi[_STOP_STATES, -1] = final_state[_STOP_STATES]
         else:
             x_lo[0:3, -1] = x_hi[0:3, -1] = final_state[0:3]
         u_lo, u_hi = lim.input_bounds()
@@ -316,7 +325,7 @@ class WaypointOcp:
             states[k, :, 8] = final_state[8]
         states[0, 0] = x0
         states[-1, -1, 0:3] = final_state[0:3]
-        if s.terminal == "rest":
+        if s.terminal in ("rest", "stop"):
             states[-1, -1] = final_state
         controls = np.tile(hover_input(self.vehicle), (s.n_phases, n + 1, 1))
         return Trajectory(0.0, durations, states, controls)

@@ -35,6 +35,9 @@ NX = 12  # state dimension [px,py,pz, vx,vy,vz, phi,theta,psi, p,q,r]
 NU = 4  # input dimension [Fz, tau_x, tau_y, tau_z]
 
 
+SOLVER_BACKENDS = ("ipopt",)  # the names of vhmpc_ros.core.backends.BACKENDS that ship
+
+
 class ConfigError(ValueError):
     """A configuration value is missing, malformed or out of range."""
 
@@ -235,7 +238,13 @@ class MpcParams:
     waypoint_tolerance_m: float = param(0.5, "waypoint tolerance rho: passage within this", "m", 1e-3, 100.0)
     gamma: float = param(1e-4, "weight gamma of ||u|| in the cost integral(1 + gamma ||u||) dt", "", 0.0, 1e3)
     nodes_per_phase: int = param(8, "LGL polynomial degree N per phase (N+1 nodes)", "", 2, 60)
-    lookahead_phases: int = param(0, "phases (waypoints) planned ahead; 0 = all remaining", "", 0, 50)
+    lookahead_phases: int = param(
+        0,
+        "phases (waypoints) planned ahead; 0 = all remaining, in a sliding window on long missions",
+        "",
+        0,
+        50,
+    )
     horizon_mode: str = param(
         "variable",
         "'variable' (VH-MPC, free phase durations) or 'fixed' (fixed-horizon MPC, Case A)",
@@ -266,6 +275,9 @@ class MpcParams:
         "",
         0.0,
         1e3,
+    )
+    solver_backend: str = param(
+        "ipopt", "NLP solver backend of every cycle (vhmpc_ros.core.backends)", choices=SOLVER_BACKENDS
     )
 
 

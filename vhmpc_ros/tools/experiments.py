@@ -188,8 +188,8 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     start = time.perf_counter()
     stopped = None
     try:
-        ctrl = VhMpc(run_cfg)
-        ctrl.profile = REFERENCE_PROFILE if spec.solver_profile == "reference" else FAST_PROFILE
+        profile = REFERENCE_PROFILE if spec.solver_profile == "reference" else FAST_PROFILE
+        ctrl = VhMpc(run_cfg, profile=profile)
         run_closed_loop(
             run_cfg, spec.mission, max_time_s=spec.max_time_s, progress=on_cycle, controller=ctrl, plant=plant
         )

@@ -825,8 +825,7 @@ def nominal_flight_samples(
         if report.source is CommandSource.SOLVED and ctrl.plan is not None:
             plans.append((report.time_s, report.active_waypoint, ctrl.plan))
 
-    ctrl = VhMpc(nominal_cfg)
-    ctrl.profile = REFERENCE_PROFILE if profile is None else profile
+    ctrl = VhMpc(nominal_cfg, profile=REFERENCE_PROFILE if profile is None else profile)
     sim = run_closed_loop(
         nominal_cfg, scenario.mission, disturbance=None, max_time_s=max_time_s,
         x0=scenario.initial_state, progress=record, controller=ctrl,

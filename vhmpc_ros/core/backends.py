@@ -1,0 +1,103 @@
+"""Solver backends: what builds and solves the NLP of one planning window.
+
+``VhMpc`` owns the mission, the windows, the warm starts and the fallbacks; a
+backend owns only the optimisation. The controller asks its backend for one
+problem per window shape (``OcpSettings``: phase count, terminal, cold or warm,
+tolerances) and calls ``solve`` on it every cycle. A backend is chosen by the
+setting ``mpc.solver_backend`` (a name in ``BACKENDS``) or passed to
+``VhMpc(cfg, backend=...)`` as an instance (the benchmark's baselines do so).
+
+A new solver implements ``SolverBackend.build`` returning an object with the
+``OcpProblem`` methods, and registers a factory with ``register_backend``.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from vhmpc_ros.core.ocp import OcpSettings, OcpSolution, WaypointOcp
+from vhmpc_ros.core.params import Config
+from vhmpc_ros.core.trajectory import Trajectory
+
+MUMPS_OPTIONS = (
+    # MUMPS' defaults allocate ten times the estimated workspace and rescale the
+    # matrix on every factorisation; both cost more than the factorisation itself
+    # at this size (measured: 4.5 -> 2.2 ms per IPOPT iteration). 5 % extra workspace
+    # made every solve's first factorisation fail and restart with 10 %: start at 10
+    # (measured: -0.7 ms per solve; docs/performance.md).
+    ("ipopt.mumps_mem_percent", 10),
+    ("ipopt.mumps_permuting_scaling", 0),
+    ("ipopt.mumps_scaling", 0),
+)
+
+
+class OcpProblem(Protocol):
+    """One built NLP of a window: re-solved from any measured state and targets."""
+
+    settings: OcpSettings
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        interior_targets: np.ndarray,
+        final_state: np.ndarray,
+        gamma: float,
+        guess: Trajectory | None = None,
+        multipliers: tuple[np.ndarray, np.ndarray] | None = None,
+        t0_s: float = 0.0,
+    ) -> OcpSolution:
+        """Solve from x0 through the targets; never raise on a solver failure."""
+
+    def initial_guess(
+        self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
+    ) -> Trajectory:
+        """Return a straight-line guess with this problem's shape."""
+
+    def carry_multipliers(
+        self, source: OcpProblem, lam_g: np.ndarray, lam_x: np.ndarray, first_phase: int
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Return the multipliers of a solve of ``source`` mapped onto this problem (None: cannot)."""
+
+
+class SolverBackend(abc.ABC):
+    """Builds the NLP of a window; ``VhMpc`` caches what it builds per settings."""
+
+    name: str = ""
+    # False: the problems ignore guesses and multipliers, so the controller builds none.
+    uses_warm_start: bool = True
+
+    @abc.abstractmethod
+    def build(self, cfg: Config, settings: OcpSettings) -> OcpProblem:
+        """Return the problem of these settings for this vehicle, its limits and cfg.mpc."""
+
+
+class IpoptBackend(SolverBackend):
+    """The LGL multi-phase NLP (``WaypointOcp``) in CasADi SX, solved by IPOPT with MUMPS."""
+
+    name = "ipopt"
+
+    def build(self, cfg: Config, settings: OcpSettings) -> WaypointOcp:
+        """Return the WaypointOcp of these settings with the tuned MUMPS options first."""
+        tuned = dataclasses.replace(settings, extra_options=MUMPS_OPTIONS + tuple(settings.extra_options))
+        return WaypointOcp(cfg.vehicle, cfg.limits, tuned)
+
+
+BACKENDS: dict[str, Callable[[], SolverBackend]] = {"ipopt": IpoptBackend}
+
+
+def register_backend(name: str, factory: Callable[[], SolverBackend]) -> None:
+    """Make ``factory`` selectable as ``mpc.solver_backend: name``."""
+    BACKENDS[name] = factory
+
+
+def make_backend(name: str) -> SolverBackend:
+    """Return a new backend by its name; raise ValueError naming the known ones."""
+    factory = BACKENDS.get(name)
+    if factory is None:
+        raise ValueError(f"unknown solver backend {name!r}; known: {', '.join(sorted(BACKENDS))}")
+    return factory()
