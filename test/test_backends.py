@@ -82,3 +82,9 @@ def test_the_profile_is_passed_in_and_reaches_the_nlp_settings():
     assert (fast.tol, fast.acceptable_iter) == (FAST_PROFILE.tol, FAST_PROFILE.acceptable_iter)
     with pytest.raises(AttributeError):
         ctrl.profile = FAST_PROFILE  # fixed at construction: NLPs already built keep it
+
+
+def test_every_backend_the_setting_offers_is_registered():
+    from vhmpc_ros.core.params import SOLVER_BACKENDS
+
+    assert set(SOLVER_BACKENDS) <= set(BACKENDS)
