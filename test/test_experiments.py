@@ -77,6 +77,7 @@ def test_bounds_bad_input_is_one_line_and_status_2(capsys: pytest.CaptureFixture
 
 def test_tiny_experiments_write_report_and_json(bounds_dir: Path, tmp_path: Path) -> None:
     argv = ["--bounds", str(bounds_dir / "bounds.json"), "--seeds", "1", "--w-levels", "1x,3"]
+    argv += ["--case-b-variants", "random,adversarial-open-loop"]
     argv += ["--gamma-levels", "1e-4,1x", "--case-c-w", "1x", "--case-a-max-time", "3", "--max-time", "4.5"]
     assert experiments_cmd.main([*argv, "--out", str(tmp_path), "--quiet"]) == 0
     doc = json.loads((tmp_path / "experiments.json").read_text())
@@ -85,10 +86,16 @@ def test_tiny_experiments_write_report_and_json(bounds_dir: Path, tmp_path: Path
     assert set(a) == {"fixed", "variable"}
     assert a["variable"]["first_waypoint_reached"] and not a["fixed"]["first_waypoint_reached"]
     levels = doc["case_b"]["levels"]
-    assert [r["w_over_w_max"] for r in levels][0] == pytest.approx(1.0) and len(levels) == 2
+    assert doc["case_b"]["target"] == "pass-through"
+    assert {r["variant"] for r in levels} == {"random", "adversarial-open-loop"} and len(levels) == 4
     for r in levels:
-        assert {"w", "completion_rate", "infeasibility_rate", "runs"} <= set(r)
-    assert levels[0]["completion_rate"] == 1.0
+        assert {"w", "completion_rate", "infeasibility_rate", "runs", "w_over_w_max_decrease"} <= set(r)
+    at_bound = [r for r in levels if r["w_over_w_max"] == pytest.approx(1.0)]
+    assert len(at_bound) == 2 and all(r["completion_rate"] == 1.0 for r in at_bound)
+    runs = doc["case_b"]["runs"]
+    assert {r["feedback"] for r in runs if r["variant"] == "adversarial-open-loop"} == {False}
+    assert all(r["pass_through"] and r["profile"] in ("random", "adversarial") for r in runs)
+    assert set(doc["case_b"]["observed"]) == {"random", "adversarial-open-loop"}
     c = doc["case_c"]["levels"]
     assert sorted(r["gamma"] for r in c)[0] == pytest.approx(1e-4)
     assert all({"gamma", "completion_rate", "j_decrease_fraction_mean"} <= set(r) for r in c)
@@ -103,6 +110,33 @@ def test_tiny_experiments_write_report_and_json(bounds_dir: Path, tmp_path: Path
 def test_experiments_bad_levels_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert experiments_cmd.main(["--w-levels", "abc"]) == 2
     assert "vhmpc experiments: error:" in capsys.readouterr().err
+
+
+def test_parse_variants() -> None:
+    variants = exp.parse_variants("random, adversarial-open-loop")
+    assert [(v.name, v.profile, v.feedback) for v in variants] == [
+        ("random", "random", True),
+        ("adversarial-open-loop", "adversarial", False),
+    ]
+    for bad in ("", "none", "storm", "random-closed-loop"):
+        with pytest.raises(ValueError):
+            exp.parse_variants(bad)
+
+
+def test_pass_through_run_stops_once_the_first_waypoint_is_passed() -> None:
+    cfg = load_config()
+    mission = exp.case_mission(cfg, "pass-through")
+    np.testing.assert_allclose(mission.waypoints_m, cfg.mission.waypoints_m[:1])
+    np.testing.assert_allclose(mission.final_position_m, cfg.mission.waypoints_m[1])
+    spec = exp.RunSpec("B", "W=0", "variable", mission, 0.0, cfg.mpc.gamma, 0, "none", "all", 6.0,
+                       feedback=False, variant="none-open-loop", pass_through=True)  # fmt: skip
+    out = exp.run_spec(cfg, spec)
+    assert out["success"] and out["first_target_reached"] and out["stopped"] is None
+    assert out["first_target_min_distance_m"] <= cfg.mpc.waypoint_tolerance_m
+    # Stopped at the passage (about 2.5 s), not flown on to the rest point.
+    assert out["flight_time_s"] == pytest.approx(out["first_target_time_s"])
+    assert out["error_times_s"][-1] < out["first_target_time_s"] + 2 * cfg.mpc.cycle_period_s
+    assert not out["feedback"]
 
 
 def test_parse_levels() -> None:

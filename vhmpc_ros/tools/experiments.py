@@ -3,13 +3,17 @@
 - Case A (Fig. 4.2-4.3): the fixed-horizon MPC (one phase of T_p ending at the
   active target at rest) against the VH-MPC on the config's mission; position
   error to the first waypoint against time.
-- Case B (Fig. 4.4-4.5, Theorem 1): the VH-MPC on the first segment (rest at the
-  origin to rest at the first waypoint, a 1-phase problem) under random bounded
+- Case B (Fig. 4.4-4.5, Theorem 1): the VH-MPC flies to the first waypoint, by
+  default the thesis' target (passed through within rho on the way to the second,
+  ``target="pass-through"``; ``"rest"``: the first segment rest-to-rest), under bounded
   disturbances ||w(t)|| <= W for a sweep of W around the computed W_max, K seeds
-  each: completion rate and infeasibility rate (a run with any solver failure)
-  against W; the thesis' pair W = 3.5 and 6 against its bound 4.5 is scaled to
-  ours as (3.5 / 4.5) W_max and (6 / 4.5) W_max.
-- Case C (Fig. 4.6-4.7, Theorem 2): the same segment for a sweep of gamma around
+  each, in several variants: the ``random`` profile, the ``adversarial`` one (the whole
+  budget on the acceleration, against the motion toward the target: the worst case
+  of Lemma 2's bound) and either of them ``-open-loop`` (the plan's input without the
+  tracking feedback, as Lemma 2 assumes). Completion rate and infeasibility rate (a
+  run with any solver failure) against W per variant; the thesis' pair W = 3.5 and 6
+  against its bound 4.5 is scaled to ours as (3.5 / 4.5) W_max and (6 / 4.5) W_max.
+- Case C (Fig. 4.6-4.7, Theorem 2): the same target for a sweep of gamma around
   gamma_max under a fixed W: completion, and whether J* decreases cycle to cycle.
 
 Runs go to a process pool (``max_workers=2``): each worker builds its own
@@ -47,10 +51,50 @@ DEFAULT_W_LEVELS = "0.5x,3.5/4.5x,1x,6/4.5x,2x,0.01,0.1,1,3,6,10,15,20"
 DEFAULT_GAMMA_LEVELS = "1e-4,1e-3,0.01x,0.1x,1x,10x,1000x"
 DEFAULT_CASE_C_W = "3.5/4.5x,3"
 SOLVER_PROFILES = ("reference", "fast")
+TARGETS = ("pass-through", "rest")
+DEFAULT_CASE_B_VARIANTS = "random,adversarial,adversarial-open-loop"
+OPEN_LOOP_SUFFIX = "-open-loop"
+SEEDED_PROFILES = ("random", "constant", "sinusoid", "gust")  # the others draw nothing: one seed suffices
 
 
 class _Diverged(Exception):
     """Raised from the cycle callback to stop a run that has flown away."""
+
+
+class _Reached(Exception):
+    """Raised from the cycle callback when a pass-through run has passed its target."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """A Case B variant: a disturbance profile, with or without the tracking feedback."""
+
+    name: str
+    profile: str
+    feedback: bool
+
+
+def parse_variants(text: str) -> list[Variant]:
+    """Parse "random,adversarial,adversarial-open-loop" (profile names, "-open-loop" without feedback).
+
+    Raises
+    ------
+    ValueError
+        On an empty list or an unknown profile.
+    """
+    from sim_plant.disturbances import PROFILES
+
+    items = [t.strip() for t in str(text).split(",") if t.strip()]
+    if not items:
+        raise ValueError("no Case B variant given")
+    out = []
+    for item in items:
+        open_loop = item.endswith(OPEN_LOOP_SUFFIX)
+        profile = item[: -len(OPEN_LOOP_SUFFIX)] if open_loop else item
+        if profile not in PROFILES or profile == "none":
+            raise ValueError(f"Case B variant {item!r}: profile must be one of {', '.join(PROFILES[1:])}")
+        out.append(Variant(item, profile, not open_loop))
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +144,9 @@ class ExperimentSettings:
     w_levels: str = DEFAULT_W_LEVELS  # Case B
     gamma_levels: str = DEFAULT_GAMMA_LEVELS  # Case C
     case_c_w: str = DEFAULT_CASE_C_W  # disturbance levels of Case C
-    profile: str = "random"  # disturbance profile of Cases B and C
+    profile: str = "random"  # disturbance profile of Case C
+    case_b_variants: str = DEFAULT_CASE_B_VARIANTS  # Case B: profiles, "-open-loop" without feedback
+    target: str = "pass-through"  # Cases B and C: the thesis' pass-through target, or "rest"
     components: str = "all"  # all 12 state derivatives, as the thesis' w in R^n
     max_time_s: float = 8.0  # simulated time of a Case B / C run
     case_a_max_time_s: float = 12.0
@@ -123,6 +169,9 @@ class ExperimentSettings:
             raise ValueError(f"cases must be letters of ABC, got {self.cases!r}")
         for text, what in ((self.w_levels, "W"), (self.gamma_levels, "gamma"), (self.case_c_w, "W")):
             parse_levels(text, what)
+        parse_variants(self.case_b_variants)
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,11 +189,28 @@ class RunSpec:
     components: str
     max_time_s: float
     solver_profile: str = "reference"
+    feedback: bool = True  # the controller's tracking feedback (False: the plan's input open loop)
+    variant: str = ""  # Case B variant name
+    pass_through: bool = False  # done when the first target is passed (the thesis' Case B target)
 
 
 def first_segment_mission(cfg: Config) -> Mission:
     """Return the first segment as a mission: a single rest point at the first waypoint."""
     return theory.first_segment_scenario(cfg).mission
+
+
+def case_mission(cfg: Config, target: str) -> Mission:
+    """Return the mission of Cases B and C: pass-through (the thesis') or rest at the first waypoint."""
+    if target == "pass-through":
+        return theory.pass_through_scenario(cfg).mission
+    return first_segment_mission(cfg)
+
+
+def case_scenario(cfg: Config, target: str) -> theory.Scenario:
+    """Return the bounds scenario matching ``case_mission``."""
+    if target == "pass-through":
+        return theory.pass_through_scenario(cfg)
+    return theory.first_segment_scenario(cfg)
 
 
 # ---- one run (in a worker process)
@@ -155,7 +221,13 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     from vhmpc_ros.core.controller import FAST_PROFILE, REFERENCE_PROFILE, CommandSource, VhMpc
     from vhmpc_ros.tools.simulation import run_closed_loop
 
-    mpc = dataclasses.replace(cfg.mpc, horizon_mode=spec.horizon_mode, gamma=spec.gamma, solve_budget_s=0.0)
+    mpc = dataclasses.replace(
+        cfg.mpc,
+        horizon_mode=spec.horizon_mode,
+        gamma=spec.gamma,
+        solve_budget_s=0.0,
+        tracking_feedback=spec.feedback and cfg.mpc.tracking_feedback,
+    )
     run_cfg = dataclasses.replace(cfg, mpc=mpc)
     settings = dataclasses.replace(
         cfg.plant.disturbance, profile=spec.profile, bound=spec.w, components=spec.components, seed=spec.seed
@@ -184,6 +256,8 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
             costs.append((report.time_s, report.active_waypoint, report.cost if solved else None))
         if np.linalg.norm(plant.state[0:3] - final) > limit:
             raise _Diverged(f"diverged at t = {t:.2f} s")
+        if spec.pass_through and ctrl.records and ctrl.records[0].passed:
+            raise _Reached()
 
     start = time.perf_counter()
     stopped = None
@@ -195,16 +269,24 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         )
     except _Diverged as exc:
         stopped = str(exc)
+    except _Reached:
+        pass
     ctrl = state.get("ctrl")
     records = ctrl.records if ctrl is not None else []
     captured = bool(ctrl is not None and ctrl.done)
-    success = captured and all(r.passed for r in records[:-1]) and stopped is None
+    if spec.pass_through:
+        success = bool(records and records[0].passed) and stopped is None
+    else:
+        success = captured and all(r.passed for r in records[:-1]) and stopped is None
     infeasible = sum(1 for r in reports if r.status is not None and r.status.value == "infeasible")
     first_rec = records[0] if records else None
     decrease = cost_decrease(costs)
     return {
         "case": spec.case,
         "label": spec.label,
+        "variant": spec.variant,
+        "feedback": spec.feedback,
+        "pass_through": spec.pass_through,
         "horizon_mode": spec.horizon_mode,
         "w": spec.w,
         "gamma": spec.gamma,
@@ -216,7 +298,13 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         "first_target_reached": bool(first_rec is not None and first_rec.passed),
         "first_target_time_s": None if first_rec is None or first_rec.time_s is None else first_rec.time_s,
         "first_target_min_distance_m": _finite(first_rec.min_distance_m) if first_rec is not None else None,
-        "flight_time_s": ctrl.capture_time_s if captured else float(times[-1]),
+        "flight_time_s": (
+            first_rec.time_s
+            if spec.pass_through and first_rec is not None and first_rec.passed
+            else ctrl.capture_time_s
+            if captured
+            else float(times[-1])
+        ),
         "cycles": len(reports),
         "solver_failures": int(ctrl.solver_failures) if ctrl is not None else 0,
         "infeasible_reports": int(infeasible),
@@ -306,13 +394,15 @@ def case_a_specs(cfg: Config, st: ExperimentSettings) -> list[RunSpec]:
 
 
 def case_b_specs(cfg: Config, w_values: Sequence[float], st: ExperimentSettings) -> list[RunSpec]:
-    """Return the Case B runs: every W level times every seed, first segment, config gamma."""
-    mission = first_segment_mission(cfg)
+    """Return the Case B runs: every variant, W level and seed (one seed for unseeded profiles)."""
+    mission = case_mission(cfg, st.target)
+    passing = st.target == "pass-through"
     return [
-        RunSpec("B", f"W={w:.4g}", "variable", mission, w, cfg.mpc.gamma, seed, st.profile, st.components,
-                st.max_time_s, st.solver_profile)
+        RunSpec("B", f"{v.name} W={w:.4g}", "variable", mission, w, cfg.mpc.gamma, seed, v.profile,
+                st.components, st.max_time_s, st.solver_profile, v.feedback, v.name, passing)
+        for v in parse_variants(st.case_b_variants)
         for w in w_values
-        for seed in range(st.seeds)
+        for seed in range(st.seeds if v.profile in SEEDED_PROFILES else 1)
     ]  # fmt: skip
 
 
@@ -320,10 +410,10 @@ def case_c_specs(
     cfg: Config, gamma_values: Sequence[float], w_values: Sequence[float], st: ExperimentSettings
 ) -> list[RunSpec]:
     """Return the Case C runs: every gamma level at every Case C disturbance, times every seed."""
-    mission = first_segment_mission(cfg)
+    mission = case_mission(cfg, st.target)
     return [
         RunSpec("C", f"gamma={g:.4g} W={w:.4g}", "variable", mission, w, g, seed, st.profile, st.components,
-                st.max_time_s, st.solver_profile)
+                st.max_time_s, st.solver_profile, True, st.profile, st.target == "pass-through")
         for w in w_values
         for g in gamma_values
         for seed in range(st.seeds)
@@ -382,9 +472,12 @@ class ExperimentsResult:
     def to_json(self) -> dict[str, Any]:
         """Return the experiments.json document."""
         w_max, g_max = self.bound("w_max"), self.bound("gamma_max")
-        b_rows = summarize(self.case_b, ["w"])
+        b_rows = summarize(self.case_b, ["variant", "w"])
+        w_dec = (self.bounds.get("w_max_decrease") or {}).get("value")
         for row in b_rows:
             row["w_over_w_max"] = row["w"] / w_max if w_max > 0 else None
+            row["w_over_w_max_decrease"] = row["w"] / w_dec if w_dec else None
+        variants = list(dict.fromkeys(r["variant"] for r in self.case_b))
         c_rows = summarize(self.case_c, ["w", "gamma"])
         for row in c_rows:
             row["gamma_over_gamma_max"] = row["gamma"] / g_max if g_max > 0 else None
@@ -398,8 +491,13 @@ class ExperimentsResult:
                 "case_b": {
                     "w_max": w_max,
                     "thesis_pair_scaled": pair,
+                    "target": self.settings.target,
+                    "variants": variants,
                     "levels": b_rows,
-                    "observed": observed_thresholds(b_rows, "w"),
+                    "observed": {
+                        v: observed_thresholds([r for r in b_rows if r["variant"] == v], "w")
+                        for v in variants
+                    },  # fmt: skip
                     "runs": self.case_b,
                 },
                 "case_c": {
@@ -463,7 +561,7 @@ def run_experiments(
     """
     start = time.perf_counter()
     if bounds is None:
-        scenario = theory.first_segment_scenario(cfg)
+        scenario = case_scenario(cfg, settings.target)
         sampling = bounds_settings if bounds_settings is not None else theory.BoundsSettings()
         bounds = theory.compute_bounds(cfg, scenario, settings=sampling, progress=progress).to_json()
     for name in ("w_max", "gamma_max"):
@@ -505,9 +603,16 @@ def run_experiments(
 # ---- figures and report.md
 
 
-def write_report(result: ExperimentsResult, out_dir: Path) -> tuple[Path, dict[str, Any]]:
-    """Write the figures and report.md to out_dir; return (report path, experiments.json document)."""
+def write_report(
+    result: ExperimentsResult, out_dir: Path, command: str | None = None
+) -> tuple[Path, dict[str, Any]]:
+    """Write the figures and report.md to out_dir; return (report path, experiments.json document).
+
+    ``command`` is the command line that reproduces the run, printed at the top of the report.
+    """
     doc = result.to_json()
+    if command is not None:
+        doc["command"] = command
     figures: list[str] = []
     if result.case_a:
         figures.append(_figure_case_a(result, out_dir / "case_a_error.png").name)
@@ -547,11 +652,13 @@ def _figure_case_a(result: ExperimentsResult, path: Path) -> Path:
 def _figure_rates(rows: list[dict[str, Any]], key: str, result: ExperimentsResult, path: Path) -> Path:
     fig = new_figure(8.0, 4.5)
     ax = fig.subplots()
-    xs = [max(r[key], 1e-12) for r in rows]
-    ax.plot(xs, [r["completion_rate"] for r in rows], "o-", label="completion rate")
-    ax.plot(xs, [r["infeasibility_rate"] for r in rows], "s--", label="runs with a solver failure")
-    far = [r.get("infeasibility_rate_away_from_target", 0.0) for r in rows]
-    ax.plot(xs, far, "^:", label="... with one beyond 2 rho of the target")
+    for i, variant in enumerate(dict.fromkeys(r.get("variant", "") for r in rows)):
+        sub = [r for r in rows if r.get("variant", "") == variant]
+        xs = [max(r[key], 1e-12) for r in sub]
+        color = f"C{i % 10}"
+        ax.plot(xs, [r["completion_rate"] for r in sub], "o-", color=color, label=f"{variant}: completion")
+        ax.plot(xs, [r["infeasibility_rate"] for r in sub], "s:", color=color, alpha=0.6,
+                label=f"{variant}: runs with a solver failure")  # fmt: skip
     w_max = result.bound("w_max")
     ax.axvline(w_max, color="tab:red", label=f"Theorem 1 bound W_max = {w_max:.3g}")
     for w, name in zip(THESIS_W_PAIR, ("3.5", "6")):
@@ -561,7 +668,7 @@ def _figure_rates(rows: list[dict[str, Any]], key: str, result: ExperimentsResul
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("disturbance bound W = max ||w(t)||_2")
     ax.set_ylabel("rate over seeds")
-    ax.set_title(f"Case B: VH-MPC on the first segment, {result.settings.seeds} seeds per level")
+    ax.set_title(f"Case B: VH-MPC to the first waypoint ({result.settings.target}), per variant")
     ax.legend(loc="lower left", fontsize=8)
     return save_figure(fig, path)
 
@@ -569,7 +676,8 @@ def _figure_rates(rows: list[dict[str, Any]], key: str, result: ExperimentsResul
 def _figure_traces(runs: list[dict[str, Any]], key: str, result: ExperimentsResult, path: Path) -> Path:
     fig = new_figure(8.0, 4.5)
     ax = fig.subplots()
-    seed0 = [r for r in runs if r["seed"] == 0]
+    first_variant = runs[0].get("variant", "") if runs else ""
+    seed0 = [r for r in runs if r["seed"] == 0 and r.get("variant", "") == first_variant]
     cmap = _colormap(len(seed0))
     for i, r in enumerate(sorted(seed0, key=lambda r: r[key])):
         style = "-" if r["success"] else "--"
@@ -580,7 +688,7 @@ def _figure_traces(runs: list[dict[str, Any]], key: str, result: ExperimentsResu
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("distance to the target [m]")
-    ax.set_title("Case B: position error, seed 0 (dashed: not completed)")
+    ax.set_title(f"Case B: position error, {first_variant}, seed 0 (dashed: not completed)")
     ax.legend(fontsize=7, ncol=2)
     return save_figure(fig, path)
 
@@ -646,6 +754,8 @@ def format_report(doc: dict[str, Any]) -> str:
     b = doc["bounds"]
     ex = doc.get("bounds_extras", {})
     lines = ["# Section 4.3 experiments: theory against observation", ""]
+    if doc.get("command"):
+        lines += [f"Command: `{doc['command']}`", ""]
     lines += ["## Bounds", "", "| constant | value | status | method |", "|---|---|---|---|"]
     for name in _CONTRACT:
         entry = b.get(name) or {}
@@ -702,11 +812,17 @@ def _report_case_b(doc: dict[str, Any]) -> list[str]:
     if not cb["levels"]:
         return []
     lines = ["", "## Case B: disturbance sweep (Theorem 1)", ""]
-    lines += ["| W | W / W_max | runs | completion | with solver failure | ... beyond 2 rho of the target | "
-              "with 'infeasible' | flight [s] |"]  # fmt: skip
-    lines += ["|---|---|---|---|---|---|---|---|"]
+    lines += [
+        f"Target: {cb.get('target', 'rest')}; variants: {', '.join(cb.get('variants', []))} "
+        "(`-open-loop`: no tracking feedback; `adversarial`: the whole budget against the motion).",
+        "",
+    ]
+    lines += ["| variant | W | W / W_max | runs | completion | with solver failure | ... beyond 2 rho of the "
+              "target | with 'infeasible' | flight [s] |"]  # fmt: skip
+    lines += ["|---|---|---|---|---|---|---|---|---|"]
     for r in cb["levels"]:
-        cells = [_g(r["w"], ".4g"), _g(r["w_over_w_max"], ".4g"), r["runs"], _g(r["completion_rate"])]
+        cells = [r.get("variant", ""), _g(r["w"], ".4g"), _g(r["w_over_w_max"], ".4g"), r["runs"]]
+        cells += [_g(r["completion_rate"])]
         cells += [_g(r["infeasibility_rate"]), _g(r["infeasibility_rate_away_from_target"])]
         cells += [_g(r["infeasible_report_rate"]), _g(r["flight_time_mean_s"])]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
@@ -743,18 +859,23 @@ def _report_comparison(doc: dict[str, Any]) -> list[str]:
         )
     cb = doc["case_b"]
     if cb["levels"]:
-        obs = cb["observed"]
-        lines.append(
-            f"| Case B: completion guaranteed for W <= W_max | W_max = {_g(cb['w_max'], '.3g')} | "
-            f"all runs completed up to W = {_g(obs['largest_w_all_completed_below_first_failure'])}; first "
-            f"failed run at W = {_g(obs['smallest_w_with_a_failed_run'])}; first solver failure at W = "
-            f"{_g(obs['smallest_w_with_a_solver_failure'])} (beyond 2 rho of the target: W = "
-            f"{_g(obs['smallest_w_with_a_solver_failure_away_from_target'])}) |"
-        )
+        for variant, obs in cb["observed"].items():
+            broke = obs["smallest_w_with_a_failed_run"]
+            ratio = f" = {broke / cb['w_max']:.3g} W_max" if broke is not None and cb["w_max"] > 0 else ""
+            lines.append(
+                f"| Case B ({variant}): completion guaranteed for W <= W_max | "
+                f"W_max = {_g(cb['w_max'], '.3g')} | all runs completed up to W = "
+                f"{_g(obs['largest_w_all_completed_below_first_failure'])}; "
+                f"first failed run at W = {_g(broke)}{ratio}; first solver failure at W = "
+                f"{_g(obs['smallest_w_with_a_solver_failure'])} (beyond 2 rho of the target: W = "
+                f"{_g(obs['smallest_w_with_a_solver_failure_away_from_target'])}) |"
+            )
         pair = cb["thesis_pair_scaled"]
         cells = []
+        first = cb["levels"][0].get("variant")
         for w, name in zip(pair, ("3.5/4.5", "6/4.5")):
-            r = next((r for r in cb["levels"] if math.isclose(r["w"], w, rel_tol=1e-9)), None)
+            same = [r for r in cb["levels"] if r.get("variant") == first]
+            r = next((r for r in same if math.isclose(r["w"], w, rel_tol=1e-9)), None)
             cells.append(
                 f"{name} W_max = {w:.3g}: " + (f"completion {_g(r['completion_rate'])}" if r else "not run")
             )

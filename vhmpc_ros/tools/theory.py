@@ -734,7 +734,26 @@ def mission_scenario(cfg: Config) -> Scenario:
     return Scenario("mission", cfg.mission, np.zeros(NX))
 
 
-SCENARIOS = {"mission": mission_scenario, "first-segment": first_segment_scenario}
+def pass_through_scenario(cfg: Config) -> Scenario:
+    """Return the thesis' Case B target: through the first waypoint (not at rest) on to the second.
+
+    A 2-phase problem from rest at the origin: the first waypoint is passed within rho
+    at whatever velocity the plan has there (a non-invariant target), the second (or
+    the final point when there is only one waypoint) is the rest point after it.
+    """
+    wps = cfg.mission.waypoints_m
+    if wps.shape[0] == 0:
+        return first_segment_scenario(cfg)
+    after = wps[1] if wps.shape[0] > 1 else cfg.mission.final_position_m
+    mission = Mission(wps[:1].copy(), np.asarray(after, float), cfg.mission.final_yaw_rad)
+    return Scenario("pass-through", mission, np.zeros(NX))
+
+
+SCENARIOS = {
+    "mission": mission_scenario,
+    "first-segment": first_segment_scenario,
+    "pass-through": pass_through_scenario,
+}
 
 
 class PlanSolver:

@@ -1,8 +1,9 @@
 """``vhmpc experiments``: the comparative experiments of thesis Section 4.3 with our model.
 
-Computes the Theorem 1-2 bounds of the first segment (or reads ``--bounds``),
+Computes the Theorem 1-2 bounds of the Case B/C target (or reads ``--bounds``),
 then runs Case A (fixed against variable horizon), Case B (a sweep of W around
-W_max) and Case C (a sweep of gamma around gamma_max) on two worker processes.
+W_max per variant: random, adversarial, open loop) and Case C (a sweep of gamma
+around gamma_max) on two worker processes.
 Writes ``report.md`` with its PNG figures, ``experiments.json`` and the
 ``bounds.json`` used to ``--out``. Exit status: 0 when the study ran, 2 on bad input.
 """
@@ -28,7 +29,12 @@ from vhmpc_ros.tools.cli_common import (
     run_command,
     write_json,
 )
-from vhmpc_ros.tools.commands.bounds import add_sampling_arguments, positive_float, settings_from_args
+from vhmpc_ros.tools.commands.bounds import (
+    add_sampling_arguments,
+    argv_for_report,
+    positive_float,
+    settings_from_args,
+)
 
 COMMAND = "experiments"
 
@@ -44,7 +50,14 @@ def build_parser() -> argparse.ArgumentParser:
         ("--w-levels", str, d.w_levels, "LIST", "Case B disturbance bounds W; '2x' is 2 W_max"),
         ("--gamma-levels", str, d.gamma_levels, "LIST", "Case C gamma values; '2x' is 2 gamma_max"),
         ("--case-c-w", str, d.case_c_w, "LIST", "Case C disturbance bounds"),
-        ("--profile", str, d.profile, "NAME", "disturbance profile of Cases B and C"),
+        ("--profile", str, d.profile, "NAME", "disturbance profile of Case C"),
+        (
+            "--case-b-variants",
+            str,
+            d.case_b_variants,
+            "LIST",
+            "Case B variants: profiles, with -open-loop for no tracking feedback",
+        ),  # fmt: skip
         ("--max-time", positive_float, d.max_time_s, "S", "flight limit of a Case B/C run [s]"),
         ("--case-a-max-time", positive_float, d.case_a_max_time_s, "S", "flight limit of Case A [s]"),
         ("--cases", str, d.cases, "LETTERS", "which cases to run, e.g. AB"),
@@ -55,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
             flag, type=kind, default=default, metavar=metavar, help=f"{text} (default {default})"
         )
     parser.add_argument("--components", default=d.components, choices=("all", "translational"))
+    parser.add_argument(
+        "--target",
+        choices=exp.TARGETS,
+        default=d.target,
+        help="Cases B and C: through the first waypoint to the second (the thesis'), or rest at the first "
+        f"(default {d.target})",
+    )
     parser.add_argument(
         "--solver-profile",
         choices=exp.SOLVER_PROFILES,
@@ -89,6 +109,8 @@ def _run(argv: list[str]) -> int:
         gamma_levels=args.gamma_levels,
         case_c_w=args.case_c_w,
         profile=args.profile,
+        case_b_variants=args.case_b_variants,
+        target=args.target,
         components=args.components,
         max_time_s=args.max_time,
         case_a_max_time_s=args.case_a_max_time,
@@ -103,7 +125,7 @@ def _run(argv: list[str]) -> int:
     bounds = _read_bounds(Path(args.bounds)) if args.bounds else None
     out = output_dir(args.out, COMMAND)
     if bounds is None:
-        scenario = theory.first_segment_scenario(cfg)
+        scenario = exp.case_scenario(cfg, args.target)
         with ProgressDisplay(f"vhmpc {COMMAND}", enabled=not args.quiet, every=25) as progress:
             bounds = theory.compute_bounds(
                 cfg, scenario, settings=settings_from_args(args), progress=progress
@@ -113,7 +135,8 @@ def _run(argv: list[str]) -> int:
     with ProgressDisplay(f"vhmpc {COMMAND}", enabled=not args.quiet, every=5) as progress:
         result = exp.run_experiments(cfg, settings, bounds, progress=progress)
         progress.stage("figures and report")
-        report, doc = exp.write_report(result, out)
+        command = " ".join(["vhmpc", COMMAND, *argv_for_report(argv)])
+        report, doc = exp.write_report(result, out, command)
     path = write_json(out / "experiments.json", doc)
     print(f"vhmpc {COMMAND}: {report}, {path} ({doc['wall_time_s']:.0f} s)")
     for line in exp._report_comparison(doc)[4:]:
