@@ -7,6 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
+from oracle import (
+    assert_commands_within_bounds,
+    assert_flown_within_tilt,
+    audit_plans,
+    judge,
+)
 from sim_plant import make_disturbance
 from vhmpc_ros.core.controller import FAST_PROFILE, CommandSource, Phase, VhMpc, segment_closest_approach
 from vhmpc_ros.core.ocp import OcpSolution, SolveStatus, WaypointOcp
@@ -17,6 +23,13 @@ from vhmpc_ros.tools.simulation import run_closed_loop
 # An admissible disturbance for our parameters: the thesis mission succeeded for
 # every seed tried at this level (README, "Closed loop"), all 12 components.
 ADMISSIBLE_W = 1.0
+CFG = load_config()
+RHO_M = CFG.mpc.waypoint_tolerance_m
+DURATIONS_S = (CFG.mpc.phase_duration_min_s, CFG.mpc.phase_duration_max_s)
+# The thesis mission flies at the tilt bound; the bound holds at the plan's nodes, and
+# the flown attitude overshoots it between them: measured 1.2249 rad (+0.025) on the
+# nominal flight. Margin: twice that.
+NOMINAL_TILT_MARGIN_RAD = 0.05
 
 
 def deterministic_config(**mpc):
@@ -25,37 +38,98 @@ def deterministic_config(**mpc):
     return dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0, **mpc))
 
 
-@pytest.fixture(scope="module")
-def nominal_run():
+@pytest.fixture(autouse=True)
+def _every_plan_within_bounds():
+    """Hold every plan any test here produces to the bounds at its nodes.
+
+    A test that replaces the solver with a fake sees its fake, not this check.
+    """
+    with audit_plans(CFG.limits, DURATIONS_S) as audit:
+        yield audit
+
+
+def _audited_flight(disturbance):
+    """Fly the thesis mission with every plan checked against the bounds at its nodes."""
     cfg = deterministic_config()
-    return run_closed_loop(cfg, cfg.mission, make_disturbance("none", 0.0), max_time_s=20.0)
+    with audit_plans(cfg.limits, DURATIONS_S) as audit:
+        result = run_closed_loop(cfg, cfg.mission, disturbance, max_time_s=20.0)
+    verdict = judge(result.times_s, result.states, cfg.mission, RHO_M, cfg.mpc.capture_speed_mps)
+    return result, audit, verdict
 
 
 @pytest.fixture(scope="module")
-def disturbed_run():
-    cfg = deterministic_config()
-    w = make_disturbance("random", ADMISSIBLE_W, "all", seed=1, resample_period_s=0.5)
-    return run_closed_loop(cfg, cfg.mission, w, max_time_s=20.0)
+def nominal_flight():
+    return _audited_flight(make_disturbance("none", 0.0))
 
 
-def test_thesis_mission_succeeds_without_disturbance(nominal_run):
-    s = nominal_run.summary()
+@pytest.fixture(scope="module")
+def nominal_run(nominal_flight):
+    return nominal_flight[0]
+
+
+@pytest.fixture(scope="module")
+def disturbed_flight():
+    return _audited_flight(make_disturbance("random", ADMISSIBLE_W, "all", seed=1, resample_period_s=0.5))
+
+
+@pytest.fixture(scope="module")
+def disturbed_run(disturbed_flight):
+    return disturbed_flight[0]
+
+
+def test_thesis_mission_succeeds_without_disturbance(nominal_flight):
+    result, audit, verdict = nominal_flight
+    s = result.summary()
     assert s["success"], s
-    rho = load_config().mpc.waypoint_tolerance_m
-    assert all(w["passed"] and w["min_distance_m"] <= rho for w in s["waypoints"])
-    times = [w["time_s"] for w in s["waypoints"]]
-    assert times == sorted(times)
-    assert s["final_error_m"] <= rho and s["final_speed_mps"] <= 0.5
-    # Offline optimum of the same OCP is 9.93 s at N=8; passing within rho is a bit quicker.
-    assert 8.5 < s["flight_time_s"] < 11.0
+    # The oracle's reading of the plant's path, not the controller's own.
+    assert verdict.success, verdict
+    # Measured closest approaches 0.1 / 5.4 / 1.7 / 0.6 mm: the plan goes through each
+    # waypoint and the flight follows it; 5 cm is ten times the worst.
+    assert max(verdict.closest_m) < 0.05, verdict.closest_m
+    # The oracle's capture is the controller's (both the first sample near and slow).
+    assert verdict.capture_time_s == pytest.approx(s["flight_time_s"], abs=1e-9)
+    entries = [p.entry_time_s for p in verdict.passages]
+    assert entries == sorted(entries)
+    assert s["final_error_m"] <= RHO_M and s["final_speed_mps"] <= CFG.mpc.capture_speed_mps
+    # Measured 9.895 s (the offline optimum of the same OCP is 9.93 s at N = 8; passing
+    # within rho is a bit quicker); 3 % either side.
+    assert 9.6 < s["flight_time_s"] < 10.2
     assert s["max_disturbance_norm"] == 0.0
+    assert s["fallbacks"] == 0  # measured: none
 
 
-def test_thesis_mission_succeeds_under_admissible_random_disturbance(disturbed_run):
-    s = disturbed_run.summary()
+def test_every_plan_and_the_flight_respect_the_bounds_without_disturbance(nominal_flight):
+    result, audit, _ = nominal_flight
+    assert audit.checked >= 90  # measured 99 solves, each plan checked at every node
+    assert audit.max_tilt_rad > CFG.limits.tilt_max_rad - 0.01  # the bound is active: it is tested
+    assert_commands_within_bounds(result.commands, CFG.limits)
+    assert_flown_within_tilt(result.states, CFG.limits, NOMINAL_TILT_MARGIN_RAD)
+
+
+def test_thesis_mission_succeeds_under_admissible_random_disturbance(disturbed_flight):
+    result, audit, verdict = disturbed_flight
+    s = result.summary()
     assert s["success"], s
+    assert verdict.success, verdict
+    # Measured closest approaches 1.5 / 7.4 / 13.2 / 2.0 cm.
+    assert max(verdict.closest_m) < 0.3, verdict.closest_m
+    # Measured 11.415 s, 1.5 s longer than without the disturbance.
+    assert 10.5 < s["flight_time_s"] < 12.5
     assert 0.5 * ADMISSIBLE_W < s["max_disturbance_norm"] <= ADMISSIBLE_W * (1 + 1e-12)
-    assert all(np.isfinite(disturbed_run.commands).ravel())
+    assert audit.checked >= 100  # measured 115
+    assert_commands_within_bounds(result.commands, CFG.limits)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured: the admissible disturbance (W = 1 on all 12 components, seed 1) rolls the "
+    "vehicle to 2.26 rad (129 deg) at t = 7.6 s and keeps it past the 1.2 rad bound for 1.6 s; "
+    "the mission still completes",
+)
+def test_the_flown_tilt_stays_near_its_bound_under_the_admissible_disturbance(disturbed_flight):
+    result, _, _ = disturbed_flight
+    # Upright, within the margin of the nominal flight plus as much again for the disturbance.
+    assert_flown_within_tilt(result.states, CFG.limits, 2 * NOMINAL_TILT_MARGIN_RAD)
 
 
 def test_fixed_horizon_mpc_does_not_reach_first_waypoint_in_vhmpc_mission_time(nominal_run):

@@ -3,23 +3,25 @@
 - :func:`start_nodes` starts ``plant`` and ``planner`` through the ``procs`` fixture,
   in lockstep by default (deterministic on a loaded machine).
 - :class:`Recorder` subscribes, from the test's ``ros_node``, to everything the
-  nodes publish and publishes missions.
-- :func:`judge_flight` is the test's own oracle of a flight: waypoint passage as
-  the closest approach of the straight segments between odometry samples, and
-  capture of the final rest state.
+  nodes publish and publishes missions. It keeps every message it receives: one the
+  adapters reject (a non-finite setpoint, a malformed odometry) is counted in
+  ``rejected``, never silently dropped, and :meth:`Recorder.assert_nothing_rejected`
+  holds a flight to zero.
+- :func:`judge_flight` is the test's own judge of a flight (``oracle.judge``, which
+  shares no code with the controller): passage along the continuous path through
+  the odometry samples, and capture of the final rest state.
 """
 
 from __future__ import annotations
 
-import contextlib
+import collections
 import dataclasses
-import math
 from collections.abc import Sequence
 
 import numpy as np
 
+import oracle
 from ros_harness import ProbeNode, ProcessGroup, executable
-from vhmpc_ros.core.controller import segment_closest_approach
 from vhmpc_ros.core.params import Mission, load_config
 
 LOCKSTEP = ("-p", "clock_mode:=lockstep", "-p", "use_sim_time:=true")
@@ -31,6 +33,9 @@ CFG = load_config()
 RHO_M = CFG.mpc.waypoint_tolerance_m
 CAPTURE_SPEED_MPS = CFG.mpc.capture_speed_mps
 THESIS = CFG.mission
+# The thesis mission flies at the tilt bound, which the plan holds at its nodes; the flown
+# attitude overshoots it between them (in-process: +0.025 rad, test_closed_loop).
+FLOWN_TILT_MARGIN_RAD = 0.05
 # A short mission (about 3 s of flight): one waypoint, then rest.
 SHORT = Mission(np.array([[2.0, 0.0, 2.0]]), np.array([2.0, 2.0, 2.0]), 0.0)
 
@@ -94,31 +99,51 @@ class Recorder:
         self.waypoint_errors: list[tuple[int, str, dict[str, str]]] = []
         self.plant: list[tuple[int, str, dict[str, str]]] = []
         self.plant_stamps: list[float] = []  # header stamps of the plant's statuses [s]
+        # Messages the adapters refused (by topic), with the first reason of each.
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.reasons: dict[str, str] = {}
         self.waypoints_pub = node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
         node.create_subscription(Odometry, "odom", self._on_odom, _deep(qos.ODOM, 200))
         node.create_subscription(WrenchStamped, "cmd_wrench", self._on_command, _deep(qos.CMD_WRENCH, 200))
         node.create_subscription(Path, "vhmpc/predicted_path", self._on_path, _deep(qos.PREDICTED_PATH, 100))
         node.create_subscription(DiagnosticArray, "diagnostics", self._on_diag, _deep(qos.DIAGNOSTICS, 100))
 
+    def _reject(self, topic: str, reason: str) -> None:
+        self.rejected[topic] += 1
+        self.reasons.setdefault(topic, reason)
+
     def _on_odom(self, msg) -> None:
         from msg_adapters import AdapterError, seconds_from_time, state_from_odometry
 
-        t = seconds_from_time(msg.header.stamp)
+        try:
+            t = seconds_from_time(msg.header.stamp)
+            x = state_from_odometry(msg)
+        except AdapterError as exc:
+            self._reject("odom", str(exc))
+            return
         if not self.odom or t > self.odom[-1][0]:  # lockstep re-sends a step until it is answered
-            with contextlib.suppress(AdapterError):  # a test's own bad message
-                self.odom.append((t, state_from_odometry(msg)))
+            self.odom.append((t, x))
 
     def _on_command(self, msg) -> None:
         from msg_adapters import AdapterError, control_from_wrench, seconds_from_time
 
-        with contextlib.suppress(AdapterError):
+        try:
             self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
+        except AdapterError as exc:
+            self._reject("cmd_wrench", str(exc))
 
     def _on_path(self, msg) -> None:
         from msg_adapters import seconds_from_time
 
         p = np.array([[q.pose.position.x, q.pose.position.y, q.pose.position.z] for q in msg.poses])
+        if not np.all(np.isfinite(p)):
+            self._reject("vhmpc/predicted_path", "non-finite pose")
+            return
         self.paths.append(PathRecord(seconds_from_time(msg.header.stamp), p.reshape(-1, 3)))
+
+    def assert_nothing_rejected(self) -> None:
+        """Assert that every message the nodes published passed the adapters' validation."""
+        assert not self.rejected, f"rejected messages {dict(self.rejected)}: {self.reasons}"
 
     def _on_diag(self, msg) -> None:
         from msg_adapters import seconds_from_time
@@ -190,59 +215,27 @@ class Recorder:
         return np.array([t for t, _ in rows]), np.array([x for _, x in rows]).reshape(-1, 12)
 
 
-@dataclasses.dataclass
-class Verdict:
-    """The oracle's reading of a flight."""
-
-    passed: list[bool]
-    pass_times_s: list[float]
-    closest_m: list[float]
-    capture_time_s: float | None
-
-    @property
-    def success(self) -> bool:
-        """Return True when every waypoint was passed and the final state captured."""
-        return all(self.passed) and self.capture_time_s is not None
+def judge_flight(
+    times_s: np.ndarray, states: np.ndarray, mission: Mission, rho_m: float = RHO_M
+) -> oracle.FlightVerdict:
+    """Judge passage and capture from odometry samples with the tests' own oracle."""
+    return oracle.judge(times_s, states, mission, rho_m, CAPTURE_SPEED_MPS)
 
 
-def judge_flight(times_s: np.ndarray, states: np.ndarray, mission: Mission, rho_m: float = RHO_M) -> Verdict:
-    """Judge passage along the segments between samples, in order, then capture of the rest state.
+def assert_flown(
+    recorder: Recorder,
+    mission: Mission,
+    mission_id: int = 1,
+    hold_s: float = 0.5,
+    tilt_margin_rad: float | None = FLOWN_TILT_MARGIN_RAD,
+) -> oracle.FlightVerdict:
+    """Assert from what the nodes published that the mission was flown, within the bounds.
 
-    Parameters
-    ----------
-    times_s : (n,) array
-        Sample times [s].
-    states : (n, 12) array
-        Measured states.
-    mission : Mission
-        Interior waypoints (passed within rho, in order) and the final rest point
-        (captured: within rho and slower than the capture speed).
+    Passage within rho along the continuous path and capture (the oracle), then
+    holding within rho; every setpoint inside the input box; every flown attitude
+    within the tilt bound plus ``tilt_margin_rad`` (None: the caller checks it); nothing
+    rejected.
     """
-    p = states[:, 0:3]
-    k = 0  # segment index where the search resumes
-    passed, when, closest = [], [], []
-    for w in mission.waypoints_m.reshape(-1, 3):
-        best, hit = math.inf, None
-        for i in range(k, len(p) - 1):
-            d, s = segment_closest_approach(p[i], p[i + 1], w)
-            best = min(best, d)
-            if d <= rho_m:
-                hit = (i, times_s[i] + s * (times_s[i + 1] - times_s[i]))
-                break
-        passed.append(hit is not None)
-        closest.append(best)
-        when.append(hit[1] if hit is not None else math.nan)
-        if hit is None:
-            return Verdict(passed + [False] * (len(mission.waypoints_m) - len(passed)), when, closest, None)
-        k = hit[0]
-    speed = np.linalg.norm(states[:, 3:6], axis=1)
-    near = np.linalg.norm(p - mission.final_position_m, axis=1) <= rho_m
-    ok = np.flatnonzero(near & (speed <= CAPTURE_SPEED_MPS) & (np.arange(len(p)) >= k))
-    return Verdict(passed, when, closest, float(times_s[ok[0]]) if ok.size else None)
-
-
-def assert_flown(recorder: Recorder, mission: Mission, mission_id: int = 1, hold_s: float = 0.5) -> Verdict:
-    """Assert from odometry that the mission was flown: passage within rho, capture, then holding."""
     t0 = recorder.mission_start_s(mission_id)
     times, states = recorder.samples_since(t0)
     verdict = judge_flight(times, states, mission)
@@ -251,4 +244,8 @@ def assert_flown(recorder: Recorder, mission: Mission, mission_id: int = 1, hold
     if times[-1] - verdict.capture_time_s >= hold_s:
         drift = np.linalg.norm(states[after, 0:3] - mission.final_position_m, axis=1)
         assert np.max(drift) <= RHO_M, f"left the final point after capture by {np.max(drift):.3f} m"
+    oracle.assert_commands_within_bounds(np.array([u for _, u in recorder.commands]), CFG.limits)
+    if tilt_margin_rad is not None:
+        oracle.assert_flown_within_tilt(states, CFG.limits, tilt_margin_rad)
+    recorder.assert_nothing_rejected()
     return verdict

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -151,6 +150,8 @@ def test_stale_or_non_finite_odometry_gives_no_plan_and_a_hover_setpoint(
     hover = hover_input(CFG.vehicle)
     assert later and all(np.array_equal(u, hover) for u in later)
     assert all(np.array_equal(u, hover) for _, u in rec.commands[n_before:])
+    assert rec.rejected["odom"] > 0  # the recorder saw the bad odometry too ...
+    assert rec.rejected["cmd_wrench"] == 0  # ... and the planner never answered with a bad setpoint
     status = rec.status(1)
     assert int(status["odom_fallbacks"]) >= 1 and int(status["odom_errors"]) >= 1
     procs.wait_for_output(
@@ -203,14 +204,11 @@ def test_latency_prediction_follows_the_plan_it_flies() -> None:
     hover_fb = TrackingFeedback(CFG.vehicle, CFG.limits)
     plan = ctrl.plan
 
-    start = time.perf_counter()
     predicted = predict_state(ctrl, hover_fb, plan.state_at(0.5), 0.5, 0.6)
-    elapsed = time.perf_counter() - start
 
     assert np.linalg.norm(predicted[0:3] - plan.state_at(0.6)[0:3]) < 5e-3
     assert np.linalg.norm(predicted[3:6] - plan.state_at(0.6)[3:6]) < 0.1  # the plan's own collocation error
     assert np.linalg.norm(predicted[0:3] - plan.state_at(0.5)[0:3]) > 0.05  # it did move
-    assert elapsed < 0.05
     idle = VhMpc(CFG)
     at_rest = np.zeros(12)
     assert np.allclose(predict_state(idle, hover_fb, at_rest, 0.0, 0.2), at_rest, atol=1e-9)

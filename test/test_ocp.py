@@ -13,6 +13,7 @@ import json
 import numpy as np
 import pytest
 
+from oracle import assert_plan_within_bounds
 from vhmpc_ros.core.lgl import lgl_nodes
 from vhmpc_ros.core.ocp import SolveStatus
 from vhmpc_ros.core.params import NX, Config, Mission, load_config
@@ -34,6 +35,14 @@ TORQUE_REGULARIZATION = 0.1
 # tolerance rho = 0.5 m, so the plan's own error is small beside the passage tolerance
 # (measured 2.7e-3 m; README, "Offline plan").
 OPEN_LOOP_TOLERANCE_M = 0.05
+# Phase durations of the converged plans (tol 1e-8), measured [s]; each must come out
+# within 2 % of its value (the largest change from N = 16 to N = 20 is 6.7 %, phase 4).
+MEASURED_DURATIONS_S = {
+    12: (2.3942, 2.2957, 2.6758, 1.1524, 1.2797),
+    16: (2.4152, 2.2552, 2.6620, 1.1397, 1.2785),
+    20: (2.4074, 2.2228, 2.6230, 1.2163, 1.2702),
+}
+DURATION_REL_TOL = 0.02
 
 
 class _Recorder:
@@ -80,7 +89,12 @@ def test_thesis_mission_solves_to_optimal_with_targets_met(plans: dict[int, Plan
     np.testing.assert_array_equal(traj.states[0, 0], np.zeros(NX))
     for k, wp in enumerate(res.mission.waypoints_m):
         np.testing.assert_allclose(traj.state_at(traj.knot_times_s[k + 1])[0:3], wp, atol=1e-6)
-    assert np.all(traj.durations_s > 0.02) and np.all(traj.durations_s < 30.0)
+    np.testing.assert_allclose(traj.durations_s, MEASURED_DURATIONS_S[n], rtol=DURATION_REL_TOL)
+    # Every node inside the input box and the tilt bound, which is active (the mission
+    # is flown at the tilt limit): both measured to 1e-8 of 1.2 rad.
+    limits = load_config().limits
+    assert_plan_within_bounds(traj.durations_s, traj.states, traj.controls, limits)
+    assert np.max(np.abs(traj.states[..., 6:8])) > limits.tilt_max_rad - 1e-4
     assert res.total_time_s == pytest.approx(float(np.sum(traj.durations_s)))
     assert np.all(np.isfinite(traj.states)) and np.all(np.isfinite(traj.controls))
 

@@ -1,11 +1,16 @@
-"""The QoS profiles of vhmpc_ros.ros.qos: the values of the topic table, and who matches whom."""
+"""The QoS profiles of vhmpc_ros.ros.qos by what they do: who matches whom, who gets what.
+
+No test here restates a profile's fields; each checks a consequence a user meets:
+a tool's reader or writer matching ours (by the middleware's own check, or against
+the profile rclpy actually uses), and, over DDS, which late joiner receives a
+mission published before it started.
+"""
 
 from __future__ import annotations
 
 import pytest
 from rclpy.qos import (
     DurabilityPolicy,
-    HistoryPolicy,
     QoSCompatibility,
     QoSProfile,
     ReliabilityPolicy,
@@ -21,30 +26,6 @@ VOLATILE, TRANSIENT_LOCAL = DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIEN
 
 # What `ros2 topic pub` and a plain `create_publisher(..., 1)` offer: a volatile reliable writer.
 TOPIC_PUB_EXPLICIT = QoSProfile(depth=1, reliability=RELIABLE, durability=VOLATILE)
-# rclpy's /clock subscription (rclpy.time_source).
-CLOCK_SUBSCRIPTION = QoSProfile(depth=1, reliability=BEST_EFFORT)
-
-
-@pytest.mark.parametrize(
-    "profile, depth, reliability, durability",
-    [
-        (qos.ODOM, 5, BEST_EFFORT, VOLATILE),
-        (qos.WAYPOINTS_SUBSCRIPTION, 1, RELIABLE, VOLATILE),
-        (qos.WAYPOINTS_PUBLISHER, 1, RELIABLE, TRANSIENT_LOCAL),
-        (qos.CMD_WRENCH, 1, RELIABLE, VOLATILE),
-        (qos.PREDICTED_PATH, 1, RELIABLE, VOLATILE),
-        (qos.DIAGNOSTICS, 10, RELIABLE, VOLATILE),
-        (qos.CLOCK, 10, RELIABLE, VOLATILE),
-    ],
-)
-def test_profile_values(profile: QoSProfile, depth: int, reliability, durability) -> None:
-    assert profile.history == HistoryPolicy.KEEP_LAST
-    assert (profile.depth, profile.reliability, profile.durability) == (depth, reliability, durability)
-
-
-def test_odom_is_the_sensor_data_profile() -> None:
-    for name in ("history", "depth", "reliability", "durability"):
-        assert getattr(qos.ODOM, name) == getattr(qos_profile_sensor_data, name)
 
 
 def compatibility(publisher: QoSProfile, subscription: QoSProfile) -> QoSCompatibility:
@@ -73,7 +54,6 @@ def test_pairs_that_must_match(publisher: QoSProfile, subscription: QoSProfile) 
         # `ros2 topic pub` uses the system-default preset unless told otherwise;
         # the middleware resolves it to a reliable volatile writer.
         (qos_profile_system_default, qos.WAYPOINTS_SUBSCRIPTION),
-        (qos.CLOCK, CLOCK_SUBSCRIPTION),
     ],
 )
 def test_pairs_with_system_default_policies_never_conflict(
@@ -94,3 +74,77 @@ def test_best_effort_odometry_reaches_a_reliable_reader_never() -> None:
     # Readers of odom must use qos.ODOM (or another best-effort profile).
     reliable_reader = QoSProfile(depth=5, reliability=RELIABLE)
     assert compatibility(qos.ODOM, reliable_reader) == QoSCompatibility.ERROR
+
+
+def test_a_sensor_data_reader_of_odometry_matches() -> None:
+    # What rviz2 and most drivers' consumers use for odometry (its liveliness is "system
+    # default", so the check can only say it cannot tell before the middleware resolves it).
+    assert compatibility(qos.ODOM, qos_profile_sensor_data) != QoSCompatibility.ERROR
+
+
+@pytest.mark.ros
+def test_the_clock_reaches_the_subscription_rclpy_makes_for_use_sim_time(ros_node) -> None:
+    """The profile is read off a real sim-time node's /clock reader, not restated."""
+    from rclpy.parameter import Parameter
+
+    from ros_harness import ProbeNode
+
+    probe = ProbeNode("sim_time_reader")
+    try:
+        probe.node.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+        infos = ros_node.spin_until(
+            lambda: ros_node.node.get_subscriptions_info_by_topic("/clock"), 30.0, what="the /clock reader"
+        )
+        for info in infos:
+            # The graph reports unset deadlines as "infinite", which the check counts as set:
+            # compare the policies a reader actually requests.
+            got = info.qos_profile
+            reader = QoSProfile(
+                depth=max(got.depth, 1), reliability=got.reliability, durability=got.durability
+            )
+            assert compatibility(qos.CLOCK, reader) != QoSCompatibility.ERROR, (
+                got.reliability,
+                got.durability,
+            )
+    finally:
+        probe.close()
+
+
+def _late_joiner_receives(ros_node, subscription: QoSProfile) -> bool:
+    """Publish a mission with our waypoint publisher, then start a reader; return whether it got it."""
+    from geometry_msgs.msg import PoseArray
+
+    from ros_harness import ProbeNode
+
+    pub = ros_node.node.create_publisher(PoseArray, "late_joiner_waypoints", qos.WAYPOINTS_PUBLISHER)
+    mission = PoseArray()
+    mission.header.frame_id = "odom"
+    pub.publish(mission)
+    reader = ProbeNode("late_joiner")
+    try:
+        got: list[PoseArray] = []
+        reader.node.create_subscription(PoseArray, "late_joiner_waypoints", got.append, subscription)
+        reader.spin_until(lambda: pub.get_subscription_count() > 0, 30.0, what="the reader matched")
+        # Matched: a historical sample, if it is sent at all, follows within the discovery
+        # round trip; 2 s is far beyond it (0.3-2 s for two fresh processes).
+        try:
+            reader.spin_until(lambda: got, 2.0, what="the earlier mission")
+        except AssertionError:
+            pass
+        return bool(got)
+    finally:
+        reader.close()
+        ros_node.node.destroy_publisher(pub)
+
+
+@pytest.mark.ros
+def test_a_mission_published_before_the_planner_started_is_not_delivered_to_it(ros_node) -> None:
+    """The planner's volatile request takes live missions only: publish after it subscribed."""
+    assert not _late_joiner_receives(ros_node, qos.WAYPOINTS_SUBSCRIPTION)
+
+
+@pytest.mark.ros
+def test_a_transient_local_tool_started_later_receives_the_latest_mission(ros_node) -> None:
+    """Why our publishers offer transient local: a latching reader (a monitor) gets the mission."""
+    latched = QoSProfile(depth=1, reliability=RELIABLE, durability=TRANSIENT_LOCAL)
+    assert _late_joiner_receives(ros_node, latched)

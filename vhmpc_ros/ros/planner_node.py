@@ -507,6 +507,7 @@ class PlannerNode(Node):
             "missions_rejected": self.missions_rejected,
             "odom_errors": self._odom_errors,
             "clock_mode": self.mode.value,
+            "solve_budget_ms": self.cfg.mpc.solve_budget_s * 1e3,  # effective: 0 in lockstep
             "setpoint_gap_max_ms": self._tick_gap_max_s * 1e3,
         }
         self._tick_gap_max_s = 0.0

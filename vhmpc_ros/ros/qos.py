@@ -31,8 +31,9 @@ ODOM = _keep_last(5, ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)
 
 # waypoints: the subscription requests only volatile durability, which every
 # publisher offers (a transient-local request never matches the volatile writer
-# of `ros2 topic pub`); our publishers offer transient local, so a planner
-# started after the publisher still receives the latest mission.
+# of `ros2 topic pub`). So the planner takes live missions only: one published
+# before it subscribed is not delivered to it (test_qos). Our publishers offer
+# transient local, so a latching reader started later (a monitor) still gets it.
 WAYPOINTS_SUBSCRIPTION = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 WAYPOINTS_PUBLISHER = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
