@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -197,7 +198,9 @@ def test_plant_rejects_non_finite_and_saturates_out_of_range_setpoints(
 
 
 def test_latency_prediction_follows_the_plan_it_flies() -> None:
-    ctrl = VhMpc(CFG, SHORT)
+    # No wall-time budget: with the default 80 ms cold budget a loaded machine gets no plan.
+    cfg = dataclasses.replace(CFG, mpc=dataclasses.replace(CFG.mpc, solve_budget_s=0.0))
+    ctrl = VhMpc(cfg, SHORT)
     ctrl.prepare()
     report = ctrl.cycle(0.0, np.zeros(12))
     assert report.source.value == "solved"
