@@ -40,12 +40,12 @@ def test_a_zero_budget_reaches_no_nlp_as_a_wall_time_limit() -> None:
     assert cfg.mpc.solve_budget_s > 0  # the default has one: the zero below is what is tested
     budgeted = VhMpc(cfg, cfg.mission)
     budgeted.prepare()
-    assert all(ocp.settings.max_wall_time_s for ocp in budgeted._solvers.values())
+    assert all(ocp.settings.max_wall_time_s for ocp in budgeted.problems)
     cfg0 = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
     ctrl = VhMpc(cfg0, cfg0.mission)
     ctrl.prepare()
-    assert ctrl._solvers, "prepare built the mission's NLPs"
-    assert all(ocp.settings.max_wall_time_s is None for ocp in ctrl._solvers.values())
+    assert ctrl.problems, "prepare built the mission's NLPs"
+    assert all(ocp.settings.max_wall_time_s is None for ocp in ctrl.problems)
 
 
 def _fly(group: ProcessGroup, probe: ProbeNode, burners: int) -> tuple[dict, dict, dict[str, str]]:
