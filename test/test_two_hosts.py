@@ -8,6 +8,7 @@ import subprocess
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from vhmpc_ros.tools.netlink import Emulator, LinkError, LinkSpec, TwoHosts, can_create_namespaces
@@ -198,3 +199,118 @@ def test_demo_refuses_a_bad_link_before_starting_anything(argv, message, capsys,
 
     assert main(["demo", *argv, "--out", str(tmp_path)]) == 2
     assert message in capsys.readouterr().err
+
+
+# ---- the stamps: the planner's prediction and lead, the plant's schedule
+
+
+def test_prediction_matches_a_constant_climb_exactly():
+    from vhmpc_ros.core.delay import predict_state
+    from vhmpc_ros.core.model import hover_input
+    from vhmpc_ros.core.params import load_config
+
+    vehicle = load_config().vehicle
+    extra_n = 0.5
+    u = hover_input(vehicle) + np.array([extra_n, 0.0, 0.0, 0.0])
+    x0 = np.zeros(12)
+    x0[0:3] = [1.0, 2.0, 3.0]
+    x = predict_state(lambda t, x: u, vehicle, x0, 0.3, 0.55)
+    a = extra_n / vehicle.mass_kg  # level attitude: all of the extra thrust goes up
+    assert x[2] == pytest.approx(3.0 + 0.5 * a * 0.25**2, abs=1e-12)
+    assert x[5] == pytest.approx(a * 0.25, abs=1e-12)
+    assert np.allclose(x[[0, 1, 3, 4, 6, 7, 8, 9, 10, 11]], [1.0, 2.0, 0, 0, 0, 0, 0, 0, 0, 0], atol=1e-15)
+    # Nothing to predict over, or a law that gives up: the measurement itself.
+    assert np.array_equal(predict_state(lambda t, x: u, vehicle, x0, 0.5, 0.5), x0)
+    assert np.array_equal(predict_state(lambda t, x: np.full(4, np.nan), vehicle, x0, 0.0, 0.1), x0)
+
+
+def test_lead_is_the_median_odometry_age_plus_a_margin_capped():
+    from vhmpc_ros.core.delay import LinkDelayEstimate
+
+    est = LinkDelayEstimate(window=5, margin_s=0.01, max_lead_s=0.15)
+    assert est.lead_s() == 0.0 and est.one_way_s() == 0.0
+    for age in (0.05, 0.05, 0.30, 0.04, 0.05):  # one retransmitted straggler does not move the median
+        est.observe(10.0, 10.0 + age)
+    assert est.one_way_s() == pytest.approx(0.05)
+    assert est.lead_s() == pytest.approx(0.06)
+    for _ in range(5):
+        est.observe(10.0, 10.5)
+    assert est.lead_s() == 0.15  # capped
+    est.observe(10.0, 9.9)  # a clock slightly ahead counts as no delay
+    est.observe(10.0, float("nan"))
+    assert est.samples == 5
+
+
+def test_schedule_applies_each_setpoint_at_its_stamp_and_the_newest_due_one():
+    from vhmpc_ros.core.delay import SetpointSchedule
+
+    s = SetpointSchedule(max_ahead_s=1.0)
+    u = [np.full(4, float(k)) for k in range(6)]
+    assert s.push(1.00, u[1], now_s=0.95) and s.push(1.01, u[2], now_s=0.95)
+    assert s.due(0.999) is None  # sent ahead: not yet
+    assert s.due(1.000)[0] == 1.00 and np.array_equal(s.due(1.005)[1], u[1])  # held until the next is due
+    assert s.due(1.02)[0] == 1.01
+    # Two arrive at once, both due: the newer one is applied, the older never.
+    s.push(1.03, u[3], now_s=1.05)
+    s.push(1.04, u[4], now_s=1.05)
+    assert s.due(1.05)[0] == 1.04 and s.superseded == 1 and s.late == 2
+    # An older one arriving after a newer one was applied changes nothing.
+    s.push(1.035, u[5], now_s=1.06)
+    assert s.due(1.06)[0] == 1.04 and s.waiting == 0
+    assert not s.push(3.0, u[0], now_s=1.06)  # stamped too far ahead
+    assert not s.push(1.07, np.array([1.0, np.nan, 0, 0]), now_s=1.06)
+    assert s.refused == 2 and s.newest_stamp_s == 1.04
+
+
+def test_sent_setpoints_are_flown_in_the_prediction_until_the_law_takes_over():
+    from vhmpc_ros.core.delay import SentSetpoints
+
+    sent = SentSetpoints(horizon_s=0.5)
+    for k in range(5):
+        sent.record(1.0 + 0.01 * k, np.full(4, float(k)))
+    law = sent.then(lambda t, x: np.full(4, -1.0), period_s=0.01)
+    assert law(1.015, None)[0] == 1.0  # held like the vehicle holds it
+    assert law(1.04, None)[0] == 4.0
+    assert law(1.05, None)[0] == -1.0  # past the newest: the law
+    assert law(0.5, None)[0] == -1.0  # before any: the law
+    sent.record(1.02, np.full(4, 9.0))  # re-stamped back (the lead shrank): replaces from there
+    assert sent.newest_stamp_s == 1.02 and sent.held_at(1.03)[0] == 9.0
+    sent.record(2.0, np.zeros(4))
+    assert sent.held_at(1.2) is None  # forgotten beyond the horizon
+
+
+SHORT_MISSION = ((3.0, 0.0, 3.0), (3.0, 3.0, 2.0))
+
+
+def _short_mission():
+    from vhmpc_ros.core.params import Mission
+
+    return Mission(np.array([SHORT_MISSION[0]]), np.array(SHORT_MISSION[1]), 0.0)
+
+
+def test_with_the_stamps_a_slow_lossy_link_is_flown_as_if_it_were_not_there():
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.link_sim import fly_over_link
+
+    cfg = load_config()
+    mission = _short_mission()
+    local = fly_over_link(cfg, mission, LinkSpec(), compensate=True, max_time_s=15.0)
+    near = fly_over_link(cfg, mission, LinkSpec(0.02, 0.05, seed=2), compensate=True, max_time_s=15.0)
+    far = fly_over_link(cfg, mission, LinkSpec(0.1, 0.1, seed=2), compensate=True, max_time_s=15.0)
+    assert local["success"] and near["success"] and far["success"], (near, far)
+    assert near["flight_time_s"] <= 1.1 * local["flight_time_s"]
+    # 100 ms each way: the start waits a round trip; the flight itself is the same.
+    assert far["flight_time_s"] <= 1.1 * local["flight_time_s"] + 2 * 0.1 + far["lead_ms_median"] * 1e-3
+    assert far["max_tilt_rad"] <= local["max_tilt_rad"] + 0.2  # upright, nearly as on a local link
+    assert far["odom"]["dropped"] > 0 and far["setpoints"]["dropped"] > 0
+    assert 105.0 <= far["lead_ms_median"] <= 115.0  # 100 ms measured from the stamps, plus the margin
+
+
+def test_without_the_stamps_fifty_milliseconds_upset_the_vehicle():
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.link_sim import fly_over_link
+
+    cfg = load_config()
+    blind = fly_over_link(cfg, _short_mission(), LinkSpec(0.05), compensate=False, max_time_s=15.0)
+    assert not blind["success"]
+    assert blind["max_tilt_rad"] > cfg.limits.tilt_max_rad

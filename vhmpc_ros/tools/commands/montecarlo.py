@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import shlex
 import sys
@@ -169,10 +170,18 @@ def _run(argv: list[str]) -> int:
     out = output_dir(args.out, COMMAND)
     loadavg = [round(v, 2) for v in os.getloadavg()]
     progress = CampaignProgress(args.runs, enabled=not args.quiet)
+    partial = out / "runs.jsonl"  # each run as it finishes: a campaign cut short keeps what it flew
+    partial.write_text("")
+
+    def done(record: dict[str, Any], finished: int) -> None:
+        with partial.open("a") as f:
+            f.write(json.dumps(record, allow_nan=False) + "\n")
+        progress.done(record, finished)
+
     start = time.monotonic()
     try:
         records = montecarlo.run_campaign(
-            cfg, ranges, args.runs, args.seed, args.jobs, args.plan_nodes, on_done=progress.done
+            cfg, ranges, args.runs, args.seed, args.jobs, args.plan_nodes, on_done=done
         )
     finally:
         progress.close()
