@@ -25,45 +25,19 @@ import numpy as np
 from vhmpc_ros.core.backends import SolverBackend, make_backend, register_backend
 from vhmpc_ros.core.controller import VhMpc
 from vhmpc_ros.core.lgl import lgl_diff_matrix, lgl_nodes, lgl_weights
-from vhmpc_ros.core.model import dynamics_casadi, hover_input
-from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, status_from_ipopt
+from vhmpc_ros.core.model import dynamics_casadi
+from vhmpc_ros.core.ocp import (
+    OcpSettings,
+    OcpSolution,
+    SolveStatus,
+    running_cost,
+    status_from_ipopt,
+    straight_line_guess,
+)
 from vhmpc_ros.core.params import NU, NX, Config, Limits, VehicleParams
 from vhmpc_ros.core.trajectory import Trajectory
 
 ROCKIT_INTERVALS = 15  # control intervals per stage
-
-
-def straight_line_guess(
-    x0: np.ndarray, interior: np.ndarray, final: np.ndarray, vehicle: VehicleParams, n_nodes: np.ndarray
-) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
-    """Return (durations (K,), states [(12, n_k)], controls [(4, n_k)]) along straight lines.
-
-    ``n_nodes[k]`` normalised times in [0, 1] per phase place the samples; positions follow
-    a rest-to-rest smoothstep, durations the bang-bang estimate 2 sqrt(d / 4 m/s^2).
-    """
-    points = np.vstack([x0[0:3], np.asarray(interior).reshape(-1, 3), final[0:3]])
-    dist = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    durations = np.clip(2.0 * np.sqrt(dist / 4.0), 0.5, 30.0)
-    states, controls = [], []
-    for k, sigma in enumerate(n_nodes):
-        a, b = points[k], points[k + 1]
-        xk = np.zeros((NX, sigma.size))
-        xk[0:3] = a[:, None] + (sigma**2 * (3 - 2 * sigma))[None, :] * (b - a)[:, None]
-        xk[3:6] = (6 * sigma * (1 - sigma))[None, :] * (b - a)[:, None] / durations[k]
-        xk[8] = final[8]
-        states.append(xk)
-        controls.append(np.tile(hover_input(vehicle)[:, None], (1, sigma.size)))
-    states[0][:, 0] = x0
-    return durations, states, controls
-
-
-def _running_cost(u: ca.MX, gamma: float, torque_regularization: float, limits: Limits) -> ca.MX:
-    """Return 1 + gamma sqrt(||u||^2 + eps^2) + w ||tau / tau_max||^2 (the product's running cost)."""
-    tau_max = ca.DM([limits.torque_xy_max_nm, limits.torque_xy_max_nm, limits.torque_z_max_nm])
-    cost = 1 + gamma * ca.sqrt(ca.sumsqr(u) + NORM_SMOOTHING**2)
-    if torque_regularization > 0:
-        cost += torque_regularization * ca.sumsqr(u[1:4] / tau_max)
-    return cost
 
 
 def _status(stats: dict) -> tuple[SolveStatus, str]:
@@ -103,7 +77,7 @@ class NaiveOcp:
             for i in range(n + 1):
                 dx = sum(d[i, j] * xs[k][:, j] for j in range(n + 1))
                 opti.subject_to(dx == 0.5 * durations[k] * f(xs[k][:, i], us[k][:, i]))
-                running = _running_cost(us[k][:, i], gamma, s.torque_regularization, lim)
+                running = running_cost(us[k][:, i], gamma, s.torque_regularization, lim)
                 cost += 0.5 * durations[k] * w[i] * running
                 opti.subject_to(opti.bounded(u_lo, us[k][:, i], u_hi))
                 if k > 0 or i > 0:  # the measured initial state is pinned, as in the product
@@ -120,12 +94,12 @@ class NaiveOcp:
         opti.minimize(cost)
         sigma = 0.5 * (lgl_nodes(n) + 1.0)
         t_guess, x_guess, u_guess = straight_line_guess(
-            x0, interior_targets, final_state, self.vehicle, [sigma] * k_ph
+            x0, interior_targets, final_state, self.vehicle, [sigma] * k_ph, s.duration_max_s
         )
         opti.set_initial(durations, t_guess)
         for k in range(k_ph):
-            opti.set_initial(xs[k], x_guess[k])
-            opti.set_initial(us[k], u_guess[k])
+            opti.set_initial(xs[k], x_guess[k].T)
+            opti.set_initial(us[k], u_guess[k].T)
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
         try:
             sol = opti.solve()
@@ -203,7 +177,7 @@ class RockitOcp:
             stage.subject_to(u_lo <= (u <= u_hi))
             tilt = -limits.tilt_max_rad <= (x[6:8] <= limits.tilt_max_rad)
             stage.subject_to(tilt, include_first=k > 0)  # the measured initial state is pinned
-            stage.add_objective(stage.integral(_running_cost(u, gamma, s.torque_regularization, limits)))
+            stage.add_objective(stage.integral(running_cost(u, gamma, s.torque_regularization, limits)))
             stage.method(rockit.MultipleShooting(N=ROCKIT_INTERVALS, M=1, intg="rk"))
             ocp.subject_to(stage.T >= s.duration_min_s)
             ocp.subject_to(stage.T <= s.duration_max_s)
@@ -235,8 +209,8 @@ class RockitOcp:
         grid = np.linspace(0.0, 1.0, ROCKIT_INTERVALS + 1)
         durations, xs, us = straight_line_guess(x0, interior, final, self.vehicle, [grid] * len(self.stages))
         for k, stage in enumerate(self.stages):
-            stage.set_initial(self.x[k], xs[k])
-            stage.set_initial(self.u[k], us[k][:, :-1])
+            stage.set_initial(self.x[k], xs[k].T)
+            stage.set_initial(self.u[k], us[k][:-1].T)
             stage.set_initial(stage.T, durations[k])
 
     def solve(

@@ -12,6 +12,7 @@ import pytest
 
 from ros_harness import ProcessGroup, executable
 from test_sim_cli import SIM_FIELDS
+from vhmpc_ros.core.json_values import json_safe
 from vhmpc_ros.core.params import load_config
 from vhmpc_ros.tools.commands import demo as demo_cmd
 from vhmpc_ros.tools.demo import (
@@ -170,7 +171,7 @@ def test_domain_leases_are_exclusive(tmp_path: Path) -> None:
 def test_summary_table_and_strict_json() -> None:
     rec = {"position_m": [10.0, 10.0, 15.0], "passed": True, "time_s": 2.31, "min_distance_m": 0.488}
     missed = {"position_m": [10.0, 10.0, 5.0], "passed": False, "time_s": None, "min_distance_m": None}
-    summary = demo_cmd._json_safe({
+    summary = json_safe({
         "success": False, "waypoints": [rec], "final": missed, "final_error_m": 3.0, "final_speed_mps": 0.1,
         "flight_time_s": float("nan"), "cycles": 3, "deadline_misses": 0, "fallbacks": 1,
         "solver_failures": 1,

@@ -133,7 +133,7 @@ def test_invalid_config_values_give_one_error_line(
     bad.write_text("/**:\n  ros__parameters:\n    vehicle:\n      mass_kg: -1.0\n")
     assert cli.main(["plan", "--config", str(bad)]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and "mass_kg must be positive" in err[0]
+    assert len(err) == 1 and "vehicle.mass_kg must be >= 0.001, got -1.0" in err[0]
 
 
 def _env() -> dict[str, str]:

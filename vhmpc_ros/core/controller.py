@@ -27,8 +27,8 @@ from vhmpc_ros.core.backends import (
 )
 from vhmpc_ros.core.feedback import TrackingFeedback
 from vhmpc_ros.core.model import hover_input
-from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus
-from vhmpc_ros.core.params import NX, Config, Mission
+from vhmpc_ros.core.ocp import OcpSettings, OcpSolution, SolveStatus, running_cost
+from vhmpc_ros.core.params import NU, NX, Config, Mission
 from vhmpc_ros.core.trajectory import Trajectory
 
 # With mpc.lookahead_phases = 0, a mission with more targets left than this is solved
@@ -296,14 +296,12 @@ class VhMpc:
             later = prof.nodes_later_phases
             if later is not None:
                 later = min(later, self.mpc.nodes_per_phase)
-            settings = OcpSettings(
-                n_phases=n_phases,
-                nodes_per_phase=self.mpc.nodes_per_phase,
+            settings = OcpSettings.from_mpc(
+                self.mpc,
+                n_phases,
                 nodes_later_phases=later,
                 terminal=terminal,
                 fixed_duration_s=fixed,
-                duration_min_s=self.mpc.phase_duration_min_s,
-                duration_max_s=self.mpc.phase_duration_max_s,
                 warm_start=warm,
                 tol=prof.tol if warm else prof.cold_tol,
                 acceptable_tol=prof.acceptable_tol,
@@ -311,7 +309,6 @@ class VhMpc:
                 acceptable_constr_viol_tol=prof.acceptable_constr_viol_tol if warm else 1e-2,
                 max_iter=prof.max_iter if warm else prof.cold_max_iter,
                 max_wall_time_s=budget,
-                torque_regularization=self.mpc.torque_regularization,
                 extra_options=(() if warm else prof.cold_options) + prof.extra_options,
             )
             ocp = self.backend.build(self.cfg, settings)
@@ -613,5 +610,6 @@ def thesis_cost(sol: OcpSolution, gamma: float) -> float:
 
     traj = sol.trajectory
     w = lgl_weights(traj.nodes_per_phase)
-    unorm = np.sqrt(np.sum(traj.controls**2, axis=2) + NORM_SMOOTHING**2)
-    return float(np.sum(0.5 * traj.durations_s[:, None] * w[None, :] * (1.0 + gamma * unorm)))
+    k_ph, n1 = traj.controls.shape[0:2]
+    running = running_cost(traj.controls.reshape(-1, NU).T, gamma).reshape(k_ph, n1)
+    return float(np.sum(0.5 * traj.durations_s[:, None] * w[None, :] * running))

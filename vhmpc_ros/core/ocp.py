@@ -22,18 +22,107 @@ from __future__ import annotations
 import dataclasses
 import enum
 import time
+from collections.abc import Sequence
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from vhmpc_ros.core.lgl import interpolate, lgl_diff_matrix, lgl_nodes, lgl_weights
 from vhmpc_ros.core.model import dynamics_casadi, hover_input
-from vhmpc_ros.core.params import NU, NX, Limits, VehicleParams
+from vhmpc_ros.core.params import NU, NX, Limits, MpcParams, VehicleParams
 from vhmpc_ros.core.trajectory import Trajectory
 
 NORM_SMOOTHING = 1e-3  # eps in sqrt(||u||^2 + eps^2); changes ||u|| by < 1e-7 N at hover thrust
 TERMINALS = ("rest", "stop", "position")
 _STOP_STATES = np.array([i for i in range(NX) if i != 8])  # every state but the heading psi
+GUESS_ACCELERATION_MPS2 = 4.0  # a of the straight-line guess's bang-bang duration estimate 2 sqrt(d / a)
+
+
+def running_cost(u: Any, gamma: Any, torque_regularization: float = 0.0, limits: Limits | None = None) -> Any:
+    """Return the running cost L(u) of every OCP here at each column of u.
+
+    L = 1 + gamma sqrt(||u||^2 + eps^2) + w ||tau / tau_max||^2 (w = 0: the
+    thesis' integrand 1 + gamma ||u||, smoothed by eps = NORM_SMOOTHING).
+
+    Parameters
+    ----------
+    u : (4, n) array, or a CasADi SX/MX matrix
+        Inputs [Fz, tau_x, tau_y, tau_z] [N, N m], one node per column.
+    gamma : float or CasADi symbol
+        Weight of ||u||.
+    torque_regularization : float
+        w; ``limits`` gives tau_max when it is positive.
+
+    Returns
+    -------
+    (n,) array, or a (1, n) CasADi row
+    """
+    symbolic = isinstance(u, (ca.SX, ca.MX))
+    sum1 = ca.sum1 if symbolic else (lambda a: np.sum(a, axis=0))
+    sqrt = ca.sqrt if symbolic else np.sqrt
+    if not symbolic:
+        u = np.asarray(u, dtype=float)
+    cost = 1 + gamma * sqrt(sum1(u**2) + NORM_SMOOTHING**2)
+    if torque_regularization > 0:
+        if limits is None:
+            raise ValueError("the torque term needs the limits (tau_max)")
+        tau_max = np.array([limits.torque_xy_max_nm, limits.torque_xy_max_nm, limits.torque_z_max_nm])
+        scale = ca.repmat(ca.DM(tau_max), 1, u.shape[1]) if symbolic else tau_max[:, None]
+        cost = cost + torque_regularization * sum1((u[1:4, :] / scale) ** 2)
+    return cost
+
+
+def straight_line_guess(
+    x0: np.ndarray,
+    interior_targets: np.ndarray,
+    final_state: np.ndarray,
+    vehicle: VehicleParams,
+    sigmas: Sequence[np.ndarray],
+    duration_max_s: float = 30.0,
+    fixed_duration_s: float | None = None,
+) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Return a hover-attitude guess moving along straight lines between the targets.
+
+    Positions follow a rest-to-rest smoothstep on each segment; durations the
+    bang-bang estimate 2 sqrt(d / a), a = 4 m/s^2, clipped to [0.5, duration_max_s]
+    (or ``fixed_duration_s`` for every phase).
+
+    Parameters
+    ----------
+    x0 : (12,) array
+        Initial state; the first sample is exactly x0.
+    interior_targets : (K-1, 3) array
+    final_state : (12,) array
+        Its yaw is held along the way.
+    sigmas : K arrays in [0, 1]
+        Normalised times of each phase's samples.
+
+    Returns
+    -------
+    durations : (K,) array [s]
+    states : K arrays (n_k, 12)
+    controls : K arrays (n_k, 4), hover thrust
+    """
+    points = np.vstack([x0[0:3], np.asarray(interior_targets).reshape(-1, 3), final_state[0:3]])
+    if fixed_duration_s is not None:
+        durations = np.full(len(sigmas), fixed_duration_s)
+    else:
+        dist = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        durations = np.clip(2.0 * np.sqrt(dist / GUESS_ACCELERATION_MPS2), 0.5, duration_max_s)
+    states, controls = [], []
+    for k, sigma in enumerate(sigmas):
+        a, b = points[k], points[k + 1]
+        shape = sigma**2 * (3 - 2 * sigma)  # smoothstep: zero velocity at both ends
+        dshape = 6 * sigma * (1 - sigma)
+        xk = np.zeros((sigma.size, NX))
+        xk[:, 0:3] = a + shape[:, None] * (b - a)
+        xk[:, 3:6] = dshape[:, None] * (b - a) / durations[k]
+        xk[:, 8] = final_state[8]
+        states.append(xk)
+        controls.append(np.tile(hover_input(vehicle), (sigma.size, 1)))
+    states[0][0] = x0
+    return durations, states, controls
 
 
 class SolveStatus(enum.Enum):
@@ -105,6 +194,21 @@ class OcpSettings:
     max_wall_time_s: float | None = None  # IPOPT wall-time limit per solve
     torque_regularization: float = 0.0  # weight of (T/2) sum w_i ||tau_i / tau_max||^2
     extra_options: tuple = ()  # further (name, value) solver options
+
+    @classmethod
+    def from_mpc(cls, mpc: MpcParams, n_phases: int, **changes: Any) -> OcpSettings:
+        """Return the settings cfg.mpc gives an NLP of n_phases (N, phase-duration bounds, torque term).
+
+        ``changes`` set any other field (terminal, tolerances, budget, ...) or override these.
+        """
+        base = {
+            "n_phases": n_phases,
+            "nodes_per_phase": mpc.nodes_per_phase,
+            "duration_min_s": mpc.phase_duration_min_s,
+            "duration_max_s": mpc.phase_duration_max_s,
+            "torque_regularization": mpc.torque_regularization,
+        }
+        return cls(**{**base, **changes})
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_phases <= 50:
@@ -183,12 +287,7 @@ class WaypointOcp:
             uk = u[:, us : us + n + 1]
             dmat = ca.DM(lgl_diff_matrix(n).T)
             g.append(ca.vec(ca.mtimes(xk, dmat) - 0.5 * t[k] * self._f.map(n + 1)(xk, uk)))
-            unorm = ca.sqrt(ca.sum1(uk**2) + NORM_SMOOTHING**2)
-            running = 1 + gamma * unorm.T
-            if s.torque_regularization > 0:
-                tau_scale = ca.DM([self.limits.torque_xy_max_nm] * 2 + [self.limits.torque_z_max_nm])
-                tau_n = uk[1:4, :] / ca.repmat(tau_scale, 1, n + 1)
-                running += s.torque_regularization * ca.sum1(tau_n**2).T
+            running = running_cost(uk, gamma, s.torque_regularization, self.limits).T
             cost += 0.5 * t[k] * ca.dot(ca.DM(lgl_weights(n)), running)
         nlp = {"x": w, "p": gamma, "f": cost, "g": ca.vertcat(*g)}
         opts = {
@@ -301,34 +400,23 @@ class WaypointOcp:
     def initial_guess(
         self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
     ) -> Trajectory:
-        """Return a hover-attitude guess moving along straight lines between targets.
-
-        Durations from a bang-bang estimate 2 sqrt(d / a) with a = 4 m/s^2; positions
-        follow a smooth rest-to-rest profile on each segment.
-        """
+        """Return :func:`straight_line_guess` on this NLP's LGL nodes as a trajectory."""
         s = self.settings
-        n = s.trajectory_nodes
-        points = np.vstack([x0[0:3], np.asarray(interior_targets).reshape(-1, 3), final_state[0:3]])
-        if s.fixed_duration_s is not None:
-            durations = np.full(s.n_phases, s.fixed_duration_s)
-        else:
-            dist = np.linalg.norm(np.diff(points, axis=0), axis=1)
-            durations = np.clip(2.0 * np.sqrt(dist / 4.0), 0.5, s.duration_max_s)
-        states = np.zeros((s.n_phases, n + 1, NX))
-        sigma = 0.5 * (lgl_nodes(n) + 1.0)
-        shape = sigma**2 * (3 - 2 * sigma)  # smoothstep: zero velocity at both ends
-        dshape = 6 * sigma * (1 - sigma)
-        for k in range(s.n_phases):
-            a, b = points[k], points[k + 1]
-            states[k, :, 0:3] = a + shape[:, None] * (b - a)
-            states[k, :, 3:6] = dshape[:, None] * (b - a) / durations[k]
-            states[k, :, 8] = final_state[8]
-        states[0, 0] = x0
+        sigma = 0.5 * (lgl_nodes(s.trajectory_nodes) + 1.0)
+        durations, states, controls = straight_line_guess(
+            x0,
+            interior_targets,
+            final_state,
+            self.vehicle,
+            [sigma] * s.n_phases,
+            s.duration_max_s,
+            s.fixed_duration_s,
+        )
+        states = np.stack(states)
         states[-1, -1, 0:3] = final_state[0:3]
         if s.terminal in ("rest", "stop"):
             states[-1, -1] = final_state
-        controls = np.tile(hover_input(self.vehicle), (s.n_phases, n + 1, 1))
-        return Trajectory(0.0, durations, states, controls)
+        return Trajectory(0.0, durations, states, np.stack(controls))
 
     # ---- solve
     def solve(
@@ -467,13 +555,10 @@ class WaypointOcp:
         xs = traj.states.reshape(-1, NX).T
         us = traj.controls.reshape(-1, NU).T
         fx = np.asarray(self._f(xs, us)).T.reshape(k_ph, n1, NX)
-        unorm = np.sqrt(np.sum(traj.controls**2, axis=2) + NORM_SMOOTHING**2)
-        running = 1.0 + gamma * unorm
-        reg = self.settings.torque_regularization
-        if reg > 0:  # L is the running cost the NLP minimised, torque term included
-            lim = self.limits
-            tau_scale = np.array([lim.torque_xy_max_nm, lim.torque_xy_max_nm, lim.torque_z_max_nm])
-            running = running + reg * np.sum((traj.controls[:, :, 1:4] / tau_scale) ** 2, axis=2)
+        # L is the running cost the NLP minimised, torque term included.
+        us_cols = traj.controls.reshape(-1, NU).T
+        running = running_cost(us_cols, gamma, self.settings.torque_regularization, self.limits)
+        running = running.reshape(k_ph, n1)
         return running + np.sum(lam * fx, axis=2)
 
 

@@ -20,9 +20,17 @@ from scipy.integrate import solve_ivp
 
 from vhmpc_ros.core import costates as cst
 from vhmpc_ros.core.controller import MUMPS_OPTIONS
+from vhmpc_ros.core.json_values import finite_or_none
 from vhmpc_ros.core.lgl import barycentric_weights, interpolate
 from vhmpc_ros.core.model import dynamics_casadi, dynamics_numpy
-from vhmpc_ros.core.ocp import NORM_SMOOTHING, OcpSettings, OcpSolution, SolveStatus, WaypointOcp
+from vhmpc_ros.core.ocp import (
+    NORM_SMOOTHING,
+    OcpSettings,
+    OcpSolution,
+    SolveStatus,
+    WaypointOcp,
+    running_cost,
+)
 from vhmpc_ros.core.params import NU, NX, Config, Limits, Mission, VehicleParams
 from vhmpc_ros.core.trajectory import Trajectory
 
@@ -95,23 +103,23 @@ class PlanResult:
         return {
             "status": self.status.value,
             "phase_durations_s": _floats(durations),
-            "total_time_s": _float(self.total_time_s),
+            "total_time_s": finite_or_none(self.total_time_s),
             "waypoint_errors_m": _floats(self.waypoint_errors_m),
-            "final_state_error": _float(self.final_state_error),
+            "final_state_error": finite_or_none(self.final_state_error),
             "hamiltonian_rel_spread": _floats(self.hamiltonian_rel_spread),
             "hamiltonian_spread_nodes": HAMILTONIAN_SPREAD_NODES,
             "hamiltonian_weighted_mean": _floats(self.hamiltonian_weighted_mean),
             "phase_open_loop_errors_m": _floats(self.phase_open_loop_errors_m),
-            "solve_time_s": _float(sol.solve_time_s),
+            "solve_time_s": finite_or_none(sol.solve_time_s),
             "iterations": int(sol.iterations),
             "nodes_per_phase": int(self.nodes_per_phase),
             # Beyond the contract.
             "solver_status": self.solver_status,
             "gamma": float(self.gamma),
             "torque_regularization": float(self.torque_regularization),
-            "cost": _float(sol.cost),
-            "constraint_violation": _float(sol.constraint_violation),
-            "build_time_s": _float(self.build_time_s),
+            "cost": finite_or_none(sol.cost),
+            "constraint_violation": finite_or_none(sol.constraint_violation),
+            "build_time_s": finite_or_none(self.build_time_s),
             "phase_open_loop_errors_saturated_m": _floats(self.phase_open_loop_errors_saturated_m),
             "input_bound_overshoot": _floats(self.input_bound_overshoot),
             "hamiltonian_mean": _floats(np.mean(self.hamiltonian, axis=1)) if self.hamiltonian.size else [],
@@ -183,12 +191,11 @@ def plan_mission(
     start = time.perf_counter()
     monitor = _IterationMonitor(n_phases, nodes) if progress is not None else None
     iteration_options = (("iteration_callback", monitor),) if monitor is not None else ()
-    settings = OcpSettings(
-        n_phases=n_phases,
+    settings = OcpSettings.from_mpc(
+        cfg.mpc,
+        n_phases,
         nodes_per_phase=nodes,
         terminal="rest",
-        duration_min_s=cfg.mpc.phase_duration_min_s,
-        duration_max_s=cfg.mpc.phase_duration_max_s,
         torque_regularization=reg,
         extra_options=MUMPS_OPTIONS + iteration_options,  # the MPC's MUMPS settings: 1.4-3x faster here
     )
@@ -425,7 +432,7 @@ def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.Phas
         jx = np.stack([np.asarray(jac(xs[i], us[i])[0]) for i in range(n + 1)])
         ju = np.stack([np.asarray(jac(xs[i], us[i])[1]) for i in range(n + 1)])
         norm = np.sqrt(np.sum(us**2, axis=1) + NORM_SMOOTHING**2)
-        running = 1.0 + gamma * norm + reg * np.sum((us[:, 1:4] / tau_scale) ** 2, axis=1)
+        running = running_cost(us.T, gamma, reg, lim)
         grad_u = gamma * us / norm[:, None]
         grad_u[:, 1:4] += 2.0 * reg * us[:, 1:4] / tau_scale**2
         out.append(
@@ -494,14 +501,8 @@ def _stage(progress: PlanProgress | None, name: str) -> None:
         progress.stage(name)
 
 
-def _float(value: float) -> float | None:
-    """Return a JSON-safe float (None for NaN/inf, which JSON cannot hold)."""
-    value = float(value)
-    return value if np.isfinite(value) else None
-
-
 def _floats(values: np.ndarray) -> list[float | None]:
-    return [_float(v) for v in np.asarray(values, float).ravel()]
+    return [finite_or_none(v) for v in np.asarray(values, float).ravel()]
 
 
 def _point_text(p: np.ndarray) -> str:

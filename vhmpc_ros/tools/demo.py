@@ -34,6 +34,7 @@ from typing import IO, Any
 import numpy as np
 
 from vhmpc_ros.core.controller import CommandSource, CycleReport, VhMpc
+from vhmpc_ros.core.json_values import finite_or_none
 from vhmpc_ros.core.ocp import SolveStatus
 from vhmpc_ros.core.params import Config, Mission
 from vhmpc_ros.tools.simulation import SimResult
@@ -416,7 +417,7 @@ class Flight:
                 "position_m": [float(v) for v in r.position_m],
                 "passed": bool(r.passed),
                 "time_s": None if r.time_s is None else float(r.time_s),
-                "min_distance_m": float(r.min_distance_m) if math.isfinite(r.min_distance_m) else None,
+                "min_distance_m": finite_or_none(r.min_distance_m),
             }
             for r in self.judge.records
         ]

@@ -38,6 +38,7 @@ import numpy as np
 
 from sim_plant.disturbances import disturbance_from_settings
 from sim_plant.plant import plant_from_config
+from vhmpc_ros.core.json_values import finite_or_none, json_safe
 from vhmpc_ros.core.params import NX, Config, Mission
 from vhmpc_ros.tools import theory
 from vhmpc_ros.tools.plotting import new_figure, save_figure
@@ -297,7 +298,7 @@ def run_spec(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         "success": bool(success),
         "first_target_reached": bool(first_rec is not None and first_rec.passed),
         "first_target_time_s": None if first_rec is None or first_rec.time_s is None else first_rec.time_s,
-        "first_target_min_distance_m": _finite(first_rec.min_distance_m) if first_rec is not None else None,
+        "first_target_min_distance_m": finite_or_none(first_rec.min_distance_m if first_rec else None),
         "flight_time_s": (
             first_rec.time_s
             if spec.pass_through and first_rec is not None and first_rec.passed
@@ -350,10 +351,6 @@ def cost_decrease(costs: Sequence[tuple[float, int, float | None]]) -> dict[str,
         "monotone": bool(pairs and down == pairs),
         "max_increase": rise,
     }
-
-
-def _finite(v: float | None) -> float | None:
-    return float(v) if v is not None and math.isfinite(v) else None
 
 
 # ---- running many
@@ -482,7 +479,7 @@ class ExperimentsResult:
         for row in c_rows:
             row["gamma_over_gamma_max"] = row["gamma"] / g_max if g_max > 0 else None
         pair = [THESIS_W_PAIR[0] / THESIS_W_BOUND * w_max, THESIS_W_PAIR[1] / THESIS_W_BOUND * w_max]
-        return theory._jsonable(
+        return json_safe(
             {
                 "bounds": {name: self.bounds.get(name) for name in _CONTRACT},
                 "bounds_extras": self.bounds.get("extras", {}),

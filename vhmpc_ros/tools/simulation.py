@@ -22,6 +22,7 @@ import numpy as np
 from sim_plant.disturbances import DisturbanceFn, disturbance_from_settings
 from sim_plant.plant import Mismatch, Plant, plant_from_config
 from vhmpc_ros.core.controller import CycleReport, VhMpc
+from vhmpc_ros.core.json_values import finite_or_none
 from vhmpc_ros.core.params import Config, MismatchSettings, Mission, check_settings
 
 CONTROL_RATE_HZ = 100.0
@@ -89,8 +90,8 @@ class SimResult:
                     r.status.value for r in self.reports if r.fallback and r.status is not None
                 )
             ),
-            "cost_history": [_finite_or_none(r.cost) for r in self.reports if r.status is not None],
-            "horizon_history_s": [_finite_or_none(r.horizon_s) for r in self.reports if r.status is not None],
+            "cost_history": [finite_or_none(r.cost) for r in self.reports if r.status is not None],
+            "horizon_history_s": [finite_or_none(r.horizon_s) for r in self.reports if r.status is not None],
             "cycle_times_s": [r.time_s for r in self.reports if r.status is not None],
             "max_disturbance_norm": self.max_disturbance_norm,
             "horizon_mode": self.horizon_mode,
@@ -108,10 +109,6 @@ def percentiles(values_ms: np.ndarray) -> dict[str, float]:
         "p99": float(np.percentile(values_ms, 99)),
         "max": float(np.max(values_ms)),
     }
-
-
-def _finite_or_none(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
 
 
 def disturbance_from_args(

@@ -53,6 +53,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import minimize
 
+from vhmpc_ros.core.json_values import finite_or_none, json_safe
 from vhmpc_ros.core.model import dynamics_casadi
 from vhmpc_ros.core.params import NX, Config, Limits, Mission
 from vhmpc_ros.core.planning import PlanProgress as Progress  # stage(name), step(count)
@@ -89,10 +90,10 @@ class Estimate:
     def to_json(self) -> dict[str, Any]:
         """Return {"value", "status", "method", "details"} (the bounds.json entry)."""
         return {
-            "value": _json_float(self.value),
+            "value": finite_or_none(self.value),
             "status": self.status,
             "method": self.method,
-            "details": _jsonable(self.details),
+            "details": json_safe(self.details),
         }
 
 
@@ -774,17 +775,13 @@ class PlanSolver:
 
         key = (n_phases, warm)
         if key not in self._ocps:
-            mpc = self.cfg.mpc
-            settings = OcpSettings(
-                n_phases=n_phases,
-                nodes_per_phase=mpc.nodes_per_phase,
+            settings = OcpSettings.from_mpc(
+                self.cfg.mpc,
+                n_phases,
                 terminal="rest",
-                duration_min_s=mpc.phase_duration_min_s,
-                duration_max_s=mpc.phase_duration_max_s,
                 warm_start=warm,
                 tol=1e-9 if warm else 1e-8,
                 max_iter=500 if warm else 3000,
-                torque_regularization=mpc.torque_regularization,
                 extra_options=MUMPS_OPTIONS,
             )
             self._ocps[key] = WaypointOcp(self.cfg.vehicle, self.cfg.limits, settings)
@@ -910,7 +907,7 @@ class BoundsResult:
         doc["rho_m"] = self.rho_m
         doc["dt_s"] = self.dt_s
         doc["scenario"] = self.scenario.describe()
-        doc["extras"] = _jsonable(self.extras)
+        doc["extras"] = json_safe(self.extras)
         return doc
 
 
@@ -1218,24 +1215,3 @@ def _stage(progress: Progress | None, name: str) -> None:
 def _step(progress: Progress | None, count: int) -> None:
     if progress is not None:
         progress.step(count)
-
-
-def _json_float(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-
-def _jsonable(obj: Any) -> Any:
-    """Return obj with numpy values as Python ones and non-finite floats as None."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return _json_float(float(obj))
-    return obj

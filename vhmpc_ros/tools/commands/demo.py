@@ -10,11 +10,11 @@ every waypoint was passed and the final state captured.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
+from vhmpc_ros.core.json_values import json_safe
 from vhmpc_ros.tools import cli_common
 
 PROFILES = ("none", "constant", "random", "sinusoid", "gust", "adversarial")
@@ -116,17 +116,6 @@ def link_text(link: dict[str, Any]) -> str:
     return f"link: {link.get('forwarded', 0)} frames forwarded, {link.get('dropped', 0)} dropped ({dirs})"
 
 
-def _json_safe(value: Any) -> Any:
-    """Return value with non-finite floats as None (sim.json is strict JSON)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
-
-
 def format_summary(summary: dict[str, Any]) -> str:
     """Return the summary table: per target pass time and closest approach, then the totals."""
     targets = [*summary["waypoints"], summary["final"]]
@@ -185,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         summary["link"] = link
     figures = sim_figures.write_all(record.result, cfg.mpc.waypoint_tolerance_m, out)  # as vhmpc sim's
     summary["figures"] = [f.name for f in figures]
-    summary = _json_safe(summary)
+    summary = json_safe(summary)
     path = cli_common.write_json(out / "sim.json", summary)
     print(format_summary(summary))
     print(f"wrote {path}, {len(figures)} figures and the nodes' logs (planner.log, plant.log) to {out}")
