@@ -66,7 +66,11 @@ plant:
     clock_mode: realtime           # realtime | lockstep (lockstep: plant publishes /clock)
     integration_step_s: 0.005
     odom_rate_hz: 100.0            # odometry rate = setpoint sampling rate (lockstep step 10 ms)
-    setpoint_timeout_s: 0.5        # realtime: older cmd_wrench engages the level-hover failsafe
+    setpoint_hold_s: 0.05          # a setpoint is held at most this long, then the failsafe flies
+    failsafe_release_s: 0.2        # the failsafe releases after this long of an unbroken setpoint stream
+    failsafe_action: hold          # hold | land, once the failsafe has brought the vehicle to rest
+    failsafe_land_speed_mps: 0.5   # land: descent speed
+    failsafe_land_altitude_m: 0.0  # land: the ground's altitude in odom
     lockstep_timeout_s: 5.0        # lockstep: wall time without an answer before the failsafe
     lockstep_resend_s: 0.1         # lockstep: resend an unanswered step's odom and clock
     diagnostics_period_s: 0.5      # wall time between plant diagnostics
@@ -87,6 +91,12 @@ plant:
       rotating: false              # sinusoid profile
       gust_duration_s: 1.0         # gust profile
       mean_gap_s: 2.0              # gust profile
+    faults:                        # fault injection, all off by default (times: simulated, from t = 0)
+      odom_drop_windows_s: [0.0, 0.0]        # [start, end, start, end, ...]: odometry lost in these windows
+      odom_delay_s: 0.0                      # realtime: odometry published this much later, own stamp kept
+      odom_noise_std: [0.0, 0.0, 0.0, 0.0]   # Gaussian noise: position m, velocity m/s, angles rad, rates rad/s
+      setpoint_drop_windows_s: [0.0, 0.0]    # incoming cmd_wrench lost in these windows
+      seed: 0                                # seed of the odometry noise
     mismatch:
       mass_scale: 1.0
       inertia_scale: 1.0

@@ -9,20 +9,34 @@ and ``diagnostics``.
 Clock modes (parameter ``clock_mode``):
 
 - ``realtime``: a wall-clock timer steps the plant so that simulated time keeps
-  up with the wall clock; odometry is stamped with ROS time. A setpoint older
-  than ``setpoint_timeout_s`` (or none yet) engages the level-hover failsafe.
+  up with the wall clock; odometry is stamped with ROS time. A setpoint is held
+  for at most ``setpoint_hold_s`` (wall time since it arrived, and plant time
+  since its stamp); after that, or before the first one, the failsafe flies
+  from the next integration step on.
 - ``lockstep``: the plant publishes ``/clock`` and the odometry of step k, then
   waits for a ``cmd_wrench`` stamped at or after t_k before integrating step k.
   Simulated time therefore stands still while the planner computes, whatever the
   machine's load. An unanswered step is re-sent every ``lockstep_resend_s`` (odom
   is best effort); after ``lockstep_timeout_s`` of wall time without an answer
-  the planner counts as lost: the failsafe engages and the plant runs on in real
-  time until an answer for the current step arrives again. Before the first
-  answer ever, the plant only waits.
+  the planner counts as lost: the failsafe engages (simulated time stood still
+  meanwhile, so the last setpoint was held for no simulated time at all) and the
+  plant runs on in real time until answers come back. Before the first answer
+  ever, the plant only waits. While an injected fault loses the odometry or the
+  setpoints of the current step, the plant does not wait for an answer: it steps
+  on (one step per tick), and the setpoint hold and the failsafe act in
+  simulated time.
 
-The failsafe is a level hover: LQR on the hover linearisation toward the level,
-motionless state at the position and heading where it engaged (the plant knows
-its true state and parameters, as an autopilot's own position hold would).
+The failsafe is an autopilot's (:mod:`sim_plant.failsafe`): from whatever state
+it engages in, it kills the body rates and levels the vehicle within the torque
+limits, arrests the velocity, then holds the position it came to rest at
+(``failsafe_action: hold``) or lands (``land``), using the plant's true state
+and parameters as an autopilot uses its estimator. It releases only after
+``failsafe_release_s`` of an unbroken stream of setpoints (no gap longer than
+``setpoint_hold_s``; in lockstep, that many consecutive answered steps).
+
+Fault injection (``faults.*``, all off by default, :mod:`sim_plant.faults`):
+odometry lost in windows of simulated time, delayed (realtime only), with
+Gaussian noise; incoming setpoints lost in windows.
 """
 
 from __future__ import annotations
@@ -33,8 +47,10 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, WrenchStamped
 from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -47,10 +63,10 @@ from msg_adapters import (
     seconds_from_time,
     time_from_seconds,
 )
+from sim_plant.failsafe import Failsafe, tilt_rad
+from sim_plant.faults import OdometryFaults, SetpointFaults, windows_from_flat
 from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
-from vhmpc_ros.core.feedback import TrackingFeedback
-from vhmpc_ros.core.model import hover_input
-from vhmpc_ros.core.params import NX, load_config
+from vhmpc_ros.core.params import NX, ConfigError, load_config
 from vhmpc_ros.ros import qos
 from vhmpc_ros.ros.node_common import (
     ClockMode,
@@ -60,6 +76,8 @@ from vhmpc_ros.ros.node_common import (
 )
 
 DIAGNOSTIC_NAME = "plant: simulation"
+ODOM_WINDOWS = "faults.odom_drop_windows_s"
+SETPOINT_WINDOWS = "faults.setpoint_drop_windows_s"
 MAX_CATCH_UP_STEPS = 25  # a late timer integrates at most this many steps at once (0.25 s)
 STAMP_EPS_S = 1e-9
 
@@ -71,24 +89,50 @@ class PlantNode(Node):
         super().__init__("plant")
         base = load_config()
         self.cfg = declare_settings(self, base, ("vehicle", "limits", "plant"))
+        self.add_on_set_parameters_callback(self._on_fault_windows)
         section = self.cfg.plant
+        faults = section.faults
         self.mode = ClockMode(section.clock_mode)
         self.step_s = 1.0 / section.odom_rate_hz
         x0 = np.zeros(NX)
         x0[0:3] = section.initial_position_m  # three finite numbers: checked by declare_settings
         x0[8] = section.initial_yaw_rad
         self.plant = plant_from_config(self.cfg, x0=x0)
-        self.failsafe = TrackingFeedback(self.plant.vehicle, self.cfg.limits)
-        self.hover_u = hover_input(self.plant.vehicle)
+        try:
+            self.failsafe = Failsafe(
+                self.plant.vehicle,
+                self.cfg.limits,
+                section.failsafe_action,
+                land_speed_mps=section.failsafe_land_speed_mps,
+                land_altitude_m=section.failsafe_land_altitude_m,
+            )
+            self.odom_faults = OdometryFaults(
+                windows_from_flat(faults.odom_drop_windows_s, ODOM_WINDOWS),
+                faults.odom_delay_s,
+                faults.odom_noise_std,
+                faults.seed,
+            )
+            self.setpoint_faults = SetpointFaults(
+                windows_from_flat(faults.setpoint_drop_windows_s, SETPOINT_WINDOWS)
+            )
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        if self.mode is ClockMode.LOCKSTEP and self.odom_faults.delay_s > 0:
+            raise ConfigError(
+                "faults.odom_delay_s needs clock_mode realtime (lockstep waits for each answer)"
+            )
 
         self.failsafe_active = False
         self.failsafe_engagements = 0
+        self.failsafe_releases = 0
         self.setpoint_losses = 0  # engagements after setpoints had arrived (not the wait for the first)
         self.failsafe_reason = ""
-        self._hold = self.plant.state
+        self.dropped_setpoints = 0
         self._target: np.ndarray | None = None
         self._setpoint_wall_s: float | None = None  # receipt of the last valid setpoint
         self._setpoint_stamp_s = -np.inf
+        self._stream_start_wall_s = 0.0  # realtime: first setpoint of the current unbroken stream
+        self._answered_steps = 0  # lockstep: consecutive steps answered
         self.setpoints_received = 0
         self.rejected_setpoints = 0
         self.saturated_setpoints = 0
@@ -126,8 +170,33 @@ class PlantNode(Node):
         self.get_logger().info(
             f"plant node up: {self.mode.value} clock, step {self.step_s * 1e3:.1f} ms, "
             f"disturbance {dist.profile} W={dist.bound:g} ({dist.components}), "
-            f"setpoint timeout {section.setpoint_timeout_s:g} s"
+            f"setpoint hold {section.setpoint_hold_s:g} s, failsafe {section.failsafe_action}"
+            + (f", odometry faults {self.odom_faults.describe()}" if self.odom_faults.active else "")
+            + (
+                f", setpoint drops {list(self.setpoint_faults.drop_windows)}"
+                if self.setpoint_faults.active
+                else ""
+            )
         )
+
+    def _on_fault_windows(self, params: list[Parameter]) -> SetParametersResult:
+        """Take new drop windows at run time (e.g. relative to a mission that has started)."""
+        updates = {}
+        for param in params:
+            if param.name in (ODOM_WINDOWS, SETPOINT_WINDOWS):
+                try:
+                    updates[param.name] = windows_from_flat(param.value, param.name)
+                except (TypeError, ValueError) as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+        if ODOM_WINDOWS in updates:
+            self.odom_faults.drop_windows = updates[ODOM_WINDOWS]
+        if SETPOINT_WINDOWS in updates:
+            self.setpoint_faults = SetpointFaults(updates[SETPOINT_WINDOWS])
+        for name, windows in updates.items():
+            self.get_logger().info(
+                f"{name} set to {list(windows)} (plant time now {self.plant.time_s:.2f} s)"
+            )
+        return SetParametersResult(successful=True)
 
     # ---- time
     def _stamp_s(self) -> float:
@@ -149,6 +218,9 @@ class PlantNode(Node):
         except AdapterError as exc:
             self._reject(str(exc))
             return
+        if self.setpoint_faults.dropped(self.plant.time_s):
+            self.dropped_setpoints += 1
+            return
         stamp_s = seconds_from_time(msg.header.stamp)
         if self.mode is ClockMode.LOCKSTEP:
             # The answer for the current step (the previous one too while free running).
@@ -158,12 +230,15 @@ class PlantNode(Node):
                 return
         if not self._hold_setpoint(u):
             return
-        self._setpoint_wall_s = time.monotonic()
+        now = time.monotonic()
+        hold = self._param("setpoint_hold_s")
+        if self._setpoint_wall_s is None or now - self._setpoint_wall_s > hold:
+            self._stream_start_wall_s = now
+        self._setpoint_wall_s = now
         self._setpoint_stamp_s = stamp_s
-        if self.failsafe_active:
-            self._set_failsafe(False, "setpoints are back")
         if self.mode is ClockMode.LOCKSTEP:
             self._answered_once = True
+            self._answered_steps += 1
             self._free_running = False
             self._advance()
             self._publish_step()
@@ -198,30 +273,57 @@ class PlantNode(Node):
             return
         self.failsafe_active = active
         self.failsafe_reason = reason if active else ""
+        x = self.plant.state
+        p = np.round(x[0:3], 2).tolist()
         if active:
             self.failsafe_engagements += 1
             self.setpoint_losses += int(self._setpoint_wall_s is not None)
-            x = self.plant.state
-            self._hold = np.zeros(NX)
-            self._hold[0:3] = x[0:3]
-            self._hold[8] = x[8]
-            p = np.round(x[0:3], 2).tolist()
-            text = f"failsafe engaged: {reason}; level hover at {p} m"
+            self.failsafe.reset(self.plant.time_s)
+            text = (
+                f"failsafe engaged: {reason}; recovering from {p} m, "
+                f"{np.linalg.norm(x[3:6]):.2f} m/s, tilt {np.degrees(tilt_rad(x)):.0f} deg, "
+                f"then {self.failsafe.action.value}"
+            )
             if self._setpoint_wall_s is None:
                 self.get_logger().info(text)  # waiting for the first setpoint
             else:
                 self.get_logger().error(text)  # rclpy wants one severity per call site
         else:
-            self.get_logger().info(f"failsafe released: {reason}")
+            self.failsafe_releases += 1
+            self.get_logger().info(f"failsafe released at {p} m: {reason}")
         self._publish_diagnostics()
 
-    def _apply_failsafe(self) -> None:
-        if self.failsafe_active:
-            self.plant.set_input(self.failsafe.command(self.hover_u, self._hold, self.plant.state))
+    def _release_s(self) -> float:
+        return self._param("failsafe_release_s")
+
+    def _update_failsafe(self) -> None:
+        """Engage when the setpoint is older than the hold time; release after a steady stream."""
+        hold = self._param("setpoint_hold_s")
+        if self.mode is ClockMode.LOCKSTEP:
+            if not self._answered_once:
+                return
+            age = self.plant.time_s - self._setpoint_stamp_s
+            if age > hold + STAMP_EPS_S:
+                self._answered_steps = 0
+                self._set_failsafe(True, f"setpoint older than {hold:g} s (simulated time)")
+            elif self.failsafe_active and self._answered_steps * self.step_s >= self._release_s():
+                self._set_failsafe(False, f"{self._answered_steps} steps answered in a row")
+            return
+        now = time.monotonic()
+        if not self._setpoint_fresh(now):
+            why = "no setpoint yet" if self._setpoint_wall_s is None else "setpoint older than"
+            self._set_failsafe(True, f"{why} {hold:g} s" if self._setpoint_wall_s else why)
+        elif self.failsafe_active:
+            steady_s = now - self._stream_start_wall_s
+            if steady_s >= self._release_s():
+                self._set_failsafe(False, f"setpoints steady for {steady_s:.2f} s")
 
     # ---- stepping
     def _advance(self) -> None:
-        """Integrate one step with the held input."""
+        """Integrate one step with the held setpoint or, when engaged, the failsafe's input."""
+        self._update_failsafe()
+        if self.failsafe_active:
+            self.plant.set_input(self.failsafe.command(self.plant.state, self.plant.time_s))
         try:
             self.plant.advance(None, self.step_s, target=self._target)
         except NonFiniteStateError as exc:
@@ -231,8 +333,9 @@ class PlantNode(Node):
         self._steps += 1
 
     def _publish_odometry(self) -> None:
-        stamp = time_from_seconds(self._stamp_s())
-        publish_if_up(self, self.odom_pub, odometry_from_state(self.plant.state, stamp))
+        for t_s, x in self.odom_faults.measure(self.plant.time_s, self.plant.state):
+            stamp = time_from_seconds(self._epoch_s + t_s)
+            publish_if_up(self, self.odom_pub, odometry_from_state(x, stamp))
         w = Float64MultiArray()
         w.layout.dim = [MultiArrayDimension(label="w", size=NX, stride=NX)]
         w.data = [float(v) for v in self.plant.last_disturbance]
@@ -249,10 +352,8 @@ class PlantNode(Node):
     def _setpoint_fresh(self, now_s: float) -> bool:
         if self._setpoint_wall_s is None:
             return False
-        timeout = self._param("setpoint_timeout_s")
-        return (now_s - self._setpoint_wall_s) <= timeout and (
-            self._stamp_s() - self._setpoint_stamp_s
-        ) <= timeout
+        hold = self._param("setpoint_hold_s")
+        return (now_s - self._setpoint_wall_s) <= hold and (self._stamp_s() - self._setpoint_stamp_s) <= hold
 
     def _realtime_tick(self) -> None:
         """Step the plant up to the wall clock; failsafe when the setpoint is stale."""
@@ -270,11 +371,7 @@ class PlantNode(Node):
             due = MAX_CATCH_UP_STEPS
         if due <= 0:
             return
-        if not self._setpoint_fresh(now):
-            why = "no setpoint yet" if self._setpoint_wall_s is None else "setpoint timeout"
-            self._set_failsafe(True, f"{why} ({self._param('setpoint_timeout_s'):g} s)")
         for _ in range(due):
-            self._apply_failsafe()
             self._advance()
         self._publish_odometry()
 
@@ -284,12 +381,19 @@ class PlantNode(Node):
         if self._free_running:
             due = int((now - self._wall_start_s) / self.step_s) - self._steps
             for _ in range(min(max(due, 0), MAX_CATCH_UP_STEPS)):
-                self._apply_failsafe()
                 self._advance()
                 self._publish_step()
             return
+        t = self.plant.time_s
+        if self._answered_once and (self.odom_faults.dropping(t) or self.setpoint_faults.dropped(t)):
+            # This step's odometry or its answer is lost by injection: no answer to wait for.
+            self._answered_steps = 0
+            self._advance()
+            self._publish_step()
+            return
         waited = now - self._wait_start_s
         if self._answered_once and waited > self._param("lockstep_timeout_s"):
+            self._answered_steps = 0
             self._set_failsafe(True, f"no answer for step t = {self.plant.time_s:.2f} s in {waited:.2f} s")
             self._free_running = True
             self._wall_start_s = now - self._steps * self.step_s
@@ -304,7 +408,7 @@ class PlantNode(Node):
         """Publish the plant's state of health."""
         if self.failsafe_active:
             level = DiagnosticLevel.WARN if self._setpoint_wall_s is None else DiagnosticLevel.ERROR
-            message = f"failsafe level hover: {self.failsafe_reason}"
+            message = f"failsafe {self.failsafe.phase.value}: {self.failsafe_reason}"
         elif self._diverged:
             level, message = DiagnosticLevel.ERROR, "integration diverged"
         elif self.rejected_setpoints or self.saturated_setpoints:
@@ -318,6 +422,11 @@ class PlantNode(Node):
             "sim_time_s": self.plant.time_s,
             "failsafe_active": self.failsafe_active,
             "failsafe_engagements": self.failsafe_engagements,
+            "failsafe_releases": self.failsafe_releases,
+            "failsafe_phase": self.failsafe.phase.value if self.failsafe_active else "",
+            "failsafe_action": self.failsafe.action.value,
+            "dropped_setpoints": self.dropped_setpoints,
+            "dropped_odometry": self.odom_faults.dropped,
             "setpoint_losses": self.setpoint_losses,
             "setpoints_received": self.setpoints_received,
             "rejected_setpoints": self.rejected_setpoints,

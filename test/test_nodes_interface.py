@@ -169,7 +169,8 @@ def test_plant_rejects_non_finite_and_saturates_out_of_range_setpoints(
 
     from vhmpc_ros.ros import qos
 
-    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
+    # Single setpoints, not a stream: hold each long enough for the WARN to be the latest status.
+    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME, "-p", "setpoint_hold_s:=2.0"])
     rec = Recorder(ros_node)
     cmd_pub = ros_node.node.create_publisher(WrenchStamped, "cmd_wrench", qos.CMD_WRENCH)
     procs.wait_for(lambda: rec.plant and cmd_pub.get_subscription_count() > 0, STARTUP_TIMEOUT_S,

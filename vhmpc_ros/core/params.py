@@ -365,6 +365,40 @@ class MismatchSettings:
 
 
 @dataclasses.dataclass(frozen=True)
+class FaultSettings:
+    """Fault injection of the plant (``faults.*``), all off by default; times are simulated, from t = 0."""
+
+    odom_drop_windows_s: tuple[float, ...] = param(
+        (0.0, 0.0),
+        "odometry lost in windows [start, end, start, end, ...] of simulated time; [0, 0] = none",
+        "s",
+        0.0,
+        1e6,
+        read_only=False,
+    )
+    odom_delay_s: float = param(
+        0.0, "odometry published this much later, its own stamp kept (realtime only)", "s", 0.0, 10.0
+    )
+    odom_noise_std: tuple[float, ...] = param(
+        (0.0, 0.0, 0.0, 0.0),
+        "Gaussian odometry noise std: position [m], velocity [m/s], Euler angles [rad], body rates [rad/s]",
+        "",
+        0.0,
+        100.0,
+        length=4,
+    )
+    setpoint_drop_windows_s: tuple[float, ...] = param(
+        (0.0, 0.0),
+        "incoming cmd_wrench lost in windows [start, end, ...] of simulated time; [0, 0] = none",
+        "s",
+        0.0,
+        1e6,
+        read_only=False,
+    )
+    seed: int = param(0, "seed of the odometry noise", "", 0, 2**31 - 1)
+
+
+@dataclasses.dataclass(frozen=True)
 class PlantSettings:
     """Parameters of the ``plant`` node and of every in-process plant (their ROS names have no prefix)."""
 
@@ -378,13 +412,31 @@ class PlantSettings:
     odom_rate_hz: float = param(
         100.0, "odometry rate = setpoint sampling rate (lockstep: step rate)", "Hz", 1.0, 1000.0
     )
-    setpoint_timeout_s: float = param(
-        0.5,
-        "realtime: cmd_wrench older than this engages the level-hover failsafe",
+    setpoint_hold_s: float = param(
+        0.05,
+        "a cmd_wrench is held at most this long (wall time since receipt and plant time since its stamp), "
+        "then the failsafe flies",
         "s",
         1e-3,
         10.0,
         read_only=False,
+    )
+    failsafe_release_s: float = param(
+        0.2,
+        "the failsafe releases after this long of setpoints with no gap over setpoint_hold_s "
+        "(lockstep: consecutive answered steps)",
+        "s",
+        0.0,
+        60.0,
+        read_only=False,
+    )
+    failsafe_action: str = param(
+        "hold", "what the failsafe does once the vehicle is at rest: hold the position or land",
+        choices=("hold", "land"),
+    )  # fmt: skip
+    failsafe_land_speed_mps: float = param(0.5, "failsafe land: descent speed", "m/s", 0.05, 5.0)
+    failsafe_land_altitude_m: float = param(
+        0.0, "failsafe land: altitude of the ground in odom", "m", -1e4, 1e4
     )
     lockstep_timeout_s: float = param(
         5.0,
@@ -417,6 +469,7 @@ class PlantSettings:
         "plant/disturbance", "debug output: w applied at the last step (std_msgs/Float64MultiArray)"
     )
     disturbance: DisturbanceSettings = section(DisturbanceSettings)
+    faults: FaultSettings = section(FaultSettings)
     mismatch: MismatchSettings = section(MismatchSettings)
 
 
