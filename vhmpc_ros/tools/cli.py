@@ -1,4 +1,4 @@
-"""The ``vhmpc`` command line: plan, sim, demo, bench, bounds, experiments, montecarlo."""
+"""The ``vhmpc`` command line: plan, sim, demo, bench, bounds, experiments, montecarlo, record, plot."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ COMMANDS = {
     "bounds": "Theorem 1-2 constants and bounds for our model",
     "experiments": "the comparative experiments of Section 4.3",
     "montecarlo": "a seeded campaign of closed-loop flights: random missions, mismatch, disturbances",
+    "record": "record every topic of a ROS flight to an MCAP file",
+    "plot": "the flight figures of an MCAP record",
 }
 
 

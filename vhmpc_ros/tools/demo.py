@@ -45,6 +45,8 @@ DOMAIN_IDS = range(1, 102)  # ids whose DDS ports stay below the Linux ephemeral
 SIGINT_WAIT_S = 10.0
 SPIN_PERIOD_S = 0.01
 PROGRESS_PERIOD_S = 1.0
+RECORDER_NODE = "vhmpc_recorder"
+RECORDED_TOPICS = ("odom", "cmd_wrench", "waypoints", "diagnostics")  # recording before the mission
 
 
 class DemoError(RuntimeError):
@@ -65,6 +67,7 @@ class DemoOptions:
     # Where the nodes run: None on this host; a vhmpc_ros.tools.netlink.TwoHosts puts the plant
     # (and this process's watcher) and the planner on two hosts joined by its emulated link.
     hosts: Any = None
+    record_path: Path | None = None  # an MCAP record of every topic of the flight
 
 
 # ---- processes
@@ -131,7 +134,11 @@ def node_executable(name: str) -> list[str]:
     script = Path(sys.executable).parent / name
     if script.is_file() and os.access(script, os.X_OK):
         return [str(script)]
-    module = {"planner": "vhmpc_ros.ros.planner_node", "plant": "sim_plant.plant_node"}[name]
+    module = {
+        "planner": "vhmpc_ros.ros.planner_node",
+        "plant": "sim_plant.plant_node",
+        "vhmpc": "vhmpc_ros.tools.cli",
+    }[name]
     return [sys.executable, "-m", module]
 
 
@@ -208,11 +215,22 @@ def start_node(
     name: str, options: DemoOptions, cfg: Config, env: dict[str, str], log_dir: Path
 ) -> NodeProcess:
     """Start one node process in a new session (on its host when ``options.hosts`` places it)."""
-    log_path = log_dir / f"{name}.log"
     prefix = [] if options.hosts is None else options.hosts.exec_prefix(name)
+    argv = [*prefix, *node_executable(name), *node_arguments(name, options, cfg)]
+    return start_process(name, argv, env, log_dir)
+
+
+def start_recorder(path: Path, env: dict[str, str], log_dir: Path) -> NodeProcess:
+    """Start ``vhmpc record --out path`` in a new session."""
+    return start_process("recorder", [*node_executable("vhmpc"), "record", "--out", str(path)], env, log_dir)
+
+
+def start_process(name: str, argv: list[str], env: dict[str, str], log_dir: Path) -> NodeProcess:
+    """Start one process in a new session, its output to ``log_dir/<name>.log``."""
+    log_path = log_dir / f"{name}.log"
     with open(log_path, "wb") as log:
         popen = subprocess.Popen(
-            [*prefix, *node_executable(name), *node_arguments(name, options, cfg)],
+            argv,
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -257,6 +275,55 @@ def cycle_report(values: dict[str, str], t0_s: float) -> CycleReport | None:
     )
 
 
+# ---- what the flight said
+
+
+@dataclasses.dataclass
+class FlightLog:
+    """The messages a flight is judged from: odometry, setpoints and diagnostics, in arrival order."""
+
+    odom: list[tuple[float, np.ndarray]] = dataclasses.field(default_factory=list)
+    commands: list[tuple[float, np.ndarray]] = dataclasses.field(default_factory=list)
+    planner: list[dict[str, str]] = dataclasses.field(default_factory=list)  # every planner: mpc status
+    plant: dict[str, str] = dataclasses.field(default_factory=dict)  # the latest plant status
+    rejections: list[str] = dataclasses.field(default_factory=list)
+    status_prefix: str = ""  # the vehicle's namespace in its status names ('uav1/')
+
+    def add_odom(self, msg: Any) -> None:
+        """Keep a valid odometry sample (ROS time [s], state)."""
+        from msg_adapters import AdapterError, seconds_from_time, state_from_odometry
+
+        with contextlib.suppress(AdapterError):
+            self.odom.append((seconds_from_time(msg.header.stamp), state_from_odometry(msg)))
+
+    def add_command(self, msg: Any) -> None:
+        """Keep a valid setpoint (ROS time [s], u)."""
+        from msg_adapters import AdapterError, control_from_wrench, seconds_from_time
+
+        with contextlib.suppress(AdapterError):
+            self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
+
+    def add_diagnostics(self, msg: Any) -> None:
+        """Keep the planner's and the plant's statuses."""
+        for status in msg.status:
+            if not status.name.startswith(self.status_prefix):
+                continue  # another vehicle's
+            name = status.name[len(self.status_prefix) :]
+            if name == "planner: mpc":
+                self.planner.append(diagnostic_values(status))
+            elif name == "planner: waypoints":
+                self.rejections.append(status.message)
+            elif name.startswith("plant:"):
+                self.plant = diagnostic_values(status)
+
+    def mission_report(self, mission_id: int = 1) -> dict[str, str] | None:
+        """Return the planner's latest status of the given mission."""
+        for values in reversed(self.planner):
+            if values.get("mission_id") == str(mission_id):
+                return values
+        return None
+
+
 # ---- the watcher node
 
 
@@ -280,36 +347,22 @@ class Watcher:
         self.node = rclpy.create_node("vhmpc_demo", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.odom: list[tuple[float, np.ndarray]] = []
-        self.commands: list[tuple[float, np.ndarray]] = []
-        self.planner: list[dict[str, str]] = []  # every planner: mpc status, in order
-        self.plant: dict[str, str] = {}  # the latest plant status
-        self.rejections: list[str] = []
+        self.log = FlightLog()
+        self.odom = self.log.odom
+        self.commands = self.log.commands
+        self.planner = self.log.planner
+        self.rejections = self.log.rejections
         self.waypoints_pub = self.node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
-        self.node.create_subscription(Odometry, "odom", self._on_odom, qos.ODOM)
-        self.node.create_subscription(WrenchStamped, "cmd_wrench", self._on_command, qos.CMD_WRENCH)
-        self.node.create_subscription(DiagnosticArray, "diagnostics", self._on_diagnostics, qos.DIAGNOSTICS)
+        self.node.create_subscription(Odometry, "odom", self.log.add_odom, qos.ODOM)
+        self.node.create_subscription(WrenchStamped, "cmd_wrench", self.log.add_command, qos.CMD_WRENCH)
+        self.node.create_subscription(
+            DiagnosticArray, "diagnostics", self.log.add_diagnostics, qos.DIAGNOSTICS
+        )
 
-    def _on_odom(self, msg: Any) -> None:
-        from msg_adapters import AdapterError, seconds_from_time, state_from_odometry
-
-        with contextlib.suppress(AdapterError):
-            self.odom.append((seconds_from_time(msg.header.stamp), state_from_odometry(msg)))
-
-    def _on_command(self, msg: Any) -> None:
-        from msg_adapters import AdapterError, control_from_wrench, seconds_from_time
-
-        with contextlib.suppress(AdapterError):
-            self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
-
-    def _on_diagnostics(self, msg: Any) -> None:
-        for status in msg.status:
-            if status.name == "planner: mpc":
-                self.planner.append(diagnostic_values(status))
-            elif status.name == "planner: waypoints":
-                self.rejections.append(status.message)
-            elif status.name.startswith("plant:"):
-                self.plant = diagnostic_values(status)
+    @property
+    def plant(self) -> dict[str, str]:
+        """Return the plant's latest status."""
+        return self.log.plant
 
     def spin_for(self, seconds: float) -> None:
         """Run callbacks for about ``seconds`` of wall time."""
@@ -323,6 +376,13 @@ class Watcher:
         """Return the names of the nodes visible on the domain."""
         return set(self.node.get_node_names())
 
+    def recording(self, topics: tuple[str, ...]) -> bool:
+        """Return whether the recorder node has subscribed to each of these topics."""
+        return all(
+            any(info.node_name == RECORDER_NODE for info in self.node.get_subscriptions_info_by_topic(t))
+            for t in topics
+        )
+
     def publish_mission(self) -> None:
         """Publish the mission (transient local: a planner restarted later still gets it)."""
         from msg_adapters import pose_array_from_mission
@@ -331,10 +391,7 @@ class Watcher:
 
     def mission_report(self, mission_id: int = 1) -> dict[str, str] | None:
         """Return the planner's latest status of the given mission."""
-        for values in reversed(self.planner):
-            if values.get("mission_id") == str(mission_id):
-                return values
-        return None
+        return self.log.mission_report(mission_id)
 
     def close(self) -> None:
         """Destroy the node and its context."""
@@ -441,6 +498,7 @@ def run_demo(
     if options.hosts is not None:
         env = options.hosts.environment(env)
     nodes: list[NodeProcess] = []
+    recorder: NodeProcess | None = None
     watcher: Watcher | None = None
     codes: dict[str, int] = {}
     on_host = contextlib.ExitStack()  # the watcher joins the plant's host, if there are two
@@ -452,12 +510,18 @@ def run_demo(
         say(f"vhmpc demo: {mode} clock, disturbance {profile} W = {bound:g}, ROS_DOMAIN_ID {lease.domain_id}")
         adopt_environment(env)  # the watcher node in this process: same domain, localhost only
         watcher = Watcher(lease.domain_id, cfg, mission)
+        if options.record_path is not None:
+            recorder = start_recorder(options.record_path, env, out_dir)
         nodes = [start_node(name, options, cfg, env, out_dir) for name in ("plant", "planner")]
-        _wait(watcher, nodes, options.startup_timeout_s, "the plant and planner to come up", lambda: (
+        watched = nodes if recorder is None else [*nodes, recorder]
+        _wait(watcher, watched, options.startup_timeout_s, "the plant and planner to come up", lambda: (
             {"planner", "plant"} <= watcher.node_names()
             and watcher.waypoints_pub.get_subscription_count() > 0
             and bool(watcher.odom)
+            and (recorder is None or watcher.recording(RECORDED_TOPICS))
         ))  # fmt: skip
+        if recorder is not None:
+            say(f"recording every topic to {options.record_path}")
         n = mission.waypoints_m.reshape(-1, 3).shape[0]
         say(
             f"nodes up; publishing the mission: {n} waypoints, "
@@ -470,7 +534,7 @@ def run_demo(
         timed_out = False
         while True:
             watcher.spin_for(SPIN_PERIOD_S * 5)
-            _check_alive(nodes)
+            _check_alive(watched)
             report = watcher.mission_report()
             if flight.t0_s is None and report is not None:
                 flight.t0_s = _number(report, "mission_start_s")
@@ -492,6 +556,8 @@ def run_demo(
         for node in nodes:
             node.interrupt()  # both at once: neither waits for the other
         codes = {node.name: node.stop() for node in nodes}
+        if recorder is not None:  # after the nodes: it records to their last message
+            codes[recorder.name] = recorder.stop()
         if watcher is not None:
             watcher.close()
         on_host.close()
@@ -520,22 +586,32 @@ def _check_alive(nodes: list[NodeProcess]) -> None:
             )
 
 
-def _record(
-    flight: Flight,
-    watcher: Watcher,
-    codes: dict[str, int],
-    cfg: Config,
-    mission: Mission,
-    options: DemoOptions,
-    timed_out: bool,
-    wall_s: float,
-) -> DemoRecord:
-    t0 = flight.t0_s if flight.t0_s is not None else 0.0
-    odom = [(t - t0, x) for t, x in watcher.odom if t >= t0 - 1e-9]
+def flight_result(
+    log: FlightLog, cfg: Config, mission: Mission, t0_s: float | None, wall_s: float, mission_id: int = 1
+) -> tuple[SimResult, dict[str, Any]]:
+    """Return the record of one mission from what the flight said, and the summary fields of the log.
+
+    The flight is judged afresh from the odometry from ``t0_s`` (the mission's
+    start, ROS time [s]) on, and everything is cut where the final state had
+    been held for ``capture_hold_s``: the live watcher and a recorded flight
+    (``vhmpc plot``) give the same result from the same messages.
+    """
+    t0 = t0_s if t0_s is not None else 0.0
+    flight = Flight(cfg, mission)
+    flight.t0_s = t0
+    odom = [(t, x) for t, x in _new_stamps(log.odom) if t >= t0 - 1e-9]
+    t_end = math.inf
+    for t, x in odom:
+        flight.judge.observe(t - t0, x)
+        if flight.finished(t):
+            t_end = t
+            break
+    odom = [(t - t0, x) for t, x in odom if t <= t_end + 1e-9]
     times = np.array([t for t, _ in odom]) if odom else np.zeros(1)
     states = np.array([x for _, x in odom]) if odom else np.zeros((1, 12))
-    cmds = [(t - t0, u) for t, u in watcher.commands if t >= t0 - 1e-9]
-    mission_diags = [v for v in watcher.planner if v.get("mission_id") == "1"]
+    cmds = [(t - t0, u) for t, u in _new_stamps(log.commands) if t0 - 1e-9 <= t <= t_end + 1e-9]
+    mission_diags = [v for v in log.planner if v.get("mission_id") == str(mission_id)]
+    mission_diags = [v for v in mission_diags if not _number(v, "time_s") > t_end + 1e-9]
     reports = [r for r in (cycle_report(v, t0) for v in mission_diags) if r is not None]
     last = mission_diags[-1] if mission_diags else {}
     judge = flight.judge
@@ -554,35 +630,59 @@ def _record(
         capture_time_s=judge.capture_time_s,
         final_error_m=float(np.linalg.norm(x_end[0:3] - mission.final_position_m)),
         final_speed_mps=float(np.linalg.norm(x_end[3:6])),
-        max_disturbance_norm=_number(watcher.plant, "max_disturbance_norm") if watcher.plant else 0.0,
+        max_disturbance_norm=_number(log.plant, "max_disturbance_norm") if log.plant else 0.0,
         fallbacks=int(_number(last, "fallbacks")) if last else 0,
         solver_failures=int(_number(last, "solver_failures")) if last else 0,
         wall_time_s=wall_s,
         horizon_mode=cfg.mpc.horizon_mode,
     )
+    extra = {
+        "odom_samples": len(odom),
+        "solve_status_counts": dict(collections.Counter(r.status.value for r in reports)),
+        "diagnostics_missed": _missing(cycles_seen),
+        "odom_fallbacks": int(_number(last, "odom_fallbacks")) if last else 0,
+        "setpoint_gap_max_ms": max((_number(v, "setpoint_gap_max_ms") for v in mission_diags), default=0.0),
+        "plant_failsafe_engagements": _plant_count(log, "failsafe_engagements"),
+        "plant_setpoint_losses": _plant_count(log, "setpoint_losses"),
+        "plant_saturated_setpoints": _plant_count(log, "saturated_setpoints"),
+    }
+    return result, extra
+
+
+def _record(
+    flight: Flight,
+    watcher: Watcher,
+    codes: dict[str, int],
+    cfg: Config,
+    mission: Mission,
+    options: DemoOptions,
+    timed_out: bool,
+    wall_s: float,
+) -> DemoRecord:
+    result, log_fields = flight_result(watcher.log, cfg, mission, flight.t0_s, wall_s)
     bound, profile = disturbance_choice(options, cfg)
     extra = {
         "clock_mode": "lockstep" if options.lockstep else "realtime",
         "disturbance": {"bound": bound, "profile": profile, "seed": options.seed},
         "timed_out": timed_out,
         "exit_codes": codes,
-        "odom_samples": len(odom),
-        "solve_status_counts": dict(collections.Counter(r.status.value for r in reports)),
-        "diagnostics_missed": _missing(cycles_seen),
-        "odom_fallbacks": int(_number(last, "odom_fallbacks")) if last else 0,
-        "setpoint_gap_max_ms": max((_number(v, "setpoint_gap_max_ms") for v in mission_diags), default=0.0),
-        "plant_failsafe_engagements": _plant_count(watcher, "failsafe_engagements"),
-        "plant_setpoint_losses": _plant_count(watcher, "setpoint_losses"),
-        "plant_saturated_setpoints": int(_number(watcher.plant, "saturated_setpoints"))
-        if watcher.plant
-        else 0,
+        **log_fields,
     }
     return DemoRecord(result, codes, extra)
 
 
-def _plant_count(watcher: Watcher, key: str) -> int:
+def _new_stamps(samples: list[tuple[float, np.ndarray]]) -> list[tuple[float, np.ndarray]]:
+    """Return the samples later than every one before them (a lockstep step re-sent is not a new one)."""
+    out: list[tuple[float, np.ndarray]] = []
+    for t, v in samples:
+        if not out or t > out[-1][0] + 1e-9:
+            out.append((t, v))
+    return out
+
+
+def _plant_count(log: FlightLog, key: str) -> int:
     """Return a counter of the plant's latest diagnostics (0 if none was heard)."""
-    return int(_number(watcher.plant, key)) if watcher.plant else 0
+    return int(_number(log.plant, key)) if log.plant else 0
 
 
 def _missing(cycles: list[int]) -> int:

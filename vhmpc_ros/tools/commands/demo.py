@@ -56,6 +56,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall time allowed for the flight [s] (default 120)",
     )
     add_two_host_arguments(p)
+    p.add_argument(
+        "--record",
+        nargs="?",
+        const="",
+        metavar="FILE.mcap",
+        help="record every topic of the flight to an MCAP file (default --out/flight.mcap); "
+        "vhmpc plot draws the figures from it",
+    )
     cli_common.add_config_argument(p)
     cli_common.add_out_argument(p, "demo")
     return p
@@ -147,6 +155,11 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = cli_common.load_config_arg(args.config)
     out = cli_common.output_dir(args.out, "demo")
+    record_path = None
+    if args.record is not None:
+        record_path = (Path(args.record) if args.record else out / "flight.mcap").resolve()
+        if record_path.suffix != ".mcap":
+            raise cli_common.CliError(f"--record {args.record}: the record's file name must end in .mcap")
     options = DemoOptions(
         lockstep=args.lockstep,
         disturbance_bound=args.disturbance,
@@ -154,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         config_path=Path(args.config).resolve() if args.config else None,
         timeout_s=args.timeout_s,
+        record_path=record_path,
     )
     if not 0 <= args.link_loss < 1:
         raise cli_common.CliError(f"--link-loss must be in [0, 1), got {args.link_loss:g}")
@@ -178,6 +192,8 @@ def run(args: argparse.Namespace) -> int:
     path = cli_common.write_json(out / "sim.json", summary)
     print(format_summary(summary))
     print(f"wrote {path}, {len(figures)} figures and the nodes' logs (planner.log, plant.log) to {out}")
+    if record_path is not None:
+        print(f"recorded the flight to {record_path} (vhmpc plot {record_path} draws these figures from it)")
     return 0 if record.success else 1
 
 
