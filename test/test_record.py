@@ -142,13 +142,15 @@ def test_demo_record_has_every_step_and_plot_reproduces_the_live_summary(
         assert msgs.get(topic), f"{topic} missing from the record: {sorted(msgs)}"
     assert len(msgs["/waypoints"]) == 1  # the mission, once
     # Every lockstep step: odometry stamps (re-sent steps aside) run 0, 10 ms, 20 ms ... with no gap,
-    # the clock ticks the same steps, and the planner answered each of them.
+    # the clock ticks the same steps, and the planner answered each of them
     odom_steps = np.unique(np.round([stamp_s(m) / STEP_S for m in msgs["/odom"]]).astype(int))
     assert odom_steps[0] == 0 and np.array_equal(odom_steps, np.arange(odom_steps[-1] + 1))
     clock_steps = np.unique(
         np.round([(m.clock.sec + m.clock.nanosec * 1e-9) / STEP_S for m in msgs["/clock"]])
     )
-    assert np.array_equal(clock_steps.astype(int), odom_steps)
+    # (the clock of a step goes out before its odometry: a stop in between leaves one more tick)
+    assert np.array_equal(clock_steps.astype(int)[: len(odom_steps)], odom_steps)
+    assert len(clock_steps) - len(odom_steps) in (0, 1)
     cmd_steps = np.unique(np.round([stamp_s(m) / STEP_S for m in msgs["/cmd_wrench"]]).astype(int))
     assert set(cmd_steps) <= set(odom_steps) and len(cmd_steps) >= len(odom_steps) - 1
     cycles = [
@@ -163,7 +165,7 @@ def test_demo_record_has_every_step_and_plot_reproduces_the_live_summary(
     assert plot.wait(timeout=120) == 0, procs.report()
     replayed = json.loads((replay / "sim.json").read_text())
     assert replayed["topic_counts"] == {t: len(v) for t, v in msgs.items()}
-    for field, value in summary.items():
+    for field, value in summary.items():  # the live watcher and the recorder got the same messages
         if field in replayed and field != "wall_time_s":
             assert replayed[field] == value, field
     for name in summary["figures"]:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import copy
 import dataclasses
 import fcntl
 import math
@@ -326,6 +327,15 @@ class FlightLog:
 
 # ---- the watcher node
 
+WATCH_DEPTH = 1000  # samples a watcher subscription queues (10 s of odometry)
+
+
+def _deeper(profile: Any) -> Any:
+    """Return a copy of a QoS profile with the watcher's queue depth."""
+    deeper = copy.copy(profile)
+    deeper.depth = WATCH_DEPTH
+    return deeper
+
 
 class Watcher:
     """An rclpy node in this process: publishes the mission, records odometry, setpoints, diagnostics."""
@@ -353,10 +363,14 @@ class Watcher:
         self.planner = self.log.planner
         self.rejections = self.log.rejections
         self.waypoints_pub = self.node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
-        self.node.create_subscription(Odometry, "odom", self.log.add_odom, qos.ODOM)
-        self.node.create_subscription(WrenchStamped, "cmd_wrench", self.log.add_command, qos.CMD_WRENCH)
+        # The node profiles, deeper: a watcher behind a busy flight queues what it has not read yet
+        # (depth 5 lost odometry samples on a loaded machine).
+        self.node.create_subscription(Odometry, "odom", self.log.add_odom, _deeper(qos.ODOM))
         self.node.create_subscription(
-            DiagnosticArray, "diagnostics", self.log.add_diagnostics, qos.DIAGNOSTICS
+            WrenchStamped, "cmd_wrench", self.log.add_command, _deeper(qos.CMD_WRENCH)
+        )
+        self.node.create_subscription(
+            DiagnosticArray, "diagnostics", self.log.add_diagnostics, _deeper(qos.DIAGNOSTICS)
         )
 
     @property
@@ -672,12 +686,15 @@ def _record(
 
 
 def _new_stamps(samples: list[tuple[float, np.ndarray]]) -> list[tuple[float, np.ndarray]]:
-    """Return the samples later than every one before them (a lockstep step re-sent is not a new one)."""
-    out: list[tuple[float, np.ndarray]] = []
+    """Return the first sample of each stamp, in stamp order (a lockstep step re-sent is not a new one).
+
+    By stamp, not arrival: a recorder's receive times need not order two samples
+    that arrived within a millisecond the way the watcher's callbacks did.
+    """
+    first: dict[int, tuple[float, np.ndarray]] = {}
     for t, v in samples:
-        if not out or t > out[-1][0] + 1e-9:
-            out.append((t, v))
-    return out
+        first.setdefault(round(t * 1e9), (t, v))
+    return [first[k] for k in sorted(first)]
 
 
 def _plant_count(log: FlightLog, key: str) -> int:
