@@ -312,7 +312,10 @@ def process_kill(
 def process_sweep(mode: str, bound: float, seed: int, kill_times_s: tuple[float, ...], hold_s: float,
                   action: str) -> list[dict[str, Any]]:  # fmt: skip
     """Run one process flight per kill time; a run that failed to fly is recorded with its error."""
+    from vhmpc_ros.tools.cli_common import eta_text
+
     out = []
+    start = time.perf_counter()
     for t_kill in kill_times_s:
         try:
             result = process_kill(mode, bound, seed, t_kill, hold_s, action)
@@ -320,8 +323,9 @@ def process_sweep(mode: str, bound: float, seed: int, kill_times_s: tuple[float,
             result = {"t_kill_s": t_kill, "error": str(exc)[-2000:], "passed": False}
         keys = ("max_tilt_deg", "altitude_loss_m", "horizontal_distance_m", "time_to_rest_s")
         shown = result["error"][-300:] if "error" in result else json.dumps({k: result[k] for k in keys})
-        print(f"  W={bound:g} t_k={t_kill:.1f}: passed={result['passed']} {shown}", flush=True)
         out.append(result)
+        done = eta_text(len(out), len(kill_times_s), time.perf_counter() - start)
+        print(f"  [{done}] W={bound:g} t_k={t_kill:.1f}: passed={result['passed']} {shown}", flush=True)
     return out
 
 

@@ -67,8 +67,14 @@ def main(argv: list[str] | None = None) -> int:
     tasks = [(d, loss, args.seed, c, args.max_time_s) for d in delays for loss in losses for c in modes]
     load_start = list(os.getloadavg())
     context = multiprocessing.get_context("spawn")
+    from vhmpc_ros.tools.cli_common import eta_text
+
+    start = time.monotonic()
     with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=context) as pool:
-        flights = list(pool.map(_fly, tasks))
+        futures = [pool.submit(_fly, task) for task in tasks]
+        for done, _ in enumerate(concurrent.futures.as_completed(futures), start=1):
+            print(f"link sweep: {eta_text(done, len(tasks), time.monotonic() - start)}", flush=True)
+        flights = [f.result() for f in futures]
     summary = {
         "command": "python -m bench.link_sweep " + " ".join(argv if argv is not None else sys.argv[1:]),
         "load_average_start": load_start,

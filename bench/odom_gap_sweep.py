@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from bench.kill_sweep import Flight, finish_figure, plant_arguments
+from vhmpc_ros.tools.cli_common import eta_text
 
 GAPS_S = (0.3, 0.6, 1.0)
 STARTS_S = tuple(round(1.0 + 0.9 * k, 1) for k in range(10))  # 1.0, 1.9, ..., 9.1 s into the mission
@@ -162,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
             results.append(r)
             shown = {k: r.get(k) for k in ("max_tilt_deg", "longest_beyond_tilt_bound_s", "completed",
                                            "nonfinite_setpoints", "capture_time_s")}  # fmt: skip
-            print(f"gap {gap:g} s at {t0:.1f} s: passed={r['passed']} {json.dumps(shown)}"
+            done = eta_text(len(results), len(args.gaps) * len(args.starts), time.perf_counter() - start)
+            print(f"[{done}] gap {gap:g} s at {t0:.1f} s: passed={r['passed']} {json.dumps(shown)}"
                   + (f" ERROR {r['error'][-300:]}" if "error" in r else ""), flush=True)  # fmt: skip
     info["load_average_end"] = list(os.getloadavg())
     info["wall_time_s"] = time.perf_counter() - start

@@ -123,6 +123,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
     every = np.concatenate([ms, np.asarray(cold_ms)])
     return {
         "solve_ms": _percentiles(ms),
+        "solve_ms_samples": [round(float(v), 4) for v in ms],  # bench/figures.py draws their distribution
         # Cold solves run from straight lines with their own budget: a mission's first,
         # as it starts (the vehicle at rest), and restarts after a long hover.
         "cold_solve_ms": cold_ms,
@@ -280,10 +281,13 @@ def run(out_dir: Path, methods: tuple[str, ...], cycles: int, log: Any = sys.std
     info = machine_info()
     info["openblas_num_threads"] = env["OPENBLAS_NUM_THREADS"]
     results: dict[str, Any] = {}
-    for method in methods:
+    bench_start = time.perf_counter()
+    for k, method in enumerate(methods, start=1):
         part = out_dir / f".{method}.json"
         start = time.perf_counter()
-        print(f"vhmpc bench: {method} ...", file=log, flush=True)
+        # No ETA: the methods' costs differ by orders of magnitude.
+        elapsed = f"elapsed {start - bench_start:.0f} s"
+        print(f"vhmpc bench: method {k}/{len(methods)} {method} ({elapsed}) ...", file=log, flush=True)
         cmd = [sys.executable, "-m", "bench.run_bench", "--worker", method, "--cycles", str(cycles)]
         proc = subprocess.run(cmd + ["--out", str(part)], env=env, cwd=root, check=False)
         if proc.returncode != 0 or not part.is_file():
@@ -321,6 +325,9 @@ def run(out_dir: Path, methods: tuple[str, ...], cycles: int, log: Any = sys.std
         "ratios": ratios,
         "targets": targets,
     }
+    from bench.figures import write_figures
+
+    record["figures"] = [p.name for p in write_figures(record, out_dir)]
     (out_dir / "bench.json").write_text(json.dumps(record, indent=1) + "\n")
     return record
 

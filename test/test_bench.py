@@ -29,6 +29,9 @@ def test_a_capped_baseline_run_writes_every_field(tmp_path):
         record["machine"]
     )
     assert "| naive |" in table(record)
+    assert len(m["solve_ms_samples"]) == 2  # the two cycle solves, for the figures beside bench.json
+    assert record["figures"] == ["solve_times.png", "ratios.png"]
+    assert all((tmp_path / name).stat().st_size > 10_000 for name in record["figures"])
 
 
 def test_ablation_variants_parse_into_profile_overrides():

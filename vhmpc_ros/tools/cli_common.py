@@ -12,6 +12,7 @@ import datetime
 import json
 import math
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
@@ -232,7 +233,9 @@ class ProgressDisplay:
     """Show stages and solver iterations on stderr: a tqdm bar on a terminal, else plain lines.
 
     Implements the ``stage(name)`` / ``step(count, **info)`` protocol that long-running
-    core functions report to (e.g. ``planning.PlanProgress``).
+    core functions report to (e.g. ``planning.PlanProgress``). A step that passes
+    ``total=N`` counts ``count`` of ``N`` items done and shows the elapsed time and
+    the ETA (from the mean time per item so far).
     """
 
     def __init__(
@@ -244,12 +247,14 @@ class ProgressDisplay:
         self.enabled = enabled
         self._bar: Any = None
         self._stage = ""
+        self._stage_start = time.monotonic()
         self._use_tqdm = enabled and _isatty(self.stream) and _tqdm() is not None
 
     def stage(self, name: str) -> None:
         """Start a stage (ends the previous one)."""
         self._finish_stage()
         self._stage = name
+        self._stage_start = time.monotonic()
         if not self.enabled:
             return
         if self._use_tqdm:
@@ -264,15 +269,31 @@ class ProgressDisplay:
             print(f"{self.prefix}: {name} ...", file=self.stream, flush=True)
 
     def step(self, count: int, **info: float) -> None:
-        """Report iteration ``count`` of the current stage with named values."""
+        """Report iteration ``count`` of the current stage with named values (``total``: of how many)."""
         if not self.enabled:
             return
+        total = info.pop("total", None)
         text = " ".join(f"{k}={v:.3g}" for k, v in info.items())
-        if self._bar is not None:
+        if total is not None:
+            self._count(count, int(total), text)
+        elif self._bar is not None:
             self._bar.update(count + 1 - self._bar.n)
             self._bar.set_postfix_str(f"iteration {count} {text}", refresh=False)
         elif count % self.every == 0:
             print(f"{self.prefix}: {self._stage} iteration {count} {text}", file=self.stream, flush=True)
+
+    def _count(self, done: int, total: int, text: str) -> None:
+        if self._bar is not None:
+            if self._bar.total != total:
+                self._bar.total = total
+                self._bar.bar_format = "{desc} {n_fmt}/{total_fmt} [{elapsed}<{remaining}]{postfix}"
+            self._bar.update(done - self._bar.n)
+            if text:
+                self._bar.set_postfix_str(text, refresh=False)
+            self._bar.refresh()
+        elif done % self.every == 0 or done == total:
+            line = eta_text(done, total, time.monotonic() - self._stage_start)
+            print(f"{self.prefix}: {self._stage} {line} {text}".rstrip(), file=self.stream, flush=True)
 
     def close(self) -> None:
         """End the display."""
@@ -288,6 +309,14 @@ class ProgressDisplay:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def eta_text(done: int, total: int, elapsed_s: float) -> str:
+    """Return ``done/total, elapsed E s, ETA R s``, the ETA from the mean time per item so far."""
+    if done <= 0:
+        return f"{done}/{total}, elapsed {elapsed_s:.0f} s, ETA -"
+    remaining_s = elapsed_s / done * max(total - done, 0)
+    return f"{done}/{total}, elapsed {elapsed_s:.0f} s, ETA {remaining_s:.0f} s"
 
 
 def _tqdm() -> Any:

@@ -583,7 +583,7 @@ def run_experiments(
 
     def tick(done: int, total: int) -> None:
         if progress is not None:
-            progress.step(done, runs=total)
+            progress.step(done, total=total)
 
     outcomes = run_all(cfg, all_specs, settings.workers, tick)
     n_a, n_b = len(specs_by_case["A"]), len(specs_by_case["B"])
