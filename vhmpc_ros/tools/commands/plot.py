@@ -31,8 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Draw the figures of a recorded flight; return the exit status."""
+    from vhmpc_ros.core.json_values import json_safe
     from vhmpc_ros.tools import sim_figures
-    from vhmpc_ros.tools.commands.demo import _json_safe
     from vhmpc_ros.tools.demo import flight_result
     from vhmpc_ros.tools.record import recorded_flight
 
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     summary["topic_counts"] = flight.counts
     figures = sim_figures.write_all(result, cfg.mpc.waypoint_tolerance_m, out)
     summary["figures"] = [f.name for f in figures]
-    written = cli_common.write_json(out / "sim.json", _json_safe(summary))
+    written = cli_common.write_json(out / "sim.json", json_safe(summary))
     status = "succeeded" if summary["success"] else "FAILED"
     print(f"{path}: {sum(flight.counts.values())} messages on {len(flight.counts)} topics; mission {status}")
     print(f"wrote {written} and {len(figures)} figures to {out}")
