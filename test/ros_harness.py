@@ -23,13 +23,13 @@ Example::
 
 The test process adopts the isolated environment itself (``conftest.pytest_configure``
 calls :func:`adopt_isolated_env`), so anything calling ``rclpy.init()`` in a test is on
-the session's domain too.
+the session's domain too. The lease and the environment are the package's
+(:mod:`vhmpc_ros.tools.ros_isolation`, which ``vhmpc demo`` uses as well).
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
 import re
 import shlex
@@ -37,21 +37,22 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
-BOOTSTRAP_GUARD = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
-DOMAIN_ID_MIN = 1  # 0 is everyone's default domain: never use it in tests
-DOMAIN_ID_MAX = 101
+from vhmpc_ros.tools.ros_isolation import (  # noqa: F401 - the harness's interface
+    BOOTSTRAP_GUARD,
+    DomainLease,
+    adopt_isolated_env,
+    isolated_env,
+    lease_domain_id,
+)
+
 POLL_PERIOD_S = 0.05
 REPORT_TAIL_CHARS = 6000
-
-# Variables that would tie a child to the parent's overlay or interpreter state.
-_SCRUBBED = (BOOTSTRAP_GUARD, "PYTHONHOME", "PYTHONSTARTUP")
 
 
 class HarnessTimeout(AssertionError):
@@ -64,87 +65,6 @@ class ProcessExited(AssertionError):
 
 # ---------------------------------------------------------------------------------------------
 # Isolated environment
-
-
-@dataclass
-class DomainLease:
-    """A ``ROS_DOMAIN_ID`` held exclusively by this process through a lock file."""
-
-    domain_id: int
-    _lock: IO[str] | None = field(default=None, repr=False)
-
-    def release(self) -> None:
-        """Give the domain back."""
-        if self._lock is not None:
-            self._lock.close()
-            self._lock = None
-
-
-def lease_domain_id(pid: int | None = None, lock_dir: Path | None = None) -> DomainLease:
-    """Lease a domain id in ``[DOMAIN_ID_MIN, DOMAIN_ID_MAX]`` no other test run on this machine holds.
-
-    The search starts at an id derived from ``pid`` and takes the first whose lock file
-    can be locked, so concurrent test sessions (other checkouts, other users) never share
-    a domain. The lock lives as long as the returned lease.
-    """
-    pid = os.getpid() if pid is None else pid
-    lock_dir = Path(tempfile.gettempdir()) / "vhmpc_ros_domains" if lock_dir is None else lock_dir
-    lock_dir.mkdir(parents=True, exist_ok=True)
-    with contextlib.suppress(OSError):
-        lock_dir.chmod(0o1777)  # shared by every user's test runs, like /tmp itself
-    span = DOMAIN_ID_MAX - DOMAIN_ID_MIN + 1
-    for k in range(span):
-        domain_id = DOMAIN_ID_MIN + (pid + k) % span
-        path = lock_dir / f"domain_{domain_id}.lock"
-        try:
-            handle = open(path, "a")  # kept open: the lock is the lease
-        except OSError:
-            continue  # another user's lock file: treat as taken
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        with contextlib.suppress(OSError):
-            path.chmod(0o666)
-        handle.truncate(0)
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        return DomainLease(domain_id, handle)
-    raise RuntimeError(f"all ROS domain ids {DOMAIN_ID_MIN}..{DOMAIN_ID_MAX} are leased by other test runs")
-
-
-def isolated_env(
-    domain_id: int, log_dir: Path | str, base: Mapping[str, str] | None = None
-) -> dict[str, str]:
-    """Return ``base`` (default ``os.environ``) made safe for spawning ROS processes in a test.
-
-    Sets the domain, localhost-only discovery, the log directory and unbuffered Python
-    output; removes the wheel-bootstrap guard so every child bootstraps its own libraries.
-    """
-    env = dict(os.environ if base is None else base)
-    for name in _SCRUBBED:
-        env.pop(name, None)
-    env["ROS_DOMAIN_ID"] = str(domain_id)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env.pop("ROS_STATIC_PEERS", None)
-    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated on Jazzy; the range above replaces it
-    env["ROS_LOG_DIR"] = str(log_dir)
-    env["PYTHONUNBUFFERED"] = "1"
-    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
-    return env
-
-
-def adopt_isolated_env(env: Mapping[str, str]) -> None:
-    """Make the test process itself use the isolated ROS settings (before any ``rclpy.init``).
-
-    The bootstrap guard stays in this process's own environment (it has already been
-    bootstrapped); :class:`ProcessGroup` scrubs it for children.
-    """
-    for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR"):
-        os.environ[name] = env[name]
-    for name in ("ROS_STATIC_PEERS", "ROS_LOCALHOST_ONLY"):
-        os.environ.pop(name, None)
 
 
 def executable(name: str) -> str:

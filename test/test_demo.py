@@ -15,15 +15,8 @@ from test_sim_cli import SIM_FIELDS
 from vhmpc_ros.core.json_values import json_safe
 from vhmpc_ros.core.params import load_config
 from vhmpc_ros.tools.commands import demo as demo_cmd
-from vhmpc_ros.tools.demo import (
-    DemoOptions,
-    adopt_environment,
-    child_environment,
-    cycle_report,
-    disturbance_choice,
-    lease_domain,
-    node_arguments,
-)
+from vhmpc_ros.tools.demo import DemoOptions, cycle_report, disturbance_choice, node_arguments
+from vhmpc_ros.tools.ros_isolation import isolated_env, isolated_process, lease_domain_id
 
 CFG = load_config()
 DEMO_TIMEOUT_S = 300.0  # wall time of a lockstep thesis flight plus start-up, on a loaded machine
@@ -146,20 +139,22 @@ def test_the_node_environment_is_isolated(monkeypatch: pytest.MonkeyPatch) -> No
         "HOME": "/h",
     }
 
-    env = child_environment(42, Path("/tmp/logs"), base)
+    env = isolated_env(42, Path("/tmp/logs"), base)
 
     assert env == {"HOME": "/h", "ROS_DOMAIN_ID": "42", "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-                   "ROS_LOG_DIR": "/tmp/logs", "PYTHONUNBUFFERED": "1"}  # fmt: skip
-    for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR", "ROS_STATIC_PEERS"):
-        monkeypatch.delenv(name, raising=False)
+                   "ROS_LOG_DIR": "/tmp/logs", "PYTHONUNBUFFERED": "1",
+                   "RCUTILS_LOGGING_BUFFERED_STREAM": "0"}  # fmt: skip
     monkeypatch.setenv("ROS_STATIC_PEERS", "somewhere")
-    adopt_environment(env)
-    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and "ROS_STATIC_PEERS" not in os.environ
+    monkeypatch.setenv("ROS_DOMAIN_ID", "7")
+    with isolated_process(env):
+        assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+        assert os.environ["ROS_DOMAIN_ID"] == "42" and "ROS_STATIC_PEERS" not in os.environ
+    assert os.environ["ROS_STATIC_PEERS"] == "somewhere" and os.environ["ROS_DOMAIN_ID"] == "7"  # restored
 
 
 def test_domain_leases_are_exclusive(tmp_path: Path) -> None:
-    first = lease_domain(tmp_path)
-    second = lease_domain(tmp_path)
+    first = lease_domain_id(lock_dir=tmp_path)
+    second = lease_domain_id(lock_dir=tmp_path)
     try:
         assert first.domain_id != second.domain_id
         assert 1 <= first.domain_id <= 101 and 1 <= second.domain_id <= 101

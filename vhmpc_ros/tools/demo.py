@@ -19,7 +19,6 @@ import collections
 import contextlib
 import copy
 import dataclasses
-import fcntl
 import math
 import os
 import shutil
@@ -30,7 +29,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
@@ -38,11 +37,9 @@ from vhmpc_ros.core.controller import CommandSource, CycleReport, VhMpc
 from vhmpc_ros.core.json_values import finite_or_none
 from vhmpc_ros.core.ocp import SolveStatus
 from vhmpc_ros.core.params import Config, Mission
+from vhmpc_ros.tools.ros_isolation import DomainsExhausted, isolated_env, isolated_process, lease_domain_id
 from vhmpc_ros.tools.simulation import SimResult
 
-BOOTSTRAP_GUARD = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"  # inherited, it stops a child bootstrapping rclpy
-DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "vhmpc_ros_domains"  # shared with the test harness
-DOMAIN_IDS = range(1, 102)  # ids whose DDS ports stay below the Linux ephemeral range
 SIGINT_WAIT_S = 10.0
 SPIN_PERIOD_S = 0.01
 PROGRESS_PERIOD_S = 1.0
@@ -72,62 +69,6 @@ class DemoOptions:
 
 
 # ---- processes
-
-
-@dataclasses.dataclass
-class DomainLease:
-    """A ROS_DOMAIN_ID held through an exclusive lock file until released."""
-
-    domain_id: int
-    handle: IO[str]
-
-    def release(self) -> None:
-        """Give the domain back."""
-        self.handle.close()
-
-
-def lease_domain(lock_dir: Path = DOMAIN_LOCK_DIR) -> DomainLease:
-    """Take a domain id no other demo or test run on this machine holds."""
-    lock_dir.mkdir(parents=True, exist_ok=True)
-    with contextlib.suppress(OSError):
-        lock_dir.chmod(0o1777)
-    ids = list(DOMAIN_IDS)
-    start = os.getpid() % len(ids)
-    for domain_id in ids[start:] + ids[:start]:
-        try:
-            handle = open(lock_dir / f"domain_{domain_id}.lock", "a")
-        except OSError:
-            continue
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        return DomainLease(domain_id, handle)
-    raise DemoError(f"every ROS domain id in {DOMAIN_IDS.start}..{DOMAIN_IDS.stop - 1} is in use")
-
-
-def child_environment(domain_id: int, log_dir: Path, base: dict[str, str] | None = None) -> dict[str, str]:
-    """Return the environment of the node processes: their own domain, localhost only, own logs."""
-    env = dict(os.environ if base is None else base)
-    env.pop(BOOTSTRAP_GUARD, None)
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    env.pop("ROS_STATIC_PEERS", None)
-    env["ROS_DOMAIN_ID"] = str(domain_id)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_LOG_DIR"] = str(log_dir)
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-def adopt_environment(env: dict[str, str]) -> None:
-    """Give this process the ROS settings of the children (before its own ``rclpy.init``)."""
-    for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR"):
-        os.environ[name] = env[name]
-    for name in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS", "FASTDDS_BUILTIN_TRANSPORTS"):
-        os.environ.pop(name, None)
-        if name in env:
-            os.environ[name] = env[name]
 
 
 def node_executable(name: str) -> list[str]:
@@ -506,9 +447,12 @@ def run_demo(
     """
     wall_start = time.perf_counter()
     mission = cfg.mission
-    lease = lease_domain()
+    try:
+        lease = lease_domain_id()
+    except DomainsExhausted as exc:
+        raise DemoError(str(exc)) from None
     ros_log_dir = Path(tempfile.mkdtemp(prefix="vhmpc_demo_roslog_"))
-    env = child_environment(lease.domain_id, ros_log_dir)
+    env = isolated_env(lease.domain_id, ros_log_dir)
     if options.hosts is not None:
         env = options.hosts.environment(env)
     nodes: list[NodeProcess] = []
@@ -522,7 +466,7 @@ def run_demo(
         bound, profile = disturbance_choice(options, cfg)
         mode = "lockstep" if options.lockstep else "realtime"
         say(f"vhmpc demo: {mode} clock, disturbance {profile} W = {bound:g}, ROS_DOMAIN_ID {lease.domain_id}")
-        adopt_environment(env)  # the watcher node in this process: same domain, localhost only
+        on_host.enter_context(isolated_process(env))  # the watcher here: same domain and discovery
         watcher = Watcher(lease.domain_id, cfg, mission)
         if options.record_path is not None:
             recorder = start_recorder(options.record_path, env, out_dir)

@@ -1,16 +1,17 @@
-"""Figures of a closed-loop run (thesis Fig. 4.2-4.7 style), written as PNG files."""
+"""Figures of a closed-loop run (thesis Fig. 4.2-4.7 style), written as PNG files.
+
+Each figure is a ``matplotlib.figure.Figure`` on its own Agg canvas
+(``plotting.new_figure``): no pyplot, so no global backend is chosen at import.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from vhmpc_ros.tools.simulation import SimResult, active_waypoint_error  # noqa: E402
+from vhmpc_ros.tools.plotting import new_figure, save_figure
+from vhmpc_ros.tools.simulation import SimResult, active_waypoint_error
 
 
 def _sphere(ax, centre: np.ndarray, radius: float) -> None:
@@ -27,7 +28,7 @@ def _sphere(ax, centre: np.ndarray, radius: float) -> None:
 
 def path_3d(result: SimResult, rho_m: float, path: Path) -> Path:
     """Write the 3D path with the waypoints and their tolerance spheres."""
-    fig = plt.figure(figsize=(7, 6))
+    fig = new_figure(7, 6)
     ax = fig.add_subplot(projection="3d")
     p = result.states[:, 0:3]
     ax.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:blue", label="flown path")
@@ -41,13 +42,14 @@ def path_3d(result: SimResult, rho_m: float, path: Path) -> Path:
     ax.set_zlabel("z [m]")
     ax.legend(loc="upper left")
     ax.set_title(f"Closed loop ({result.horizon_mode} horizon)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def waypoint_error(result: SimResult, rho_m: float, path: Path) -> Path:
     """Write the distance to the active waypoint against time (Fig. 4.2-4.7)."""
     t, dist, idx = active_waypoint_error(result)
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = new_figure(8, 4)
+    ax = fig.subplots()
     for k in np.unique(idx):
         sel = idx == k
         ax.plot(t[sel], dist[sel], label=f"to target {k + 1}")
@@ -56,14 +58,15 @@ def waypoint_error(result: SimResult, rho_m: float, path: Path) -> Path:
     ax.set_ylabel("position error to the active target [m]")
     ax.legend()
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def cost_and_horizon(result: SimResult, path: Path) -> Path:
     """Write J* and T* per cycle."""
     rep = [r for r in result.reports if r.status is not None]
     t = np.array([r.time_s for r in rep])
-    fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    fig = new_figure(8, 5)
+    a1, a2 = fig.subplots(2, 1, sharex=True)
     a1.plot(t, [r.cost for r in rep], ".-", markersize=3)
     a1.set_ylabel("J* [s]")
     a2.plot(t, [r.horizon_s for r in rep], ".-", markersize=3, color="tab:green")
@@ -75,13 +78,14 @@ def cost_and_horizon(result: SimResult, path: Path) -> Path:
     if fb:
         a1.plot(fb, np.interp(fb, t, np.nan_to_num([r.cost for r in rep])), "rx", label="fallback")
         a1.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def inputs(result: SimResult, path: Path) -> Path:
     """Write the commanded thrust and torques."""
     t, u = result.command_times_s, result.commands
-    fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    fig = new_figure(8, 5)
+    a1, a2 = fig.subplots(2, 1, sharex=True)
     a1.plot(t, u[:, 0])
     a1.set_ylabel("Fz [N]")
     for i, name in enumerate(("tau_x", "tau_y", "tau_z"), start=1):
@@ -91,13 +95,14 @@ def inputs(result: SimResult, path: Path) -> Path:
     a2.legend()
     for a in (a1, a2):
         a.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def solve_times(result: SimResult, path: Path) -> Path:
     """Write the wall time of each solve against the cycle period."""
     rep = [r for r in result.reports if r.status is not None]
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig = new_figure(8, 3.5)
+    ax = fig.subplots()
     ax.plot([r.time_s for r in rep], [r.solve_time_s * 1e3 for r in rep], ".", markersize=4)
     ax.axhline(result.cycle_period_s * 1e3, color="r", linestyle="--", linewidth=0.8, label="cycle period")
     ax.set_yscale("log")
@@ -105,7 +110,7 @@ def solve_times(result: SimResult, path: Path) -> Path:
     ax.set_ylabel("solve time [ms]")
     ax.legend()
     ax.grid(alpha=0.3, which="both")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def write_all(result: SimResult, rho_m: float, out_dir: Path) -> list[Path]:
@@ -118,10 +123,3 @@ def write_all(result: SimResult, rho_m: float, out_dir: Path) -> list[Path]:
         inputs(result, out_dir / "inputs.png"),
         solve_times(result, out_dir / "solve_times.png"),
     ]
-
-
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

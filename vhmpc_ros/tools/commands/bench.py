@@ -1,8 +1,14 @@
-"""``vhmpc bench --out DIR``: the solve-time benchmark against the baselines (code in bench/)."""
+"""``vhmpc bench --out DIR``: the solve-time benchmark against the baselines (code in bench/).
+
+bench/ is not part of the installed package: it runs as ``python -m bench.run_bench``
+in a process of its own whose working directory is the source checkout, with
+``--out`` made absolute first (it is the caller's directory that a relative one means).
+"""
 
 from __future__ import annotations
 
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 
@@ -10,7 +16,7 @@ SOURCE_ROOT = Path(__file__).resolve().parents[3]
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run bench/run_bench.py from the source checkout."""
+    """Run bench/run_bench.py from the source checkout; return its exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not (SOURCE_ROOT / "bench" / "run_bench.py").is_file():
         print(
@@ -28,8 +34,19 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    if str(SOURCE_ROOT) not in sys.path:
-        sys.path.insert(0, str(SOURCE_ROOT))
-    from bench.run_bench import main as bench_main
+    command = [sys.executable, "-m", "bench.run_bench", *absolute_out(argv)]
+    try:
+        return subprocess.call(command, cwd=SOURCE_ROOT)
+    except KeyboardInterrupt:  # the benchmark got the SIGINT too and stops
+        return 130
 
-    return bench_main(argv)
+
+def absolute_out(argv: list[str]) -> list[str]:
+    """Return argv with the directory of ``--out DIR`` / ``--out=DIR`` made absolute."""
+    out = list(argv)
+    for i, arg in enumerate(out):
+        if arg == "--out" and i + 1 < len(out):
+            out[i + 1] = str(Path(out[i + 1]).resolve())
+        elif arg.startswith("--out="):
+            out[i] = "--out=" + str(Path(arg.split("=", 1)[1]).resolve())
+    return out
