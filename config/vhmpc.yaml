@@ -60,6 +60,8 @@ planner:
     cmd_topic: cmd_wrench
     path_topic: vhmpc/predicted_path
     target_topic: vhmpc/active_target
+    odom_frame: odom               # REP 105 world frame; under a namespace e.g. uav1/odom
+    base_frame: base_link          # REP 105 body frame; under a namespace e.g. uav1/base_link
 
 plant:
   ros__parameters:
@@ -80,6 +82,8 @@ plant:
     cmd_topic: cmd_wrench
     target_topic: vhmpc/active_target
     disturbance_topic: plant/disturbance
+    odom_frame: odom               # REP 105 world frame of the odometry
+    base_frame: base_link          # REP 105 body frame (odometry child, cmd_wrench)
     disturbance:
       bound: 0.0                   # W: ||w(t)||_2 <= W at every instant
       profile: none                # none | constant | random | sinusoid | gust | adversarial

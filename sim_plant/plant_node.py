@@ -68,6 +68,7 @@ from sim_plant.faults import OdometryFaults, SetpointFaults, windows_from_flat
 from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
 from vhmpc_ros.core.params import NX, ConfigError, load_config
 from vhmpc_ros.ros import qos
+from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_name
 from vhmpc_ros.ros.node_common import (
     ClockMode,
     declare_settings,
@@ -155,7 +156,8 @@ class PlantNode(Node):
         self.disturbance_pub = self.create_publisher(
             Float64MultiArray, section.disturbance_topic, qos.DIAGNOSTICS
         )
-        self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", qos.DIAGNOSTICS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, qos.DIAGNOSTICS)
+        self.diagnostic_name = status_name(self.get_namespace(), DIAGNOSTIC_NAME)
         self.clock_pub = (
             self.create_publisher(ClockMsg, "/clock", qos.CLOCK) if self.mode is ClockMode.LOCKSTEP else None
         )
@@ -214,7 +216,7 @@ class PlantNode(Node):
     def _on_setpoint(self, msg: WrenchStamped) -> None:
         """Validate a setpoint: reject non-finite ones, saturate out-of-range ones, hold it."""
         try:
-            u = control_from_wrench(msg)
+            u = control_from_wrench(msg, frame_ids=(self.cfg.plant.base_frame, ""))
         except AdapterError as exc:
             self._reject(str(exc))
             return
@@ -335,7 +337,8 @@ class PlantNode(Node):
     def _publish_odometry(self) -> None:
         for t_s, x in self.odom_faults.measure(self.plant.time_s, self.plant.state):
             stamp = time_from_seconds(self._epoch_s + t_s)
-            publish_if_up(self, self.odom_pub, odometry_from_state(x, stamp))
+            msg = odometry_from_state(x, stamp, self.cfg.plant.odom_frame, self.cfg.plant.base_frame)
+            publish_if_up(self, self.odom_pub, msg)
         w = Float64MultiArray()
         w.layout.dim = [MultiArrayDimension(label="w", size=NX, stride=NX)]
         w.data = [float(v) for v in self.plant.last_disturbance]
@@ -442,7 +445,7 @@ class PlantNode(Node):
         publish_if_up(
             self,
             self.diag_pub,
-            diagnostics_from_report(DIAGNOSTIC_NAME, level, message, values, self._stamp_s()),
+            diagnostics_from_report(self.diagnostic_name, level, message, values, self._stamp_s()),
         )
 
 

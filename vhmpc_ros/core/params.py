@@ -316,6 +316,10 @@ class PlannerSettings:
     cmd_topic: str = param("cmd_wrench", "setpoint output (geometry_msgs/WrenchStamped)")
     path_topic: str = param("vhmpc/predicted_path", "predicted path output (nav_msgs/Path)")
     target_topic: str = param("vhmpc/active_target", "active waypoint output (geometry_msgs/PointStamped)")
+    odom_frame: str = param(
+        "odom", "world frame (REP 105): odometry and waypoints in it accepted; path, target, markers in it"
+    )
+    base_frame: str = param("base_link", "body frame (REP 105): odometry child accepted; cmd_wrench in it")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -468,6 +472,8 @@ class PlantSettings:
     disturbance_topic: str = param(
         "plant/disturbance", "debug output: w applied at the last step (std_msgs/Float64MultiArray)"
     )
+    odom_frame: str = param("odom", "world frame (REP 105) of the odometry pose")
+    base_frame: str = param("base_link", "body frame (REP 105): odometry child; cmd_wrench accepted in it")
     disturbance: DisturbanceSettings = section(DisturbanceSettings)
     faults: FaultSettings = section(FaultSettings)
     mismatch: MismatchSettings = section(MismatchSettings)

@@ -418,6 +418,7 @@ def recorded_flight(path: Path, namespace: str = "") -> RecordedFlight:
         The file cannot be read, or it holds no odometry of that vehicle.
     """
     from msg_adapters import AdapterError, mission_from_pose_array
+    from vhmpc_ros.ros.names import status_prefix
     from vhmpc_ros.tools.demo import FlightLog, _number
 
     log = FlightLog(status_prefix=status_prefix(namespace))
@@ -440,9 +441,3 @@ def recorded_flight(path: Path, namespace: str = "") -> RecordedFlight:
     report = log.mission_report(1)
     t0 = _number(report, "mission_start_s") if report is not None else None
     return RecordedFlight(log, mission, t0, counts)
-
-
-def status_prefix(namespace: str) -> str:
-    """Return the prefix of a vehicle's diagnostic status names ('uav1/' in namespace /uav1, else '')."""
-    ns = namespace.strip("/")
-    return f"{ns}/" if ns else ""
