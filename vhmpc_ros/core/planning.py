@@ -83,6 +83,7 @@ class PlanResult:
     costates: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0, NX)))  # (K, N+1, 12)
     hamiltonian_raw: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))  # -nu/w
     hamiltonian_weighted_mean: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    hamiltonian_comparison: dict[str, dict[str, list[float | None]]] = dataclasses.field(default_factory=dict)
 
     @property
     def trajectory(self) -> Trajectory | None:
@@ -130,6 +131,7 @@ class PlanResult:
             if self.hamiltonian.shape[-1] > 2
             else [],
             "hamiltonian_estimator": HAMILTONIAN_ESTIMATOR,
+            "hamiltonian_estimator_comparison": self.hamiltonian_comparison,
             "hamiltonian": [_floats(row) for row in self.hamiltonian],
             "hamiltonian_raw_rel_spread": _floats(relative_spread(self.hamiltonian_raw))
             if self.hamiltonian_raw.size
@@ -365,6 +367,7 @@ def _verify(
     if traj is None or sol.lam_g is None:
         wp_err, final_err, ham = np.full(n_phases - 1, np.nan), np.nan, np.zeros((0, 0))
         lam, ham_raw, ham_wmean = np.zeros((0, 0, NX)), np.zeros((0, 0)), np.full(n_phases, np.nan)
+        comparison = {}
         spread = ol_err = ol_sat = np.full(n_phases, np.nan)
         overshoot = np.full(4, np.nan)
     else:
@@ -375,6 +378,7 @@ def _verify(
         ham = np.stack([cst.hamiltonian(p, lam_k) for p, lam_k in zip(phases, lam)])
         ham_raw = np.stack([cst.hamiltonian(p, cst.raw_costates(p)) for p in phases])
         ham_wmean = np.array([cst.weighted_mean(p, h) for p, h in zip(phases, ham_raw)])
+        comparison = hamiltonian_comparison(phases, lam)
         spread = relative_spread(ham[:, 1:-1]) if ham.shape[1] > 2 else relative_spread(ham)
         ol_err = phase_open_loop_errors(traj, cfg.vehicle)
         ol_sat = phase_open_loop_errors(traj, cfg.vehicle, saturate=cfg.limits)
@@ -399,7 +403,34 @@ def _verify(
         costates=lam,
         hamiltonian_raw=ham_raw,
         hamiltonian_weighted_mean=ham_wmean,
+        hamiltonian_comparison=comparison,
     )
+
+
+def hamiltonian_comparison(
+    phases: list[cst.PhaseKkt], fitted: np.ndarray
+) -> dict[str, dict[str, list[float | None]]]:
+    """Return, per costate estimator, H's spread over the interior nodes, over all nodes and max |H| inside.
+
+    Estimators: ``raw`` (-nu/w), ``raw_smoothed`` (PSOPT's 1/4-1/2-1/4 average of it),
+    ``fitted`` (the one reported) and ``fitted_smoothed``.
+    """
+    raw = [cst.raw_costates(p) for p in phases]
+    families = {
+        "raw": raw,
+        "raw_smoothed": [cst.smoothed_costates(lam) for lam in raw],
+        "fitted": list(fitted),
+        "fitted_smoothed": [cst.smoothed_costates(lam) for lam in fitted],
+    }
+    out: dict[str, dict[str, list[float | None]]] = {}
+    for name, lams in families.items():
+        ham = np.stack([cst.hamiltonian(p, lam) for p, lam in zip(phases, lams)])
+        out[name] = {
+            "interior_rel_spread": _floats(relative_spread(ham[:, 1:-1])),
+            "all_nodes_rel_spread": _floats(relative_spread(ham)),
+            "interior_max_abs": _floats(np.max(np.abs(ham[:, 1:-1]), axis=1)),
+        }
+    return out
 
 
 def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.PhaseKkt]:

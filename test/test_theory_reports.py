@@ -1,0 +1,91 @@
+"""The figures docs/theory.md quotes come from committed reports, and those reports from the commands.
+
+Two checks keep them from going stale:
+
+- every line of a ``<!-- quote: docs/theory_reports/X.md -->`` ... ``<!-- end quote -->``
+  block of docs/theory.md appears verbatim in that committed report (the default-settings
+  reports take minutes, so they are quoted, not re-run here);
+- the reduced-settings reports (``*_reduced.md``, written by the commands stated at their
+  top) are re-run and must match the committed ones: the same text, every number within
+  ``REL_TOL`` (printed to 4 significant digits; the solves are deterministic, IPOPT
+  without a wall-time budget, seeded samples). Only the wall-time line is skipped.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from vhmpc_ros.tools.commands import bounds as bounds_cmd
+from vhmpc_ros.tools.commands import experiments as experiments_cmd
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "theory.md"
+REPORTS = ROOT / "docs" / "theory_reports"
+REL_TOL = 2e-3  # relative, on every number of a report (4 significant digits printed)
+ABS_TOL = 1e-12
+NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+UNSTABLE = ("total wall time",)
+QUOTE = re.compile(r"<!-- quote: (\S+) -->\n(.*?)<!-- end quote -->", re.S)
+
+
+def _command(report: str) -> list[str]:
+    """Return the argv after `vhmpc <command>` from a report's Command line."""
+    match = re.search(r"^Command: `vhmpc \w+ ?(.*)`", report, re.M)
+    assert match, "the report has no Command line"
+    return shlex.split(match.group(1))
+
+
+def _numbers_match(fresh: str, committed: str) -> list[str]:
+    """Return the lines where the two reports differ beyond the tolerance."""
+    bad = []
+    fresh_lines, committed_lines = fresh.splitlines(), committed.splitlines()
+    if len(fresh_lines) != len(committed_lines):
+        return [f"{len(fresh_lines)} lines against {len(committed_lines)}"]
+    for a, b in zip(fresh_lines, committed_lines):
+        if any(word in b for word in UNSTABLE):
+            continue
+        if NUMBER.sub("#", a) != NUMBER.sub("#", b):
+            bad.append(f"text: {a!r} != {b!r}")
+            continue
+        for x, y in zip(NUMBER.findall(a), NUMBER.findall(b)):
+            xf, yf = float(x), float(y)
+            if abs(xf - yf) > max(ABS_TOL, REL_TOL * max(abs(xf), abs(yf))):
+                bad.append(f"{x} != {y} in {b!r}")
+    return bad
+
+
+def test_docs_quote_the_committed_reports_verbatim() -> None:
+    text = DOC.read_text()
+    blocks = QUOTE.findall(text)
+    assert len(blocks) >= 3, "docs/theory.md quotes its figures from the committed reports"
+    for path, block in blocks:
+        assert block.strip(), f"an empty quote of {path}"
+        report = (ROOT / path).read_text().splitlines()
+        for line in block.strip().splitlines():
+            assert line in report, f"{path} does not contain the quoted line {line!r}"
+
+
+@pytest.mark.parametrize(
+    ("name", "main"),
+    [("bounds_reduced.md", bounds_cmd.main), ("experiments_reduced.md", experiments_cmd.main)],
+)
+def test_reduced_report_matches_a_fresh_run(name: str, main: object, tmp_path: Path) -> None:
+    committed = (REPORTS / name).read_text()
+    argv = _command(committed)
+    assert main([*argv, "--out", str(tmp_path), "--quiet"]) == 0  # type: ignore[operator]
+    fresh = (tmp_path / "report.md").read_text()
+    bad = _numbers_match(fresh, committed)
+    assert not bad, "\n".join(bad[:20])
+
+
+def test_the_comparison_catches_a_changed_figure() -> None:
+    tail = "\nRuns: 3 seeds; total wall time 12 s"
+    committed = "| L_t | 0.646 | estimate |" + tail
+    assert _numbers_match("| L_t | 0.6465 | estimate |\nRuns: 3 seeds; total wall time 99 s", committed) == []
+    assert _numbers_match("| L_t | 0.125 | estimate |" + tail, committed)  # a stale figure
+    assert _numbers_match("| L_t | 0.646 | certified |" + tail, committed)  # changed text
+    assert _numbers_match("| L_t | 0.646 | estimate |", committed)  # a line lost
