@@ -50,11 +50,14 @@ planner:
   ros__parameters:
     clock_mode: realtime           # realtime | lockstep (lockstep: also use_sim_time:=true)
     control_rate_hz: 100.0         # cmd_wrench rate between solves (realtime mode)
-    odom_timeout_s: 0.3            # older odometry is stale: no new plan, hover fallback
+    odom_timeout_s: 0.3            # older odometry is stale: no setpoint (autopilot failsafe), no plan
     latency_compensation: true     # solve from the state predicted over the expected solve time
     latency_window: 20             # recent solves whose median is that expected solve time
     initial_latency_s: 0.05        # expected solve time before any solve was timed
     path_samples_per_phase: 10     # poses per phase in vhmpc/predicted_path
+    max_waypoints: 200             # a longer waypoint list is refused, the flying mission kept
+    workspace_radius_m: 1000.0     # a waypoint farther from the odom origin is refused
+    max_mission_time_s: 3600.0     # a mission planned (or bound) to take longer is refused
     odom_topic: odom
     waypoints_topic: waypoints
     cmd_topic: cmd_wrench

@@ -91,6 +91,19 @@ def mission_from_pose_array(
     )
 
 
+def final_orientation_norm(msg: PoseArray) -> float:
+    """Return the norm of the last pose's orientation quaternion (nan if there is no pose).
+
+    The final yaw comes from the normalised quaternion; the planner warns when the
+    norm is not close to 1 (a sender that mixes up fields or scales), and refuses
+    a zero or non-finite one (:func:`mission_from_pose_array`).
+    """
+    if len(msg.poses) == 0:
+        return float("nan")
+    o = msg.poses[-1].orientation
+    return float(np.linalg.norm([o.x, o.y, o.z, o.w]))
+
+
 def pose_array_from_mission(mission: Mission, stamp: Stamp, frame_id: str = "odom") -> PoseArray:
     """Return the waypoint message of a mission.
 

@@ -1,19 +1,14 @@
-"""The nodes' interface: declared parameters, bad parameters, odometry and setpoints, latency prediction."""
+"""The nodes' interface: declared parameters, bad parameters, setpoints; the README's mission line."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ros_harness import HarnessTimeout, ProbeNode, ProcessGroup, executable
-from test_nodes_helpers import CFG, REALTIME, SHORT, Recorder
-from vhmpc_ros.core.controller import VhMpc
-from vhmpc_ros.core.feedback import TrackingFeedback
-from vhmpc_ros.core.model import hover_input
-from vhmpc_ros.ros.planner_node import predict_state
+from test_nodes_helpers import CFG, REALTIME, Recorder
 
 STARTUP_TIMEOUT_S = 60.0
 
@@ -99,68 +94,6 @@ def test_a_bad_parameter_exits_with_status_2_and_a_reason(
     procs.wait_for_output(node, reason, 1.0, fail_on_exit=False)
 
 
-def _odometry(x: np.ndarray, probe: ProbeNode):
-    """Return odometry of x stamped now; a non-finite x gives a message with a NaN velocity."""
-    from msg_adapters import odometry_from_state
-
-    msg = odometry_from_state(np.nan_to_num(x), probe.node.get_clock().now())
-    if not np.all(np.isfinite(x)):
-        msg.twist.twist.linear.x = float("nan")
-    return msg
-
-
-@pytest.mark.ros
-def test_stale_or_non_finite_odometry_gives_no_plan_and_a_hover_setpoint(
-    procs: ProcessGroup, ros_node: ProbeNode
-) -> None:
-    from nav_msgs.msg import Odometry
-
-    from vhmpc_ros.ros import qos
-
-    procs.start("planner", [executable("planner"), "--ros-args", *REALTIME])
-    rec = Recorder(ros_node)
-    odom_pub = ros_node.node.create_publisher(Odometry, "odom", qos.ODOM)
-    x = np.zeros(12)
-    x[2] = 1.0
-
-    def pumping(done, state=x):
-        odom_pub.publish(_odometry(state, ros_node))
-        return done()
-
-    procs.wait_for(lambda: pumping(lambda: rec.waypoints_pub.get_subscription_count() > 0 and rec.commands),
-                   STARTUP_TIMEOUT_S, what="setpoints", spin=ros_node)  # fmt: skip
-    rec.publish(SHORT)
-    procs.wait_for(lambda: pumping(lambda: (s := rec.status(1)) and s["source"] == "solved"),
-                   STARTUP_TIMEOUT_S, what="a solved cycle", spin=ros_node)  # fmt: skip
-
-    def reported(text: str) -> float | None:
-        hits = [v for level, message, v in rec.planner if level == 2 and text in message]
-        return float(hits[0]["time_s"]) if hits else None
-
-    stale_s = procs.wait_for(lambda: reported("odometry stale"), 10.0, what="the stale report", spin=ros_node)
-    procs.wait_for(
-        lambda: rec.commands[-1][0] > stale_s + 0.2, 10.0, what="setpoints after it", spin=ros_node
-    )
-    later = [u for t, u in rec.commands if t > stale_s]
-    procs.wait_for(lambda: pumping(lambda: reported("odometry invalid"), x * np.nan),
-                   10.0, what="the non-finite report", spin=ros_node)  # fmt: skip
-    n_before = len(rec.commands)
-    procs.wait_for(lambda: pumping(lambda: len(rec.commands) > n_before + 5, x * np.nan), 10.0,
-                   what="setpoints after non-finite odometry", spin=ros_node)  # fmt: skip
-
-    hover = hover_input(CFG.vehicle)
-    assert later and all(np.array_equal(u, hover) for u in later)
-    assert all(np.array_equal(u, hover) for _, u in rec.commands[n_before:])
-    assert rec.rejected["odom"] > 0  # the recorder saw the bad odometry too ...
-    assert rec.rejected["cmd_wrench"] == 0  # ... and the planner never answered with a bad setpoint
-    status = rec.status(1)
-    assert int(status["odom_fallbacks"]) >= 1 and int(status["odom_errors"]) >= 1
-    procs.wait_for_output(
-        "planner", r"odometry rejected: odometry: non-finite value nan at twist\.linear\.x", 5.0
-    )
-    assert procs.stop_all() == {"planner": 0}, procs.report()
-
-
 @pytest.mark.ros
 def test_plant_rejects_non_finite_and_saturates_out_of_range_setpoints(
     procs: ProcessGroup, ros_node: ProbeNode
@@ -196,29 +129,6 @@ def test_plant_rejects_non_finite_and_saturates_out_of_range_setpoints(
     procs.wait_for_output("plant", r"setpoint rejected, previous input held: wrench: non-finite", 5.0)
     procs.wait_for_output("plant", r"outside the input limits: saturated", 5.0)
     assert procs.stop_all() == {"plant": 0}, procs.report()
-
-
-def test_latency_prediction_follows_the_plan_it_flies() -> None:
-    # No wall-time budget: with the default 80 ms cold budget a loaded machine gets no plan.
-    cfg = dataclasses.replace(CFG, mpc=dataclasses.replace(CFG.mpc, solve_budget_s=0.0))
-    ctrl = VhMpc(cfg, SHORT)
-    ctrl.prepare()
-    report = ctrl.cycle(0.0, np.zeros(12))
-    assert report.source.value == "solved"
-    hover_fb = TrackingFeedback(CFG.vehicle, CFG.limits)
-    plan = ctrl.plan
-
-    predicted = predict_state(ctrl, hover_fb, plan.state_at(0.5), 0.5, 0.6)
-
-    assert np.linalg.norm(predicted[0:3] - plan.state_at(0.6)[0:3]) < 5e-3
-    assert np.linalg.norm(predicted[3:6] - plan.state_at(0.6)[3:6]) < 0.1  # the plan's own collocation error
-    assert np.linalg.norm(predicted[0:3] - plan.state_at(0.5)[0:3]) > 0.05  # it did move
-    idle = VhMpc(CFG)
-    at_rest = np.zeros(12)
-    assert np.allclose(predict_state(idle, hover_fb, at_rest, 0.0, 0.2), at_rest, atol=1e-9)
-    assert np.array_equal(predict_state(ctrl, hover_fb, at_rest, 0.3, 0.3), at_rest)  # empty interval
-    bad = np.full(12, np.nan)
-    assert np.isnan(predict_state(ctrl, hover_fb, bad, 0.0, 0.1)).all()  # never invents a state
 
 
 def _fill(msg, fields: dict) -> None:

@@ -28,7 +28,7 @@ from vhmpc_ros.core.backends import (
 from vhmpc_ros.core.feedback import TrackingFeedback
 from vhmpc_ros.core.model import hover_input
 from vhmpc_ros.core.ocp import OcpSettings, OcpSolution, SolveStatus, running_cost
-from vhmpc_ros.core.params import NU, NX, Config, Mission
+from vhmpc_ros.core.params import NU, NX, Config, Limits, Mission
 from vhmpc_ros.core.trajectory import Trajectory
 
 # With mpc.lookahead_phases = 0, a mission with more targets left than this is solved
@@ -535,24 +535,39 @@ class VhMpc:
         )  # fmt: skip
 
     # ---- between cycles
+    def restart(self) -> None:
+        """Forget the warm start: the next cycle solves cold, from straight lines.
+
+        For a plan that no longer fits the vehicle, e.g. after an odometry gap during
+        which the autopilot held the vehicle; the plan in use is kept until then.
+        """
+        self._seed = None
+        self._plan_seed = None
+        self._started = False
+        self._hover_cycles = 0
+
+    def command_law(self) -> CommandLaw:
+        """Return what ``command`` applies until the next cycle or observation changes it."""
+        return CommandLaw(
+            phase=self.phase,
+            source=self.source,
+            plan=self.plan,
+            hold_state=None if self.hold_state is None else self.hold_state.copy(),
+            feedback=self.feedback,
+            hover_feedback=self._hover_feedback,
+            limits=self.cfg.limits,
+            hover_u=hover_input(self.cfg.vehicle),
+        )
+
     def command(self, t_s: float, x: np.ndarray) -> np.ndarray:
-        """Return the input to apply now (always finite and inside the input box)."""
-        hover = hover_input(self.cfg.vehicle)
-        if self.phase is Phase.CAPTURED and self.hold_state is not None:
-            u = self._hover_feedback.command(hover, self.hold_state, x)
-        elif self.phase is Phase.FLYING and self.plan is not None and self.source is not CommandSource.HOVER:
-            u_ff = self.plan.control_at(t_s)
-            if self.feedback is not None:
-                u = self.feedback.command(u_ff, self.plan.state_at(t_s), x)
-            else:
-                u = self.cfg.limits.clip_input(u_ff)
-        else:
-            if self.hold_state is None or self.phase is Phase.FLYING:
-                self.hold_state = _brake_state(x)
-            u = self._hover_feedback.command(hover, self.hold_state, x)
-        if not np.all(np.isfinite(u)):
-            u = hover
-        return u
+        """Return the input to apply now (always finite and inside the input box); changes nothing.
+
+        With no mission the hover LQR brakes where the vehicle is at each call; a
+        caller that wants a fixed hold point passes it to the law (the planner
+        runtime holds where it first saw the vehicle).
+        """
+        u = self.command_law().command(t_s, x)
+        return u if np.all(np.isfinite(u)) else hover_input(self.cfg.vehicle)
 
     def observe(self, t_s: float, x: np.ndarray) -> None:
         """Feed one measured state; detects passages along the path since the last one."""
@@ -596,7 +611,53 @@ class VhMpc:
             self.observe(float(t), x)
 
 
-def _brake_state(x: np.ndarray) -> np.ndarray:
+@dataclasses.dataclass(frozen=True, eq=False)
+class CommandLaw:
+    """The input law between two cycles: an immutable snapshot of what ``VhMpc.command`` reads.
+
+    While a plan is flown: the plan's u*(t) plus the tracking feedback toward x*(t).
+    Captured: the hover LQR toward the final rest state. Otherwise (no mission, or
+    no usable plan) the hover LQR toward ``hold_state`` when one is given and the
+    controller is not flying, else toward braking where the vehicle is (level and
+    motionless at its position and heading). Reading it never changes anything, so
+    one thread may apply it while another runs the next cycle.
+    """
+
+    phase: Phase
+    source: CommandSource
+    plan: Trajectory | None
+    hold_state: np.ndarray | None
+    feedback: TrackingFeedback | None
+    hover_feedback: TrackingFeedback
+    limits: Limits
+    hover_u: np.ndarray
+
+    @property
+    def tracking(self) -> bool:
+        """Return True while the law follows a plan."""
+        return self.phase is Phase.FLYING and self.plan is not None and self.source is not CommandSource.HOVER
+
+    def reference(self, x: np.ndarray) -> np.ndarray:
+        """Return the hover LQR's reference state when no plan is followed."""
+        if self.hold_state is not None and self.phase is not Phase.FLYING:
+            return self.hold_state
+        return brake_state(x)
+
+    def command(self, t_s: float, x: np.ndarray) -> np.ndarray:
+        """Return the input at time t [s] for the measured state x (12,): shape (4,), inside the box.
+
+        A non-finite result (a broken plan, a non-finite x) is returned as it is: the
+        caller decides the fallback.
+        """
+        if self.tracking:
+            u_ff = self.plan.control_at(t_s)
+            if self.feedback is not None:
+                return self.feedback.command(u_ff, self.plan.state_at(t_s), x)
+            return self.limits.clip_input(u_ff)
+        return self.hover_feedback.command(self.hover_u, self.reference(x), x)
+
+
+def brake_state(x: np.ndarray) -> np.ndarray:
     """Return the level, motionless state at the current position and heading."""
     ref = np.zeros(NX)
     ref[0:3] = x[0:3]

@@ -297,7 +297,7 @@ class PlannerSettings:
     )
     odom_timeout_s: float = param(
         0.3,
-        "odometry older than this is stale: no new plan, hover fallback",
+        "odometry older than this is stale: no setpoint, no new plan",
         "s",
         1e-3,
         10.0,
@@ -311,6 +311,11 @@ class PlannerSettings:
     latency_window: int = param(20, "recent solves whose median is the expected solve latency", "", 1, 1000)
     initial_latency_s: float = param(0.05, "expected solve latency before any solve was timed", "s", 0.0, 1.0)
     path_samples_per_phase: int = param(10, "poses per phase in vhmpc/predicted_path", "", 2, 200)
+    max_waypoints: int = param(200, "most poses (waypoints + final point) in one mission", "", 1, 100000)
+    workspace_radius_m: float = param(
+        1000.0, "every waypoint within this distance of the odom origin", "m", 1.0, 1e7
+    )
+    max_mission_time_s: float = param(3600.0, "longest planned total time of a mission", "s", 1.0, 1e6)
     odom_topic: str = param("odom", "odometry input (nav_msgs/Odometry)")
     waypoints_topic: str = param("waypoints", "waypoint list input (geometry_msgs/PoseArray)")
     cmd_topic: str = param("cmd_wrench", "setpoint output (geometry_msgs/WrenchStamped)")

@@ -16,7 +16,6 @@ import enum
 import faulthandler
 import math
 import signal
-import threading
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -143,17 +142,43 @@ def parameter_guard(
     return check
 
 
-def quiet_sigint() -> threading.Event:
-    """Make SIGINT set a flag instead of raising KeyboardInterrupt; call before ``rclpy.init``.
+class StopFlag:
+    """A flag that a signal handler sets by plain assignment.
+
+    A handler that takes a lock (``threading.Event.set`` does) can deadlock: a
+    second signal runs the handler again inside the first, which still holds the
+    lock. Assigning an attribute takes none, so any number of signals in quick
+    succession is safe.
+    """
+
+    def __init__(self) -> None:
+        self.raised = False
+
+    def set(self) -> None:
+        """Raise the flag (safe inside a signal handler)."""
+        self.raised = True
+
+    def is_set(self) -> bool:
+        """Return True once the flag was raised."""
+        return self.raised
+
+
+def quiet_sigint() -> StopFlag:
+    """Make SIGINT raise a flag instead of KeyboardInterrupt; call before ``rclpy.init``.
 
     rclpy's own handler, installed by ``rclpy.init``, shuts the context down on
     SIGINT (the executor then raises ExternalShutdownException) and chains to the
-    handler found before it. Python's default one raises KeyboardInterrupt at an
-    arbitrary point, also inside rclpy's conversion of a message being taken,
-    where it surfaces as a RuntimeError and turns a clean stop into a crash.
+    handler found before it: this one, which only assigns an attribute. Python's
+    default one raises KeyboardInterrupt at an arbitrary point, also inside rclpy's
+    conversion of a message being taken, where it surfaces as a RuntimeError and
+    turns a clean stop into a crash.
     """
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
+    stop = StopFlag()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.raised = True  # no lock, no call that could take one
+
+    signal.signal(signal.SIGINT, handler)
     return stop
 
 

@@ -1,0 +1,1028 @@
+"""The planner's runtime: everything the solve loop and the setpoint stream share, with no ROS in it.
+
+:class:`PlannerRuntime` owns the controller (:class:`VhMpc`), the missions
+waiting to fly and their swap, the latency compensation, the freshness of
+odometry, the lockstep answers, the counters and every value the planner's
+diagnostics report. The ``planner`` node only converts messages and calls it;
+tests drive it directly with hand-made states and a fake clock.
+
+Threads (realtime mode)
+-----------------------
+- the caller's thread (the node's executor): ``on_odometry``,
+  ``on_odometry_invalid``, ``submit_mission``, ``setpoint`` (100 Hz),
+  ``request_cycle``, ``set_conflict``, ``update_settings``;
+- the solver thread (started by ``start``): one MPC cycle each time
+  ``request_cycle`` was called, handing the outcome to ``publish``;
+- the builder thread: builds a new mission's controller and NLPs away from the
+  solve path, so the flying mission keeps being re-planned meanwhile.
+
+In lockstep mode there are no threads: ``answer_step`` runs the cycle (and a
+mission's build) inline, since simulated time waits for the answer anyway.
+
+Locking discipline
+------------------
+One lock, ``_lock``, guards every field that more than one thread touches: the
+latest measurement, the observation buffer, the odometry error, the missions
+requested / being built / ready, the command law in effect (``_law``), the flags
+``_needs_replan`` and ``_yielding``, the conflict, the settings and the counters
+of the setpoint stream. It is held only to read or replace those fields; no solve,
+build, log call or callback runs under it, so ``setpoint`` never waits for more
+than a few assignments.
+
+The controller itself is owned by whichever thread runs the cycle (the solver
+thread, or the caller in lockstep); ``_cycle_token`` lets one cycle run at a time.
+The setpoint stream never reads the controller: after each cycle the cycle thread
+publishes an immutable :class:`CommandLaw` snapshot under ``_lock``, and
+``setpoint`` applies that. The builder thread only touches the controller it is
+building (sharing the flying one's already built NLPs, which nothing mutates).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import enum
+import logging
+import math
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from vhmpc_ros.core.controller import CommandLaw, CommandSource, CycleReport, Phase, VhMpc, brake_state
+from vhmpc_ros.core.delay import predict_state
+from vhmpc_ros.core.params import Config, Mission, PlannerSettings
+from vhmpc_ros.core.trajectory import Trajectory
+
+STAMP_EPS_S = 1e-9
+SETPOINT_GAP_WARN_S = 0.1  # a longer gap between setpoints is logged
+ERROR_LOG_PERIOD_S = 1.0  # a repeated error is logged at most this often
+THREAD_WAIT_S = 0.5  # idle threads look at the closing flag this often
+OBSERVATION_BUFFER = 2000  # odometry samples kept for the next cycle (20 s at 100 Hz)
+
+
+class Level(enum.IntEnum):
+    """Severity of a status (the values of ``diagnostic_msgs/DiagnosticStatus``)."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
+
+
+class Log(Protocol):
+    """Where the runtime's log lines go (rclpy's node logger fits, so does ``logging``)."""
+
+    def info(self, message: str) -> None: ...  # noqa: D102
+    def warning(self, message: str) -> None: ...  # noqa: D102
+    def error(self, message: str) -> None: ...  # noqa: D102
+
+
+_PLANNER = PlannerSettings()  # the defaults come from the one parameter table
+
+
+@dataclasses.dataclass(frozen=True)
+class RuntimeSettings:
+    """How the runtime runs: clock mode, odometry timeout, latency compensation, the door limits.
+
+    Each field but ``lockstep`` is the planner parameter of the same name (params.py).
+    """
+
+    lockstep: bool = False
+    odom_timeout_s: float = _PLANNER.odom_timeout_s
+    latency_compensation: bool = _PLANNER.latency_compensation
+    latency_window: int = _PLANNER.latency_window
+    initial_latency_s: float = _PLANNER.initial_latency_s
+    max_waypoints: int = _PLANNER.max_waypoints
+    workspace_radius_m: float = _PLANNER.workspace_radius_m
+    max_mission_time_s: float = _PLANNER.max_mission_time_s
+
+    @classmethod
+    def from_planner(cls, planner: PlannerSettings, lockstep: bool) -> RuntimeSettings:
+        """Return the runtime's part of the planner parameters."""
+        names = {f.name for f in dataclasses.fields(cls)} - {"lockstep"}
+        return cls(lockstep=lockstep, **{k: getattr(planner, k) for k in names})
+
+
+@dataclasses.dataclass(frozen=True)
+class Measurement:
+    """The latest valid odometry: controller time [s] and state (12,)."""
+
+    t_s: float
+    x: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Status:
+    """One diagnostics status: level, one-line message, key/value pairs in order."""
+
+    level: Level
+    message: str
+    values: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class CycleOutput:
+    """What one cycle has to say: its status, a new plan to show, the active target."""
+
+    time_s: float  # controller time of the cycle [s]
+    status: Status
+    plan: Trajectory | None = None  # a newly solved plan (published as the predicted path)
+    target: np.ndarray | None = None  # the waypoint being flown to
+    mission_status: Status | None = None  # a mission refused after the door (build, planned time)
+
+
+class Verdict(enum.Enum):
+    """What happened to a submitted mission."""
+
+    ACCEPTED = "accepted"
+    DUPLICATE = "duplicate"  # identical to the latest accepted one: nothing changes
+    REJECTED = "rejected"
+
+
+@dataclasses.dataclass(frozen=True)
+class MissionAnswer:
+    """The verdict on a submitted mission, with its number (accepted) or the reason (rejected)."""
+
+    verdict: Verdict
+    mission_id: int  # the new mission's number, or the one it duplicates / that keeps flying
+    reason: str = ""
+    status: Status | None = None  # the diagnostics of a rejection
+
+
+@dataclasses.dataclass(frozen=True)
+class StepAnswer:
+    """Lockstep: the setpoint answering one step (None: no answer) and a cycle's output, if one ran."""
+
+    setpoint: np.ndarray | None
+    output: CycleOutput | None
+
+
+@dataclasses.dataclass(frozen=True)
+class _Request:
+    mission: Mission
+    mission_id: int
+
+
+@dataclasses.dataclass(frozen=True)
+class _Ready:
+    controller: VhMpc
+    mission_id: int
+    build_s: float
+
+
+class _Throttle:
+    """Rate limit for repeated log lines, by key (wall time)."""
+
+    def __init__(self, wall: Callable[[], float]) -> None:
+        self._wall = wall
+        self._last: dict[str, float] = {}
+
+    def ready(self, key: str, period_s: float = ERROR_LOG_PERIOD_S) -> bool:
+        now = self._wall()
+        last = self._last.get(key)
+        if last is not None and now - last < period_s:
+            return False
+        self._last[key] = now
+        return True
+
+
+def minimum_mission_time_s(start_m: np.ndarray, mission: Mission, cfg: Config) -> float:
+    """Return a lower bound [s] on the time of any flight from rest at start through the mission to rest.
+
+    The polyline through the targets is the shortest path; no acceleration exceeds
+    ``a = F_max / m + g``, and covering a distance L from rest to rest at |accel| <= a
+    takes at least ``2 sqrt(L / a)``.
+    """
+    points = np.vstack([np.reshape(start_m, (1, 3)), mission.targets()])
+    length_m = float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))
+    accel = cfg.limits.thrust_max_n / cfg.vehicle.mass_kg + cfg.vehicle.gravity_mps2
+    return 2.0 * math.sqrt(length_m / accel)
+
+
+def same_mission(a: Mission | None, b: Mission | None) -> bool:
+    """Return True when two missions have the same waypoints, final point and final yaw."""
+    if a is None or b is None:
+        return False
+    return (
+        np.array_equal(np.reshape(a.waypoints_m, (-1, 3)), np.reshape(b.waypoints_m, (-1, 3)))
+        and np.array_equal(a.final_position_m, b.final_position_m)
+        and float(a.final_yaw_rad) == float(b.final_yaw_rad)
+    )
+
+
+def seconds_text(t_s: float) -> str:
+    """Return a time [s] to the microsecond (9 significant digits would cut a ROS time to 10 s)."""
+    return f"{t_s:.6f}" if math.isfinite(t_s) else "nan"
+
+
+def _finite_plan(plan: Trajectory | None) -> bool:
+    return plan is None or bool(
+        np.all(np.isfinite(plan.states))
+        and np.all(np.isfinite(plan.controls))
+        and np.all(np.isfinite(plan.durations_s))
+    )
+
+
+class PlannerRuntime:
+    """The planner between its inputs and its outputs: missions, odometry, cycles, setpoints.
+
+    Public API: ``start`` / ``close``; inputs ``on_odometry``, ``on_odometry_invalid``,
+    ``submit_mission``, ``set_conflict``, ``update_settings``; outputs ``setpoint``
+    (realtime, None means "publish nothing"), ``answer_step`` (lockstep),
+    ``run_cycle`` / ``request_cycle`` (a cycle's :class:`CycleOutput` goes to
+    ``publish``); read-only ``controller``, ``mission_id``, ``latest``, ``law``,
+    ``counters``.
+
+    Parameters
+    ----------
+    cfg : Config
+        Vehicle, limits and MPC settings.
+    settings : RuntimeSettings
+        Clock mode, odometry timeout, latency compensation, door limits.
+    clock : callable, optional
+        Controller time now [s]; the solver and builder threads read it (realtime).
+    publish : callable, optional
+        Receives every :class:`CycleOutput` the solver thread produces.
+    log : Log, optional
+        Log lines (default: the ``vhmpc.planner`` Python logger).
+    epoch_s : float
+        Added to controller times in reports (the node's ROS time of controller time 0).
+    wall : callable
+        Monotonic wall clock [s] for rate limits and setpoint gaps.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        settings: RuntimeSettings,
+        clock: Callable[[], float] | None = None,
+        publish: Callable[[CycleOutput], None] | None = None,
+        log: Log | None = None,
+        epoch_s: float = 0.0,
+        wall: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.cfg = cfg
+        self._clock = clock
+        self._publish = publish
+        self._log: Log = log if log is not None else logging.getLogger("vhmpc.planner")
+        self._epoch_s = epoch_s
+        self._wall = wall
+        self._throttle = _Throttle(wall)
+        self._lock = threading.Lock()
+        self._cycle_token = threading.Lock()
+        self._closing = False
+        # ---- guarded by _lock
+        self._settings = settings
+        self._latest: Measurement | None = None
+        self._observations: collections.deque[tuple[float, np.ndarray]] = collections.deque(
+            maxlen=OBSERVATION_BUFFER
+        )
+        self._odom_error: str | None = None
+        self._requested: _Request | None = None  # accepted, not built yet
+        self._building: _Request | None = None  # in the builder's hands
+        self._ready: _Ready | None = None  # built, starts at the next cycle
+        self._last_accepted: Mission | None = None  # what a re-published mission is compared with
+        self._last_id = 0  # mission numbers: unique and increasing
+        self._duplicate_logged = False
+        self._rejections: list[Status] = []  # refused after the door, not reported yet
+        self._last_rejection = ""
+        self._conflict: str | None = None
+        self._yielding = False  # a conflict found us idle: leave the command topic to the other
+        self._needs_replan = False  # odometry (or the command topic) was lost: replan before commanding
+        self._idle_hold: np.ndarray | None = None  # where the vehicle is held before any mission
+        self._tick_wall_s: float | None = None
+        self._tick_gap_max_s = 0.0
+        self._blind_since_s: float | None = None
+        self._gap_s = 0.0  # how long the latest odometry gap lasted [s]
+        self._errors: list[str] = []  # faults since the last report (exceptions, fallbacks, restarts)
+        self.counters: collections.Counter[str] = collections.Counter()
+        # ---- owned by the cycle thread
+        self._controller = VhMpc(cfg)  # no mission: holds hover where the vehicle is
+        self._law: CommandLaw = self._controller.command_law()
+        self._mission_id = 0
+        self._mission_start_s = math.nan
+        self._announced_capture = False
+        self._solve_times: collections.deque[float] = collections.deque(maxlen=settings.latency_window)
+        self._first_solve_times: collections.deque[float] = collections.deque(maxlen=settings.latency_window)
+        self._next_cycle_s = -math.inf
+        self._last_answer: tuple[float, np.ndarray] | None = None
+        # ---- threads (realtime)
+        self._cycle_due = threading.Event()
+        self._build_due = threading.Event()
+        self._solver_thread: threading.Thread | None = None
+        self._builder_thread: threading.Thread | None = None
+
+    # ---- read-only views
+    @property
+    def controller(self) -> VhMpc:
+        """Return the controller flying the current mission (owned by the cycle thread)."""
+        return self._controller
+
+    @property
+    def mission_id(self) -> int:
+        """Return the number of the mission being flown (0: none yet)."""
+        return self._mission_id
+
+    @property
+    def latest(self) -> Measurement | None:
+        """Return the latest valid odometry."""
+        with self._lock:
+            return self._latest
+
+    @property
+    def law(self) -> CommandLaw:
+        """Return the command law in effect."""
+        with self._lock:
+            return self._law
+
+    @property
+    def settings(self) -> RuntimeSettings:
+        """Return the settings in effect."""
+        with self._lock:
+            return self._settings
+
+    @property
+    def lockstep(self) -> bool:
+        """Return True in lockstep mode."""
+        return self._settings.lockstep
+
+    def update_settings(self, **changes: object) -> None:
+        """Change run-time settings (e.g. odom_timeout_s, latency_compensation)."""
+        with self._lock:
+            self._settings = dataclasses.replace(self._settings, **changes)
+
+    # ---- threads
+    def start(self) -> None:
+        """Start the solver and builder threads (realtime mode; lockstep needs none)."""
+        if self.lockstep:
+            return
+        self._solver_thread = self._spawn(self._solve_loop, "vhmpc_solver")
+        self._builder_thread = self._spawn(self._build_loop, "vhmpc_builder")
+
+    def _spawn(self, target: Callable[[], None], name: str) -> threading.Thread:
+        thread = threading.Thread(target=target, name=name, daemon=True)
+        thread.start()
+        return thread
+
+    def request_cycle(self) -> None:
+        """Ask the solver thread for a cycle now (the node's cycle timer calls this)."""
+        self._cycle_due.set()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the threads and wait (bounded) for a running cycle."""
+        self._closing = True
+        self._cycle_due.set()
+        self._build_due.set()
+        for thread in (self._solver_thread, self._builder_thread):
+            if thread is not None and thread is not threading.current_thread():
+                thread.join(timeout=timeout_s)
+        if self._cycle_token.acquire(timeout=timeout_s):
+            self._cycle_token.release()
+
+    def _solve_loop(self) -> None:
+        while not self._closing:
+            if not self._cycle_due.wait(timeout=THREAD_WAIT_S):
+                continue
+            self._cycle_due.clear()
+            output = self.run_cycle(self._clock())
+            if output is not None and self._publish is not None and not self._closing:
+                try:
+                    self._publish(output)
+                except Exception as exc:  # noqa: BLE001 - a failed publish must not stop the solver
+                    self._error_once("publish", f"publishing a cycle's output failed: {exc!r}")
+
+    def _build_loop(self) -> None:
+        while not self._closing:
+            if not self._build_due.wait(timeout=THREAD_WAIT_S):
+                continue
+            self._build_due.clear()
+            while not self._closing and self.build_pending():
+                pass
+
+    def build_pending(self) -> bool:
+        """Build the requested mission in this thread; return False if none was requested.
+
+        The builder thread calls this; a built mission starts at the next cycle. One
+        superseded while it was being built is dropped (the newer one is built next).
+        """
+        with self._lock:
+            request, self._requested = self._requested, None
+            self._building = request
+        if request is None:
+            return False
+        ready = self._build(request)
+        with self._lock:
+            self._building = None
+            if ready is not None and self._requested is None:
+                self._ready = ready
+        return True
+
+    def _watch_threads(self) -> None:
+        """Restart a solver or builder thread that died (it never should), and say so."""
+        if self._closing:
+            return
+        for attr, target, name in (
+            ("_solver_thread", self._solve_loop, "vhmpc_solver"),
+            ("_builder_thread", self._build_loop, "vhmpc_builder"),
+        ):
+            thread = getattr(self, attr)
+            if thread is not None and not thread.is_alive():
+                with self._lock:
+                    self.counters["thread_restarts"] += 1
+                    self._law = self._brake_law()
+                    self._errors.append(f"{name} thread died and was restarted")
+                self._log.error(
+                    f"{name} thread died; restarted (restart {self.counters['thread_restarts']}); "
+                    "braking in place until the next plan"
+                )
+                setattr(self, attr, self._spawn(target, name))
+                if attr == "_builder_thread":
+                    self._build_due.set()
+
+    # ---- inputs
+    def on_odometry(self, t_s: float, x: np.ndarray) -> None:
+        """Take one valid odometry sample (controller time [s], state (12,))."""
+        x = np.array(x, dtype=float)
+        with self._lock:
+            self._odom_error = None
+            previous = self._latest
+            if previous is None or t_s > previous.t_s + STAMP_EPS_S:  # not a repeat or out of order
+                self._latest = Measurement(t_s, x)
+                self._observations.append((t_s, x))
+                if self._idle_hold is None:
+                    self._idle_hold = brake_state(x)
+                    if self._law.phase is Phase.IDLE:
+                        self._law = dataclasses.replace(self._law, hold_state=self._idle_hold)
+
+    def on_odometry_invalid(self, t_s: float, reason: str) -> None:
+        """Take a rejected odometry sample: stop commanding until a valid one arrives."""
+        with self._lock:
+            self._odom_error = reason
+            self.counters["odom_errors"] += 1
+        if self._throttle.ready("odom_invalid"):
+            self._log.error(f"odometry rejected: {reason}")
+
+    def submit_mission(self, mission: Mission) -> MissionAnswer:
+        """Check a mission at the door; an accepted one replaces the flying one at a later cycle.
+
+        Refused with a reason (the flying mission kept): more poses than
+        ``max_waypoints``, a pose farther than ``workspace_radius_m`` from the odom
+        origin, or a lower bound on its flight time above ``max_mission_time_s``.
+        Identical to the latest accepted mission: nothing changes (logged once).
+        """
+        n_poses = mission.targets().shape[0]
+        with self._lock:
+            settings = self._settings
+            latest = self._latest
+            self.counters["missions_received"] += 1
+        reason = self._door_problem(mission, n_poses, settings, latest)
+        if reason is not None:
+            return self._reject(reason)
+        with self._lock:
+            if same_mission(mission, self._last_accepted):
+                self.counters["missions_duplicate"] += 1
+                pending = self._requested or self._building
+                mid = pending.mission_id if pending else (self._ready.mission_id if self._ready else None)
+                mid = mid if mid is not None else self._mission_id
+                first = not self._duplicate_logged
+                self._duplicate_logged = True
+                answer = MissionAnswer(Verdict.DUPLICATE, mid, "identical to the latest mission")
+            else:
+                self._last_id += 1
+                self._requested = _Request(mission, self._last_id)
+                self._ready = None  # a built, not yet started mission is superseded
+                self._last_accepted = mission
+                self._duplicate_logged = False
+                self.counters["missions_accepted"] += 1
+                answer = MissionAnswer(Verdict.ACCEPTED, self._last_id)
+                first = False
+        if answer.verdict is Verdict.DUPLICATE:
+            if first:
+                self._log.info(
+                    f"waypoint list identical to mission {answer.mission_id}: ignored "
+                    "(further copies are ignored without a log line)"
+                )
+            return answer
+        final = np.round(mission.final_position_m, 3).tolist()
+        self._log.info(
+            f"mission {answer.mission_id} received: {n_poses - 1} waypoints, final rest point {final} m"
+        )
+        if not self.lockstep:
+            self._build_due.set()
+        return answer
+
+    def _door_problem(
+        self, mission: Mission, n_poses: int, settings: RuntimeSettings, latest: Measurement | None
+    ) -> str | None:
+        if n_poses > settings.max_waypoints:
+            return f"{n_poses} poses, more than max_waypoints = {settings.max_waypoints}"
+        targets = mission.targets()
+        radius = np.linalg.norm(targets, axis=1)
+        far = np.flatnonzero(radius > settings.workspace_radius_m)
+        if far.size:
+            i = int(far[0])
+            return (
+                f"poses[{i}] is {radius[i]:.4g} m from the odom origin, outside the workspace "
+                f"(workspace_radius_m = {settings.workspace_radius_m:g})"
+            )
+        start = latest.x[0:3] if latest is not None else np.zeros(3)
+        t_min = minimum_mission_time_s(start, mission, self.cfg)
+        if t_min > settings.max_mission_time_s:
+            return (
+                f"the mission needs at least {t_min:.0f} s of flight, more than "
+                f"max_mission_time_s = {settings.max_mission_time_s:g}"
+            )
+        return None
+
+    def _reject(self, reason: str, mission_id: int | None = None) -> MissionAnswer:
+        """Refuse a mission: count it, log it, and return its diagnostics."""
+        with self._lock:
+            self.counters["missions_rejected"] += 1
+            self._last_rejection = reason
+            flying = self._law.phase is Phase.FLYING
+            values = {
+                "missions_received": self.counters["missions_received"],
+                "missions_rejected": self.counters["missions_rejected"],
+                "mission_id": self._mission_id,
+                "reason": reason,
+            }
+        keep = f"mission {self._mission_id} keeps flying" if flying else "no mission change"
+        what = "waypoint list" if mission_id is None else f"mission {mission_id}"
+        message = f"{what} rejected: {reason}; {keep}"
+        self._log.error(message)
+        status = Status(Level.ERROR, message, values)
+        return MissionAnswer(Verdict.REJECTED, self._mission_id, reason, status)
+
+    def reject_waypoints(self, reason: str) -> MissionAnswer:
+        """Refuse a waypoint message the adapter could not read (counted as received)."""
+        with self._lock:
+            self.counters["missions_received"] += 1
+        return self._reject(reason)
+
+    def set_conflict(self, reason: str | None) -> None:
+        """Report another publisher on the command topic (None: it is gone).
+
+        A planner that is idle when it sees one stops commanding while the conflict
+        lasts (the other one was there first or is flying); one that is flying a
+        mission keeps flying it. Both say so in their diagnostics.
+        """
+        with self._lock:
+            onset = reason is not None and self._conflict is None
+            over = reason is None and self._conflict is not None
+            self._conflict = reason
+            if onset:
+                self._yielding = self._law.phase is Phase.IDLE
+            yielding = self._yielding
+            if over:
+                if self._yielding and self._law.phase is Phase.FLYING:
+                    self._law = self._brake_law()  # until the next cycle plans from here
+                    self._needs_replan = True
+                self._yielding = False
+        if onset:
+            keep = f"keeping mission {self._mission_id} flying"
+            what = "not commanding while it lasts" if yielding else keep
+            self._log.error(f"{reason}: {what}")
+        elif over:
+            self._log.info("the command topic has no other publisher any more")
+            self.request_cycle()
+
+    # ---- setpoints
+    def _odom_problem(self, now_s: float) -> str | None:
+        """Return why the latest odometry cannot be used (None if it can); call under _lock."""
+        if self._odom_error is not None:
+            return f"odometry invalid ({self._odom_error})"
+        if self._latest is None:
+            return "no odometry yet"
+        age = now_s - self._latest.t_s
+        timeout = self._settings.odom_timeout_s
+        if not self._settings.lockstep and age > timeout:
+            return f"odometry stale ({age:.3f} s old, timeout {timeout:g} s)"
+        return None
+
+    def _resume_law(self, latest: Measurement) -> CommandLaw:
+        """Return the law to apply as odometry comes back after a gap; call under _lock."""
+        law = self._law
+        if law.phase is Phase.IDLE:
+            self._idle_hold = brake_state(latest.x)  # hold where the gap left the vehicle
+            self._law = dataclasses.replace(law, hold_state=self._idle_hold)
+            self._needs_replan = False
+        elif law.phase is Phase.CAPTURED:
+            self._needs_replan = False
+        else:
+            self._law = self._brake_law()
+        return self._law
+
+    def _brake_law(self) -> CommandLaw:
+        """Return the safe fallback: the hover LQR braking where the vehicle is."""
+        return dataclasses.replace(
+            self._law, phase=Phase.FLYING, source=CommandSource.HOVER, plan=None, hold_state=None
+        )
+
+    def setpoint(self, now_s: float) -> np.ndarray | None:
+        """Return the setpoint for time now [s], or None when nothing may be published.
+
+        None: no odometry yet, odometry stale or invalid (the autopilot's failsafe
+        takes over), or leaving the command topic to another planner. When odometry
+        comes back the vehicle brakes in place (hover LQR, closed loop) until a cycle
+        has replanned from where it is; idle, it holds where it came back. A command
+        that is not finite is replaced by braking in place too (the plan is dropped
+        until the next cycle).
+        """
+        self._watch_threads()
+        wall = self._wall()
+        with self._lock:
+            if self._tick_wall_s is not None and not self._settings.lockstep:
+                gap = wall - self._tick_wall_s
+                self._tick_gap_max_s = max(self._tick_gap_max_s, gap)
+            else:
+                gap = 0.0
+            self._tick_wall_s = wall
+            problem = self._odom_problem(now_s)
+            latest, law = self._latest, self._law
+            back_after_s = None
+            if problem is not None and latest is not None:
+                self._needs_replan = True
+                if self._blind_since_s is None:
+                    self._blind_since_s = now_s
+                    self.counters["odom_losses"] += 1
+            elif problem is None and self._blind_since_s is not None:
+                back_after_s = now_s - self._blind_since_s
+                self._gap_s = back_after_s
+                self._blind_since_s = None
+                law = self._resume_law(latest)
+            yielding = self._yielding
+        if back_after_s is not None:
+            what = "braking in place until the replan" if law.phase is Phase.FLYING else "holding"
+            self._log.info(f"odometry back after {back_after_s:.2f} s: {what}")
+            self.request_cycle()
+        if gap > SETPOINT_GAP_WARN_S and self._throttle.ready("gap"):
+            self._log.warning(f"setpoint stream stalled for {gap * 1e3:.0f} ms")
+        if latest is None:
+            return None
+        if problem is not None:
+            if self._throttle.ready("blind"):
+                self._log.error(f"{problem}: not commanding (the autopilot's failsafe holds the vehicle)")
+            return None
+        if yielding:
+            return None
+        try:
+            u = law.command(now_s, latest.x)
+        except Exception as exc:  # noqa: BLE001 - a broken law must not stop the stream
+            u, why = None, f"command raised {exc!r}"
+        else:
+            why = "command not finite"
+        if u is not None and np.all(np.isfinite(u)):
+            return u
+        return self._command_fallback(now_s, latest, law, why)
+
+    def _command_fallback(
+        self, now_s: float, latest: Measurement, law: CommandLaw, why: str
+    ) -> np.ndarray | None:
+        brake = self._brake_law()
+        with self._lock:
+            self.counters["command_fallbacks"] += 1
+            if self._law is law:
+                self._law = brake
+            self._errors.append(f"{why}: braking in place")
+        if self._throttle.ready("command_fallback"):
+            self._log.error(f"{why} at t = {now_s:.3f} s: braking in place (hover LQR) until the next plan")
+        u = brake.command(now_s, latest.x)
+        return u if np.all(np.isfinite(u)) else None
+
+    def answer_step(self, t_s: float) -> StepAnswer:
+        """Lockstep: return the answer to the odometry step at t (given to ``on_odometry`` first).
+
+        Never before the first mission (simulated time starts with it); a step the
+        plant sends again gets the same answer; on a cycle boundary the cycle runs
+        first, from the measured state (no simulated time passes during the solve).
+        """
+        with self._lock:
+            started = self._last_id > 0
+            pending = self._requested is not None
+            waiting = self._needs_replan
+        if not started:
+            return StepAnswer(None, None)
+        if self._last_answer is not None:
+            t_last, u_last = self._last_answer
+            if abs(t_s - t_last) <= STAMP_EPS_S:
+                return StepAnswer(u_last, None)  # the first answer may have been lost
+            if t_s < t_last:
+                return StepAnswer(None, None)
+        output = None
+        if pending or waiting or t_s >= self._next_cycle_s - STAMP_EPS_S:
+            output = self.run_cycle(t_s)
+        u = self.setpoint(t_s)
+        if u is not None:
+            self._last_answer = (t_s, u)
+        return StepAnswer(u, output)
+
+    # ---- MPC cycle
+    def run_cycle(self, now_s: float) -> CycleOutput | None:
+        """Run one MPC cycle at controller time now [s]; None if closing or one is running.
+
+        Never raises: an exception is logged with its traceback, counted, and the
+        vehicle brakes in place until a later cycle plans again.
+        """
+        if self._closing or not self._cycle_token.acquire(blocking=False):
+            return None
+        try:
+            return self._cycle(now_s)
+        finally:
+            self._cycle_token.release()
+
+    def _cycle(self, now_s: float) -> CycleOutput:
+        with self._lock:
+            observations = list(self._observations)
+            self._observations.clear()
+            problem = self._odom_problem(now_s)
+            request = self._requested if self.lockstep else None
+            if request is not None:
+                self._requested = None
+            replan = self._needs_replan
+            gap_s = self._gap_s if replan else 0.0
+            losses = self.counters["odom_losses"]
+        report: CycleReport | None = None
+        latency = 0.0
+        ctrl = self._controller
+        try:
+            for t, x in observations:
+                ctrl.observe(t, x)
+            if request is not None:  # lockstep: build inline
+                ready = self._build(request)
+                with self._lock:
+                    self._ready = ready if self._requested is None else None
+            with self._lock:
+                ready = self._ready if problem is None else None
+                self._ready = None if ready is not None else self._ready
+            if ready is not None:
+                report, latency = self._start_mission(now_s, ready)
+            elif ctrl.phase is Phase.FLYING and problem is None:
+                if gap_s > self.cfg.mpc.plan_max_age_s:
+                    ctrl.restart()  # the plan from before the gap is no warm start for where it is now
+                t0, x0, latency = self._plan_start(now_s, first=False)
+                report = ctrl.cycle(t0, x0)
+                self._record(report, first=False)
+            elif ctrl.phase is Phase.FLYING:
+                self._count("odom_fallbacks")
+            law = self._checked_law(self._controller)
+        except Exception as exc:  # noqa: BLE001 - a bug in a cycle must not end the planner
+            law = self._cycle_exception(now_s, exc)
+        with self._lock:
+            if self.counters["odom_losses"] != losses:
+                law = self._brake_law()  # odometry was lost during the cycle: its plan is from before
+            elif problem is None:
+                self._needs_replan = False
+            self._law = law
+            rejections, self._rejections = self._rejections, []
+        if replan and not self._needs_replan:
+            self._log.info(f"replanned from the current state at t = {now_s:.3f} s")
+        self._next_cycle_s = now_s + self.cfg.mpc.cycle_period_s
+        return self._output(now_s, report, problem, latency, rejections)
+
+    def _checked_law(self, ctrl: VhMpc) -> CommandLaw:
+        """Return the controller's law, the idle hold point filled in; the brake law if its plan is broken."""
+        law = ctrl.command_law()
+        if law.phase is Phase.IDLE and self._idle_hold is not None:
+            law = dataclasses.replace(law, hold_state=self._idle_hold)
+        if not _finite_plan(law.plan):
+            with self._lock:
+                self.counters["nonfinite_plans"] += 1
+                self._errors.append("the new plan is not finite: braking in place")
+            if self._throttle.ready("nonfinite_plan"):
+                self._log.error("the controller returned a plan that is not finite: braking in place")
+            return dataclasses.replace(law, phase=Phase.FLYING, source=CommandSource.HOVER, plan=None)
+        return law
+
+    def _cycle_exception(self, now_s: float, exc: Exception) -> CommandLaw:
+        text = "".join(traceback.format_exception(exc)).rstrip()
+        with self._lock:
+            self.counters["cycle_exceptions"] += 1
+            self._errors.append(f"cycle raised {exc!r}: braking in place")
+            law = self._brake_law()
+        if self._throttle.ready("cycle_exception"):
+            self._log.error(
+                f"MPC cycle at t = {now_s:.3f} s raised {exc!r} "
+                f"(exception {self.counters['cycle_exceptions']}); "
+                f"braking in place until a cycle plans again\n{text}"
+            )
+        return law
+
+    def _expected_latency_s(self, first: bool) -> float:
+        times = self._first_solve_times if first else self._solve_times
+        return float(np.median(times)) if times else float(self._settings.initial_latency_s)
+
+    def _plan_start(self, now_s: float, first: bool) -> tuple[float, np.ndarray, float]:
+        """Return (start time, initial state, compensated latency) of the next plan."""
+        with self._lock:
+            meas, law, settings = self._latest, self._law, self._settings
+            if self._needs_replan:  # after a gap the autopilot, not this law, held the vehicle
+                law = self._brake_law()
+        if settings.lockstep or not settings.latency_compensation:
+            return meas.t_s, meas.x, 0.0
+        t_start = max(now_s, meas.t_s) + self._expected_latency_s(first)
+        plan = self._controller.plan
+        if plan is not None:  # plan start times never go back, even as the expectation drops
+            t_start = max(t_start, plan.t0_s)
+        x0 = predict_state(law.command, self.cfg.vehicle, meas.x, meas.t_s, t_start)
+        return t_start, x0, t_start - meas.t_s
+
+    def _build(self, request: _Request) -> _Ready | None:
+        """Build a mission's controller and every NLP it needs; None (and a rejection) if that fails."""
+        start = time.perf_counter()
+        try:
+            new = VhMpc(self.cfg, request.mission)
+            new.reuse_solvers(self._controller)  # the NLPs of as many phases are built already
+            new.prepare()
+        except Exception as exc:  # noqa: BLE001 - a mission the controller cannot fly is refused
+            answer = self._reject(f"cannot be prepared: {exc}", request.mission_id)
+            self._forget(request)
+            with self._lock:
+                self._rejections.append(answer.status)
+            return None
+        return _Ready(new, request.mission_id, time.perf_counter() - start)
+
+    def _forget(self, request: _Request) -> None:
+        """After a refusal, compare re-published missions with the one flying again."""
+        with self._lock:
+            if self._last_accepted is request.mission:
+                flying = self._controller.mission
+                self._last_accepted = flying
+                self._duplicate_logged = False
+
+    def _start_mission(self, now_s: float, ready: _Ready) -> tuple[CycleReport | None, float]:
+        """Solve the built mission once (the old plan still flown meanwhile), then swap."""
+        new = ready.controller
+        if not self.lockstep and self._clock is not None:
+            now_s = max(now_s, self._clock())
+        t0, x0, latency = self._plan_start(now_s, first=True)
+        report = new.cycle(t0, x0)
+        self._record(report, first=True)
+        limit = self._settings.max_mission_time_s
+        if report.source is CommandSource.SOLVED and report.horizon_s > limit:
+            reason = f"planned total time {report.horizon_s:.1f} s exceeds max_mission_time_s = {limit:g}"
+            answer = self._reject(reason, ready.mission_id)
+            self._forget(_Request(new.mission, ready.mission_id))
+            with self._lock:
+                self._rejections.append(answer.status)
+            return None, 0.0
+        with self._lock:
+            self._observations.clear()
+            latest = self._latest
+        new.observe(latest.t_s, latest.x)
+        self._controller = new
+        self._mission_id = ready.mission_id
+        self._mission_start_s = t0 + self._epoch_s
+        self._announced_capture = False
+        with self._lock:
+            self.counters["cycles"] = 1
+            self.counters["deadline_misses"] = int(report.solve_time_s > self.cfg.mpc.cycle_period_s)
+            self.counters["odom_fallbacks"] = 0
+        p = np.round(x0[0:3], 2).tolist()
+        self._log.info(
+            f"mission {ready.mission_id} started from {p} m at t = {t0 + self._epoch_s:.3f} s "
+            f"(NLPs ready in {ready.build_s:.2f} s, first solve {report.solve_time_s * 1e3:.0f} ms, "
+            f"T* = {report.horizon_s:.2f} s)"
+        )
+        return report, latency
+
+    def _record(self, report: CycleReport, first: bool) -> None:
+        if report.status is None:
+            return
+        (self._first_solve_times if first else self._solve_times).append(report.solve_time_s)
+        if not first:
+            self._count("cycles")
+            self._count("deadline_misses", int(report.solve_time_s > self.cfg.mpc.cycle_period_s))
+
+    # ---- reporting
+    def _output(
+        self,
+        now_s: float,
+        report: CycleReport | None,
+        problem: str | None,
+        latency_s: float,
+        rejections: list[Status],
+    ) -> CycleOutput:
+        ctrl = self._controller
+        plan = ctrl.plan if report is not None and report.source is CommandSource.SOLVED else None
+        if ctrl.done and not self._announced_capture:
+            self._announced_capture = True
+            self._log.info(f"mission {self._mission_id} complete: final state captured, holding hover")
+        with self._lock:
+            errors, self._errors = self._errors, []
+            conflict, yielding = self._conflict, self._yielding
+            pending = self._requested or self._building or self._ready
+            gap_max_s, self._tick_gap_max_s = self._tick_gap_max_s, 0.0
+            counters = dict(self.counters)
+            last_rejection = self._last_rejection
+            law = self._law
+        flying = ctrl.phase is Phase.FLYING
+        commanding = problem is None and not yielding
+        values = {
+            "mission_id": self._mission_id,
+            "phase": ctrl.phase.value,
+            "cycle": counters.get("cycles", 0),
+            "time_s": seconds_text(self._epoch_s + (report.time_s if report is not None else now_s)),
+            "status": report.status.value if report is not None and report.status is not None else "none",
+            "source": (report.source if report is not None else ctrl.source).value,
+            "solve_ms": report.solve_time_s * 1e3 if report is not None else math.nan,
+            "iterations": report.iterations if report is not None else 0,
+            "cost_J": report.cost if report is not None else math.nan,
+            "horizon_T_s": report.horizon_s if report is not None else math.nan,
+            "active_waypoint": ctrl.active,
+            "n_targets": ctrl.n_targets,
+            "n_phases": report.n_phases if report is not None else 0,
+            "fallback": bool(report.fallback) if report is not None else problem is not None and flying,
+            "cold": bool(report.cold) if report is not None else False,
+            "fallbacks": ctrl.fallbacks,
+            "solver_failures": ctrl.solver_failures,
+            "odom_fallbacks": counters.get("odom_fallbacks", 0),
+            "deadline_misses": counters.get("deadline_misses", 0),
+            "latency_compensation_ms": latency_s * 1e3,
+            "expected_latency_ms": self._expected_latency_s(first=False) * 1e3,
+            "mission_start_s": seconds_text(self._mission_start_s),
+            "capture_time_s": seconds_text(self._epoch_s + ctrl.capture_time_s if ctrl.done else math.nan),
+            "missions_rejected": counters.get("missions_rejected", 0),
+            "missions_duplicate": counters.get("missions_duplicate", 0),
+            "last_rejection": last_rejection,
+            "mission_pending": pending.mission_id if pending is not None else 0,
+            "odom_errors": counters.get("odom_errors", 0),
+            "odom_losses": counters.get("odom_losses", 0),
+            "commanding": commanding,
+            "command_source": "brake" if law.source is CommandSource.HOVER else law.source.value,
+            "cycle_exceptions": counters.get("cycle_exceptions", 0),
+            "command_fallbacks": counters.get("command_fallbacks", 0),
+            "nonfinite_plans": counters.get("nonfinite_plans", 0),
+            "thread_restarts": counters.get("thread_restarts", 0),
+            "conflict": conflict or "",
+            "clock_mode": "lockstep" if self.lockstep else "realtime",
+            "solve_budget_ms": self.cfg.mpc.solve_budget_s * 1e3,  # effective: 0 in lockstep
+            "setpoint_gap_max_ms": gap_max_s * 1e3,
+        }
+        level, message = self._level(ctrl, report, problem, errors, conflict, yielding, pending)
+        return CycleOutput(
+            time_s=now_s,
+            status=Status(level, message, values),
+            plan=plan,
+            target=ctrl.active_target,
+            mission_status=rejections[-1] if rejections else None,
+        )
+
+    def _level(
+        self,
+        ctrl: VhMpc,
+        report: CycleReport | None,
+        problem: str | None,
+        errors: list[str],
+        conflict: str | None,
+        yielding: bool,
+        pending: object,
+    ) -> tuple[Level, str]:
+        if conflict is not None:
+            what = "not commanding" if yielding else f"mission {self._mission_id} keeps flying"
+            return Level.ERROR, f"{conflict}: {what}"
+        if problem is not None and problem != "no odometry yet":
+            return Level.ERROR, f"{problem}: not commanding, no new plan (the autopilot's failsafe holds)"
+        if errors:
+            return Level.ERROR, "; ".join(dict.fromkeys(errors))
+        if ctrl.phase is Phase.IDLE:
+            waiting = "mission pending" if pending is not None else "waiting for waypoints"
+            if problem is not None:
+                return Level.OK, f"idle: {problem}, {waiting}"
+            return Level.OK, f"idle: holding hover, {waiting}"
+        if ctrl.phase is Phase.CAPTURED:
+            return Level.OK, f"mission {self._mission_id} complete: holding the final state"
+        if report is None:
+            return Level.WARN, "no cycle"
+        if report.source is CommandSource.SOLVED:
+            return Level.OK, f"solved ({report.status.value})"
+        if report.source is CommandSource.PREVIOUS_PLAN:
+            return Level.WARN, report.message
+        return Level.ERROR, report.message
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[key] += n
+
+    def _error_once(self, key: str, message: str) -> None:
+        if self._throttle.ready(key):
+            self._log.error(message)
+
+
+__all__ = [
+    "CycleOutput",
+    "Level",
+    "Log",
+    "Measurement",
+    "MissionAnswer",
+    "PlannerRuntime",
+    "RuntimeSettings",
+    "Status",
+    "StepAnswer",
+    "Verdict",
+    "minimum_mission_time_s",
+    "same_mission",
+    "seconds_text",
+]
