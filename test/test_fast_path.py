@@ -134,3 +134,40 @@ def test_multipliers_carry_over_to_the_window_after_a_passage():
     t_dst, _, u_dst = small._phase_vars(xm)
     assert np.array_equal(t_dst, t_src[1:])
     assert np.array_equal(u_dst[1], u_src[2])
+
+
+def _lawnmower(n: int):
+    from bench.length_sweep import lawnmower
+
+    return lawnmower(n)
+
+
+def test_a_long_mission_is_solved_in_a_bounded_window_of_prepared_nlps():
+    from vhmpc_ros.core.controller import WINDOW_PHASES, WINDOW_TERMINAL
+
+    cfg = _deterministic_config()
+    ctrl = VhMpc(cfg, _lawnmower(200))
+    windows = ctrl.windows()
+    # The sliding window, then one per phase count as the mission's end comes into view.
+    assert windows == [(WINDOW_PHASES, WINDOW_TERMINAL)] + [(k, "rest") for k in range(WINDOW_PHASES, 0, -1)]
+    ctrl.prepare()
+    assert len(ctrl.problems) == len(windows) + 1  # and the cold first solve's
+    assert max(p.settings.n_phases for p in ctrl.problems) == WINDOW_PHASES
+
+
+def test_a_survey_longer_than_the_window_is_flown_to_the_end_with_no_nlp_built_in_flight():
+    from vhmpc_ros.core.controller import WINDOW_PHASES
+    from vhmpc_ros.tools.simulation import run_closed_loop
+
+    cfg = _deterministic_config()
+    mission = _lawnmower(WINDOW_PHASES + 4)
+    ctrl = VhMpc(cfg, mission)
+    ctrl.prepare()
+    built = ctrl.problems
+    result = run_closed_loop(cfg, mission, max_time_s=40.0, controller=ctrl)
+    summary = result.summary()
+    assert summary["success"], summary["final_error_m"]
+    assert all(r["passed"] for r in summary["waypoints"])
+    assert summary["final_error_m"] <= cfg.mpc.waypoint_tolerance_m
+    assert max(r.n_phases for r in result.reports) == WINDOW_PHASES
+    assert ctrl.problems == built

@@ -34,7 +34,7 @@ from vhmpc_ros.core.trajectory import Trajectory
 # With mpc.lookahead_phases = 0, a mission with more targets left than this is solved
 # in a sliding window of this many phases, ending at the window's last target with
 # WINDOW_TERMINAL (docs/performance.md: how both were chosen).
-WINDOW_PHASES = 50
+WINDOW_PHASES = 6
 WINDOW_TERMINAL = "position"
 
 # What a solve takes beyond IPOPT's own wall-time limit: the iteration running when
@@ -330,18 +330,36 @@ class VhMpc:
         self._solvers = other._solvers
         return True
 
-    def prepare(self) -> None:
-        """Build every NLP this mission can need, so no build happens in flight."""
+    def windows(self) -> list[tuple[int, str]]:
+        """Return the distinct (phase count, terminal) windows the rest of this mission solves.
+
+        At most ``window_phases`` + 1 of them, however long the mission: the sliding
+        window while more targets remain, then one per phase count at the end.
+        """
         if self.mission is None:
-            return
-        saved = self.active
-        for a in range(self.n_targets):
-            self.active = a
-            k, terminal = self._window()
+            return []
+        saved, out = self.active, []
+        try:
+            for a in range(self.active, self.n_targets):
+                self.active = a
+                window = self._window()
+                if window not in out:
+                    out.append(window)
+        finally:
+            self.active = saved
+        return out
+
+    def prepare(self) -> None:
+        """Build every NLP this mission can need, so no build happens in flight.
+
+        Cheap when the NLPs exist (``reuse_solvers``); on a long mission it builds a
+        bounded set (``windows``), not one NLP per target.
+        """
+        windows = self.windows()
+        for i, (k, terminal) in enumerate(windows):
             self.solver(k, terminal, warm=True)
-            if a == 0:
+            if i == 0:
                 self.solver(k, terminal, warm=False)
-        self.active = saved
 
     def _targets(self, n_phases: int, terminal: str) -> tuple[np.ndarray, np.ndarray]:
         pos = [r.position_m for r in self.records[self.active : self.active + n_phases]]

@@ -273,23 +273,31 @@ class WaypointOcp:
         """Return the length of the decision vector."""
         return self.settings.n_phases + NX * self.n_state_cols + NU * self.n_control_cols
 
+    def _phase_terms(self, k: int, t_k: ca.SX, xk: ca.SX, uk: ca.SX, gamma: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """Return (collocation defects, cost) of phase k from its duration, states and controls."""
+        n = self.phase_nodes[k]
+        dmat = ca.DM(lgl_diff_matrix(n).T)
+        g = ca.vec(ca.mtimes(xk, dmat) - 0.5 * t_k * self._f.map(n + 1)(xk, uk))
+        running = running_cost(uk, gamma, self.settings.torque_regularization, self.limits).T
+        return g, 0.5 * t_k * ca.dot(ca.DM(lgl_weights(n)), running)
+
     def _build(self) -> None:
-        s = self.settings
-        k_ph = s.n_phases
         w = ca.SX.sym("w", self.n_vars)
         gamma = ca.SX.sym("gamma")
         t, x, u = self._split(w)
         g, cost = [], 0
-        for k in range(k_ph):
-            n = self.phase_nodes[k]
+        for k, n in enumerate(self.phase_nodes):
             xs, us = self._x_start[k], self._u_start[k]
-            xk = x[:, xs : xs + n + 1]
-            uk = u[:, us : us + n + 1]
-            dmat = ca.DM(lgl_diff_matrix(n).T)
-            g.append(ca.vec(ca.mtimes(xk, dmat) - 0.5 * t[k] * self._f.map(n + 1)(xk, uk)))
-            running = running_cost(uk, gamma, s.torque_regularization, self.limits).T
-            cost += 0.5 * t[k] * ca.dot(ca.DM(lgl_weights(n)), running)
+            g_k, cost_k = self._phase_terms(k, t[k], x[:, xs : xs + n + 1], u[:, us : us + n + 1], gamma)
+            g.append(g_k)
+            cost += cost_k
         nlp = {"x": w, "p": gamma, "f": cost, "g": ca.vertcat(*g)}
+        self._solver = self._nlpsol(nlp)
+        self._n_g = int(nlp["g"].shape[0])
+
+    def _nlpsol(self, nlp: dict) -> ca.Function:
+        """Return the solver of the NLP (IPOPT with MUMPS; a backend may use another)."""
+        s = self.settings
         opts = {
             "print_time": False,
             "ipopt.print_level": 0,
@@ -317,8 +325,7 @@ class WaypointOcp:
                 }
             )
         opts.update(dict(s.extra_options))  # last: they may override the warm-start values
-        self._solver = ca.nlpsol("vhmpc_ocp", "ipopt", nlp, opts)
-        self._n_g = int(nlp["g"].shape[0])
+        return ca.nlpsol("vhmpc_ocp", "ipopt", nlp, opts)
 
     # ---- bounds
     def bounds(
