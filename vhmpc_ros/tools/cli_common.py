@@ -11,9 +11,10 @@ import argparse
 import datetime
 import json
 import math
+import re
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -30,8 +31,36 @@ class CliError(ValueError):
     """Bad command-line input."""
 
 
+# A value that starts with a minus and a digit: a negative number or a list of them ("-3,2,1;4,4,4").
+NEGATIVE_VALUE = re.compile(r"^-\.?\d")
+
+
+def attach_negative_values(argv: Sequence[str]) -> list[str]:
+    """Return argv with ``--option -3,...`` written ``--option=-3,...``.
+
+    argparse reads a word starting with ``-`` as an option unless it is a plain
+    negative number, so ``--waypoints "-3,2,1;4,4,4"`` would leave ``--waypoints``
+    without its value. No option of ours is named like a number, so such a word
+    is always the value of the option before it.
+    """
+    out: list[str] = []
+    for arg in argv:
+        if NEGATIVE_VALUE.match(arg) and out and out[-1].startswith("--") and "=" not in out[-1]:
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 class CommandParser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors raise CliError instead of printing usage and exiting."""
+    """An ArgumentParser for our commands: errors raise CliError, values may start with a minus."""
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        """Parse like argparse, after attaching negative values to their options."""
+        argv = sys.argv[1:] if args is None else args
+        return super().parse_known_args(attach_negative_values(argv), namespace)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         """Raise the parse error so ``run_command`` reports it on one line."""

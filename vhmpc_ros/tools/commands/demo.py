@@ -10,14 +10,16 @@ every waypoint was passed and the final state captured.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from sim_plant.disturbances import PROFILES
 from vhmpc_ros.core.json_values import json_safe
 from vhmpc_ros.tools import cli_common
-
-PROFILES = ("none", "constant", "random", "sinusoid", "gust", "adversarial")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
         "vhmpc plot draws the figures from it",
     )
     cli_common.add_config_argument(p)
+    cli_common.add_mission_arguments(p)
     cli_common.add_out_argument(p, "demo")
     return p
 
@@ -92,8 +95,6 @@ def add_two_host_arguments(p: argparse.ArgumentParser) -> None:
 def fly(options: Any, cfg: Any, out: Path, args: argparse.Namespace) -> tuple[Any, dict[str, Any] | None]:
     """Fly the demo, on two hosts when asked (the link is torn down whatever happens); return the record
     and the link's counts (None on one host)."""
-    import dataclasses
-
     from vhmpc_ros.tools.demo import run_demo
 
     if not args.two_hosts:
@@ -154,6 +155,9 @@ def run(args: argparse.Namespace) -> int:
     from vhmpc_ros.tools.netlink import LinkError
 
     cfg = cli_common.load_config_arg(args.config)
+    start_m = np.asarray(cfg.plant.initial_position_m)
+    mission = cli_common.mission_from_args(cfg.mission, args.waypoints, args.final, start_m=start_m)
+    cfg = dataclasses.replace(cfg, mission=mission)  # the mission the demo publishes
     out = cli_common.output_dir(args.out, "demo")
     record_path = None
     if args.record is not None:

@@ -40,8 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--initial-state",
         metavar="X,...",
-        help="start state, 12 numbers x,y,z,vx,vy,vz,phi,theta,psi,p,q,r (default: rest at the origin); "
-        "attach negative values with '='",
+        help="start state, 12 numbers x,y,z,vx,vy,vz,phi,theta,psi,p,q,r (default: rest at the origin)",
     )
     p.add_argument("--mass-scale", type=positive_float, help="plant mass / planner mass (default: config)")
     p.add_argument("--inertia-scale", type=positive_float, help="plant inertias / planner inertias")
