@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nodes_support import SHORT, Recorder, start_nodes
 from ros_harness import ProbeNode, ProcessGroup
-from test_nodes_helpers import SHORT, Recorder, start_nodes
 from vhmpc_ros.core.controller import VhMpc
 from vhmpc_ros.core.params import load_config
 

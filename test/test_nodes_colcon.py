@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from nodes_support import LOCKSTEP, SHORT, Recorder, assert_flown
 from ros_harness import ProbeNode, ProcessGroup
 from test_colcon_build import PACKAGE, ColconWorkspace, _sourced, workspace  # noqa: F401 - the fixture
-from test_nodes_helpers import LOCKSTEP, SHORT, Recorder, assert_flown
 
 pytestmark = [pytest.mark.colcon, pytest.mark.ros]
 

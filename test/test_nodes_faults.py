@@ -20,8 +20,7 @@ import signal
 import numpy as np
 import pytest
 
-from ros_harness import ProbeNode, ProcessGroup
-from test_nodes_helpers import (
+from nodes_support import (
     CFG,
     LOCKSTEP,
     REALTIME,
@@ -31,6 +30,7 @@ from test_nodes_helpers import (
     judge_flight,
     start_nodes,
 )
+from ros_harness import ProbeNode, ProcessGroup
 
 pytestmark = pytest.mark.ros
 

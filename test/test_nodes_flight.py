@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import Pose, PoseArray
 
-from oracle import max_tilt_rad
-from ros_harness import ProbeNode, ProcessGroup
-from test_nodes_helpers import (
+from nodes_support import (
     CFG,
     FLOWN_TILT_MARGIN_RAD,
     SHORT,
@@ -23,6 +21,8 @@ from test_nodes_helpers import (
     judge_flight,
     start_nodes,
 )
+from oracle import max_tilt_rad
+from ros_harness import ProbeNode, ProcessGroup
 from vhmpc_ros.core.params import Mission
 
 pytestmark = pytest.mark.ros

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nodes_support import CFG, REALTIME, Recorder
 from ros_harness import HarnessTimeout, ProbeNode, ProcessGroup, executable
-from test_nodes_helpers import CFG, REALTIME, Recorder
 
 STARTUP_TIMEOUT_S = 60.0
 

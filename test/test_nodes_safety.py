@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from nodes_support import LOCKSTEP, REALTIME, RHO_M, SHORT, THESIS, Recorder, start_nodes
 from ros_harness import ProbeNode, ProcessGroup
-from test_nodes_helpers import LOCKSTEP, REALTIME, RHO_M, SHORT, THESIS, Recorder, start_nodes
 
 pytestmark = pytest.mark.ros
 

@@ -1,4 +1,4 @@
-"""The QoS profiles of the ROS interface (DESIGN.md topic table), named once.
+"""The QoS profiles of the ROS interface (the topic table of docs/architecture.md), named once.
 
 Every profile states history, depth, reliability, durability and liveliness
 explicitly, so ``qos_check_compatible`` between two of ours gives a definite
