@@ -9,10 +9,12 @@ and ``diagnostics``.
 Clock modes (parameter ``clock_mode``):
 
 - ``realtime``: a wall-clock timer steps the plant so that simulated time keeps
-  up with the wall clock; odometry is stamped with ROS time. A setpoint is held
-  for at most ``setpoint_hold_s`` (wall time since it arrived, and plant time
-  since its stamp); after that, or before the first one, the failsafe flies
-  from the next integration step on.
+  up with the wall clock; odometry is stamped with ROS time. A setpoint waits until
+  its stamp (the time it applies, which a planner behind a slow link sends ahead)
+  falls in the current step, then the newest such one is held
+  for at most ``setpoint_hold_s`` (plant time since the newest stamp, and wall time
+  since it arrived beyond how far ahead it was stamped); after that, or before the
+  first one, the failsafe flies from the next integration step on.
 - ``lockstep``: the plant publishes ``/clock`` and the odometry of step k, then
   waits for a ``cmd_wrench`` stamped at or after t_k before integrating step k.
   Simulated time therefore stands still while the planner computes, whatever the
@@ -66,6 +68,7 @@ from msg_adapters import (
 from sim_plant.failsafe import Failsafe, tilt_rad
 from sim_plant.faults import OdometryFaults, SetpointFaults, windows_from_flat
 from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
+from vhmpc_ros.core.delay import SetpointSchedule
 from vhmpc_ros.core.params import NX, ConfigError, load_config
 from vhmpc_ros.ros import qos
 from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_name
@@ -81,6 +84,7 @@ ODOM_WINDOWS = "faults.odom_drop_windows_s"
 SETPOINT_WINDOWS = "faults.setpoint_drop_windows_s"
 MAX_CATCH_UP_STEPS = 25  # a late timer integrates at most this many steps at once (0.25 s)
 STAMP_EPS_S = 1e-9
+SCHEDULE_AHEAD_S = 1.0  # realtime: a setpoint stamped further ahead than this is refused
 
 
 class PlantNode(Node):
@@ -131,7 +135,11 @@ class PlantNode(Node):
         self.dropped_setpoints = 0
         self._target: np.ndarray | None = None
         self._setpoint_wall_s: float | None = None  # receipt of the last valid setpoint
-        self._setpoint_stamp_s = -np.inf
+        self._setpoint_stamp_s = -np.inf  # the newest stamp received
+        self._setpoint_ahead_s = 0.0  # how far ahead of the plant's time the last one was stamped
+        # Realtime: setpoints wait here for their stamp; the one applied last.
+        self.schedule = SetpointSchedule(max_ahead_s=SCHEDULE_AHEAD_S)
+        self._applied_stamp_s = -np.inf
         self._stream_start_wall_s = 0.0  # realtime: first setpoint of the current unbroken stream
         self._answered_steps = 0  # lockstep: consecutive steps answered
         self.setpoints_received = 0
@@ -230,14 +238,22 @@ class PlantNode(Node):
             if stamp_s < self.plant.time_s - slack - STAMP_EPS_S:
                 self.late_setpoints += 1
                 return
-        if not self._hold_setpoint(u):
+        if self.mode is ClockMode.REALTIME:
+            # Held until its stamp is due (a setpoint sent ahead of a slow link waits for its time).
+            if not self.schedule.push(stamp_s, u, self._stamp_s()):
+                ahead_s = stamp_s - self._stamp_s()
+                self._reject(f"stamped {ahead_s:.3f} s ahead (at most {SCHEDULE_AHEAD_S:g} s)")
+                return
+        elif not self._hold_setpoint(u):
             return
         now = time.monotonic()
         hold = self._param("setpoint_hold_s")
-        if self._setpoint_wall_s is None or now - self._setpoint_wall_s > hold:
+        if self._setpoint_wall_s is None or now - self._setpoint_wall_s - self._setpoint_ahead_s > hold:
             self._stream_start_wall_s = now
         self._setpoint_wall_s = now
-        self._setpoint_stamp_s = stamp_s
+        self._setpoint_stamp_s = max(stamp_s, self._setpoint_stamp_s)
+        # Sent ahead, it covers the wall time until its stamp too (a slow link's stream).
+        self._setpoint_ahead_s = min(max(stamp_s - self._stamp_s(), 0.0), SCHEDULE_AHEAD_S)
         if self.mode is ClockMode.LOCKSTEP:
             self._answered_once = True
             self._answered_steps += 1
@@ -321,8 +337,17 @@ class PlantNode(Node):
                 self._set_failsafe(False, f"setpoints steady for {steady_s:.2f} s")
 
     # ---- stepping
+    def _apply_due(self) -> None:
+        """Realtime: hold the newest setpoint stamped at or before the end of this step."""
+        due = self.schedule.due(self._stamp_s() + self.step_s - STAMP_EPS_S)
+        if due is not None and due[0] != self._applied_stamp_s:
+            self._applied_stamp_s = due[0]
+            self._hold_setpoint(due[1])
+
     def _advance(self) -> None:
         """Integrate one step with the held setpoint or, when engaged, the failsafe's input."""
+        if self.mode is ClockMode.REALTIME:
+            self._apply_due()
         self._update_failsafe()
         if self.failsafe_active:
             self.plant.set_input(self.failsafe.command(self.plant.state, self.plant.time_s))
@@ -356,7 +381,8 @@ class PlantNode(Node):
         if self._setpoint_wall_s is None:
             return False
         hold = self._param("setpoint_hold_s")
-        return (now_s - self._setpoint_wall_s) <= hold and (self._stamp_s() - self._setpoint_stamp_s) <= hold
+        wall_age_s = now_s - self._setpoint_wall_s - self._setpoint_ahead_s
+        return wall_age_s <= hold and (self._stamp_s() - self._setpoint_stamp_s) <= hold
 
     def _realtime_tick(self) -> None:
         """Step the plant up to the wall clock; failsafe when the setpoint is stale."""
@@ -435,6 +461,9 @@ class PlantNode(Node):
             "rejected_setpoints": self.rejected_setpoints,
             "saturated_setpoints": self.saturated_setpoints,
             "late_setpoints": self.late_setpoints,
+            "setpoints_after_stamp": self.schedule.late,
+            "setpoints_superseded": self.schedule.superseded,
+            "setpoints_waiting": self.schedule.waiting,
             "setpoint_age_s": age,
             "max_disturbance_norm": self.plant.max_disturbance_norm,
             "disturbance_profile": dist.profile,

@@ -314,3 +314,60 @@ def test_without_the_stamps_fifty_milliseconds_upset_the_vehicle():
     blind = fly_over_link(cfg, _short_mission(), LinkSpec(0.05), compensate=False, max_time_s=15.0)
     assert not blind["success"]
     assert blind["max_tilt_rad"] > cfg.limits.tilt_max_rad
+
+
+@pytest.mark.ros
+def test_the_plant_applies_a_setpoint_sent_ahead_at_its_stamp_not_on_arrival(procs, ros_node):
+    from geometry_msgs.msg import WrenchStamped
+    from test_nodes_helpers import REALTIME, Recorder
+
+    from msg_adapters import time_from_seconds, wrench_from_control
+    from ros_harness import executable
+    from vhmpc_ros.core.model import hover_input
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.ros import qos
+
+    ahead_s = 0.3
+    cfg = load_config()
+    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
+    rec = Recorder(ros_node)
+    pub = ros_node.node.create_publisher(WrenchStamped, "cmd_wrench", qos.CMD_WRENCH)
+    procs.wait_for(lambda: len(rec.odom) > 10 and pub.get_subscription_count() > 0, 60.0, "the plant",
+                   spin=ros_node)  # fmt: skip
+    hover = hover_input(cfg.vehicle)
+    climb = hover + np.array([1.0, 0.0, 0.0, 0.0])
+    state = {"climb_sent_s": None}
+
+    def now_s() -> float:
+        return ros_node.node.get_clock().now().nanoseconds * 1e-9
+
+    def send() -> None:
+        t = now_s()
+        climbing = len(rec.odom) > 300  # a steady stream first: the failsafe releases
+        if climbing and state["climb_sent_s"] is None:
+            state["climb_sent_s"] = t
+        pub.publish(wrench_from_control(climb if climbing else hover, time_from_seconds(t + ahead_s)))
+
+    timer = ros_node.node.create_timer(0.01, send)
+    try:
+        procs.wait_for(
+            lambda: state["climb_sent_s"] is not None and rec.odom[-1][0] > state["climb_sent_s"] + 1.0,
+            60.0, "a second of climb", spin=ros_node,
+        )  # fmt: skip
+    finally:
+        ros_node.node.destroy_timer(timer)
+    sent = state["climb_sent_s"]
+    t = np.array([s for s, _ in rec.odom])
+    vz = np.array([x[5] for _, x in rec.odom])
+    after = (t > sent + ahead_s + 0.3) & (t < sent + 1.0)
+    a = 1.0 / cfg.vehicle.mass_kg
+    # Nothing before the stamp (the failsafe has long released; the vehicle hovers still) ...
+    before = (t > sent - 0.5) & (t <= sent + ahead_s - 0.02)
+    assert np.max(np.abs(vz[before])) < 0.01, vz[before]
+    # ... then the climb, from its stamp on: v_z = a (t - t_stamp).
+    onset = t[after] - vz[after] / a
+    assert np.all(np.abs(onset - (sent + ahead_s)) < 0.03), onset - sent
+    values = rec.plant[-1][2]
+    assert int(values["setpoints_waiting"]) > 0  # sent ahead, held for their time
+    assert values["failsafe_active"] == "false"
+    assert procs.stop_all() == {"plant": 0}, procs.report()
