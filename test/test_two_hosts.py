@@ -319,9 +319,9 @@ def test_without_the_stamps_fifty_milliseconds_upset_the_vehicle():
 @pytest.mark.ros
 def test_the_plant_applies_a_setpoint_sent_ahead_at_its_stamp_not_on_arrival(procs, ros_node):
     from geometry_msgs.msg import WrenchStamped
-    from test_nodes_helpers import REALTIME, Recorder
 
     from msg_adapters import time_from_seconds, wrench_from_control
+    from nodes_support import REALTIME, Recorder
     from ros_harness import executable
     from vhmpc_ros.core.model import hover_input
     from vhmpc_ros.core.params import load_config
