@@ -15,7 +15,7 @@ import pytest
 from vhmpc_ros.core.params import load_config
 from vhmpc_ros.tools import cli
 from vhmpc_ros.tools.cli_common import CliError, attach_negative_values, mission_from_args
-from vhmpc_ros.tools.commands import bench, bounds, demo, experiments, montecarlo, plan, sim
+from vhmpc_ros.tools.commands import bench, bounds, demo, experiments, montecarlo, plan, record, sim
 
 CFG = load_config()
 
@@ -50,7 +50,9 @@ def test_sim_takes_a_negative_start_state_and_yaw() -> None:
 @pytest.mark.parametrize(
     ("command", "argv", "reason"),
     [
+        (plan, ["--gamma", "-1"], "must be >= 0"),
         (sim, ["--gamma", "-1"], "must be >= 0"),
+        (record, ["--out", "f.mcap", "--duration", "-2"], "must be >= 0"),
         (demo, ["--disturbance", "-0.5"], "must be >= 0"),
         (demo, ["--timeout-s", "-5"], "must be >= 0"),
         (bounds, ["--rho", "-0.5"], "must be >= 0"),
