@@ -21,3 +21,15 @@ def status_prefix(namespace: str) -> str:
 def status_name(namespace: str, task: str) -> str:
     """Return the status name of a task of a node in ``namespace`` ('uav1/plant: simulation')."""
     return status_prefix(namespace) + task
+
+
+def topic_name(namespace: str, relative: str) -> str:
+    """Return the absolute name of a relative topic in a namespace ('' or '/': the root)."""
+    ns = namespace.strip("/")
+    return f"/{ns}/{relative}" if ns else f"/{relative}"
+
+
+def vehicle_frames(namespace: str) -> tuple[str, str]:
+    """Return (odom_frame, base_frame) of a vehicle: REP 105's names, prefixed by its namespace if any."""
+    prefix = status_prefix(namespace)
+    return f"{prefix}odom", f"{prefix}base_link"

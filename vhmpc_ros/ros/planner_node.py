@@ -1,9 +1,12 @@
 """The ``planner`` node: pseudospectral VH-MPC waypoint guidance over ROS 2.
 
 Subscribes to ``odom`` and ``waypoints``; publishes ``cmd_wrench`` (collective
-thrust and body torques, frame ``base_link``, stamped with the time each
+thrust and body torques, frame ``base_frame``, stamped with the time each
 setpoint applies to), ``vhmpc/predicted_path``, ``vhmpc/active_target`` and
-``diagnostics``. Everything the planner decides is in
+``/diagnostics`` (absolute, the namespace in the status names). Every other
+topic is relative, so the node works under a namespace
+(``--ros-args -r __ns:=/uav1 -p odom_frame:=uav1/odom -p base_frame:=uav1/base_link``).
+Everything the planner decides is in
 :class:`vhmpc_ros.core.runtime.PlannerRuntime` (threads, locking, missions,
 latency compensation, odometry freshness, lockstep answers, diagnostics
 values); this module only wires ROS to it: parameters, QoS, publishers,
@@ -56,6 +59,7 @@ from msg_adapters.waypoints import final_orientation_norm
 from vhmpc_ros.core.params import Config, load_config
 from vhmpc_ros.core.runtime import CycleOutput, PlannerRuntime, RuntimeSettings, Status, Verdict
 from vhmpc_ros.ros import qos
+from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_name
 from vhmpc_ros.ros.node_common import ClockMode, declare_settings, publish_if_up, run_node
 
 MPC_STATUS = "planner: mpc"
@@ -100,7 +104,8 @@ class PlannerNode(Node):
         self.cmd_pub = self.create_publisher(WrenchStamped, section.cmd_topic, qos.CMD_WRENCH)
         self.path_pub = self.create_publisher(Path, section.path_topic, qos.PREDICTED_PATH)
         self.target_pub = self.create_publisher(PointStamped, section.target_topic, qos.PREDICTED_PATH)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", qos.DIAGNOSTICS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, qos.DIAGNOSTICS)
+        self.odom_frame, self.base_frame = section.odom_frame, section.base_frame
         self.create_subscription(Odometry, section.odom_topic, self._on_odom, qos.ODOM)
         self.create_subscription(
             PoseArray, section.waypoints_topic, self._on_waypoints, qos.WAYPOINTS_SUBSCRIPTION
@@ -138,7 +143,12 @@ class PlannerNode(Node):
         t_s = seconds_from_time(msg.header.stamp) - self._epoch_s
         latest = self.runtime.latest
         try:
-            x = state_from_odometry(msg, yaw_reference_rad=None if latest is None else float(latest.x[8]))
+            x = state_from_odometry(
+                msg,
+                frame_ids=(self.odom_frame,),
+                child_frame_ids=(self.base_frame,),
+                yaw_reference_rad=None if latest is None else float(latest.x[8]),
+            )
         except AdapterError as exc:
             self.runtime.on_odometry_invalid(t_s, str(exc))
         else:
@@ -153,7 +163,7 @@ class PlannerNode(Node):
     def _on_waypoints(self, msg: PoseArray) -> None:
         """Read a waypoint list and hand it to the runtime, which checks it at the door."""
         try:
-            mission = mission_from_pose_array(msg)
+            mission = mission_from_pose_array(msg, frame_ids=("", self.odom_frame))
         except AdapterError as exc:
             answer = self.runtime.reject_waypoints(str(exc))
         else:
@@ -191,7 +201,7 @@ class PlannerNode(Node):
     def _publish_setpoint(self, t_s: float, u: np.ndarray) -> None:
         """Publish u stamped with the time it applies to; never a non-finite number."""
         try:
-            msg = wrench_from_control(u, time_from_seconds(self._ros_s(t_s)))
+            msg = wrench_from_control(u, time_from_seconds(self._ros_s(t_s)), self.base_frame)
         except AdapterError as exc:
             self.get_logger().error(f"setpoint not published: {exc}", throttle_duration_sec=1.0)
             return
@@ -204,14 +214,15 @@ class PlannerNode(Node):
         if plan is not None:
             times, states, _ = plan.sample(self.section.path_samples_per_phase)
             try:
-                path = path_from_plan(times - plan.t0_s, states, time_from_seconds(self._ros_s(plan.t0_s)))
+                start = time_from_seconds(self._ros_s(plan.t0_s))
+                path = path_from_plan(times - plan.t0_s, states, start, self.odom_frame)
                 self._publish(self.path_pub, path)
             except AdapterError as exc:
                 self.get_logger().error(f"predicted path not published: {exc}")
         if output.target is not None:
             point = PointStamped()
             point.header.stamp = stamp
-            point.header.frame_id = "odom"
+            point.header.frame_id = self.odom_frame
             point.point.x, point.point.y, point.point.z = (float(v) for v in output.target)
             self._publish(self.target_pub, point)
         if output.mission_status is not None:
@@ -220,6 +231,7 @@ class PlannerNode(Node):
 
     def _publish_status(self, name: str, status: Status, stamp: Any = None) -> None:
         stamp = self.get_clock().now() if stamp is None else stamp
+        name = status_name(self.get_namespace(), name)
         msg = diagnostics_from_report(name, int(status.level), status.message, status.values, stamp)
         self._publish(self.diag_pub, msg)
 

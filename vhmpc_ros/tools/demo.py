@@ -19,6 +19,7 @@ import collections
 import contextlib
 import copy
 import dataclasses
+import functools
 import math
 import os
 import shutil
@@ -37,6 +38,7 @@ from vhmpc_ros.core.controller import CommandSource, CycleReport, VhMpc
 from vhmpc_ros.core.json_values import finite_or_none
 from vhmpc_ros.core.ocp import SolveStatus
 from vhmpc_ros.core.params import Config, Mission
+from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_prefix, topic_name, vehicle_frames
 from vhmpc_ros.tools.ros_isolation import DomainsExhausted, isolated_env, isolated_process, lease_domain_id
 from vhmpc_ros.tools.simulation import SimResult
 
@@ -230,20 +232,23 @@ class FlightLog:
     plant: dict[str, str] = dataclasses.field(default_factory=dict)  # the latest plant status
     rejections: list[str] = dataclasses.field(default_factory=list)
     status_prefix: str = ""  # the vehicle's namespace in its status names ('uav1/')
+    frames: tuple[str, str] = ("odom", "base_link")  # the vehicle's odom_frame and base_frame
 
     def add_odom(self, msg: Any) -> None:
         """Keep a valid odometry sample (ROS time [s], state)."""
         from msg_adapters import AdapterError, seconds_from_time, state_from_odometry
 
         with contextlib.suppress(AdapterError):
-            self.odom.append((seconds_from_time(msg.header.stamp), state_from_odometry(msg)))
+            x = state_from_odometry(msg, (self.frames[0],), (self.frames[1],))
+            self.odom.append((seconds_from_time(msg.header.stamp), x))
 
     def add_command(self, msg: Any) -> None:
         """Keep a valid setpoint (ROS time [s], u)."""
         from msg_adapters import AdapterError, control_from_wrench, seconds_from_time
 
         with contextlib.suppress(AdapterError):
-            self.commands.append((seconds_from_time(msg.header.stamp), control_from_wrench(msg)))
+            u = control_from_wrench(msg, (self.frames[1], ""))
+            self.commands.append((seconds_from_time(msg.header.stamp), u))
 
     def add_diagnostics(self, msg: Any) -> None:
         """Keep the planner's and the plant's statuses."""
@@ -281,7 +286,7 @@ def _deeper(profile: Any) -> Any:
 class Watcher:
     """An rclpy node in this process: publishes the mission, records odometry, setpoints, diagnostics."""
 
-    def __init__(self, domain_id: int, cfg: Config, mission: Mission) -> None:
+    def __init__(self, domain_id: int, cfg: Config, mission: Mission, namespace: str = "") -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseArray, WrenchStamped
@@ -295,23 +300,30 @@ class Watcher:
         self.mission = mission
         self.context = rclpy.context.Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("vhmpc_demo", context=self.context)
+        self.namespace = namespace.strip("/")
+        name = f"vhmpc_demo_{self.namespace}" if self.namespace else "vhmpc_demo"
+        self.node = rclpy.create_node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.log = FlightLog()
+        self.log = FlightLog(
+            status_prefix=status_prefix(self.namespace), frames=vehicle_frames(self.namespace)
+        )
+        topic = functools.partial(topic_name, self.namespace)
         self.odom = self.log.odom
         self.commands = self.log.commands
         self.planner = self.log.planner
         self.rejections = self.log.rejections
-        self.waypoints_pub = self.node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
+        self.waypoints_pub = self.node.create_publisher(
+            PoseArray, topic("waypoints"), qos.WAYPOINTS_PUBLISHER
+        )
         # The node profiles, deeper: a watcher behind a busy flight queues what it has not read yet
         # (depth 5 lost odometry samples on a loaded machine).
-        self.node.create_subscription(Odometry, "odom", self.log.add_odom, _deeper(qos.ODOM))
+        self.node.create_subscription(Odometry, topic("odom"), self.log.add_odom, _deeper(qos.ODOM))
         self.node.create_subscription(
-            WrenchStamped, "cmd_wrench", self.log.add_command, _deeper(qos.CMD_WRENCH)
+            WrenchStamped, topic("cmd_wrench"), self.log.add_command, _deeper(qos.CMD_WRENCH)
         )
         self.node.create_subscription(
-            DiagnosticArray, "diagnostics", self.log.add_diagnostics, _deeper(qos.DIAGNOSTICS)
+            DiagnosticArray, DIAGNOSTICS_TOPIC, self.log.add_diagnostics, _deeper(qos.DIAGNOSTICS)
         )
 
     @property
@@ -328,13 +340,19 @@ class Watcher:
                 return
 
     def node_names(self) -> set[str]:
-        """Return the names of the nodes visible on the domain."""
-        return set(self.node.get_node_names())
+        """Return the names of the nodes visible in this watcher's namespace."""
+        ns = "/" + self.namespace
+        return {name for name, node_ns in self.node.get_node_names_and_namespaces() if node_ns == ns}
 
     def recording(self, topics: tuple[str, ...]) -> bool:
-        """Return whether the recorder node has subscribed to each of these topics."""
+        """Return whether the recorder node has subscribed to each of these topics (of this vehicle)."""
         return all(
-            any(info.node_name == RECORDER_NODE for info in self.node.get_subscriptions_info_by_topic(t))
+            any(
+                info.node_name == RECORDER_NODE
+                for info in self.node.get_subscriptions_info_by_topic(
+                    DIAGNOSTICS_TOPIC if t == "diagnostics" else topic_name(self.namespace, t)
+                )
+            )
             for t in topics
         )
 
@@ -342,7 +360,8 @@ class Watcher:
         """Publish the mission (transient local: a planner restarted later still gets it)."""
         from msg_adapters import pose_array_from_mission
 
-        self.waypoints_pub.publish(pose_array_from_mission(self.mission, self.node.get_clock().now()))
+        stamp = self.node.get_clock().now()
+        self.waypoints_pub.publish(pose_array_from_mission(self.mission, stamp, self.log.frames[0]))
 
     def mission_report(self, mission_id: int = 1) -> dict[str, str] | None:
         """Return the planner's latest status of the given mission."""

@@ -393,12 +393,6 @@ def read_messages(path: Path, topics: set[str] | None = None) -> Iterator[Record
         raise RecordError(f"{path}: not a readable MCAP record ({exc})") from exc
 
 
-def topic_name(namespace: str, relative: str) -> str:
-    """Return the absolute name of a relative topic in a namespace ('' or '/': the root)."""
-    ns = namespace.strip("/")
-    return f"/{ns}/{relative}" if ns else f"/{relative}"
-
-
 @dataclasses.dataclass
 class RecordedFlight:
     """What a record says about one vehicle's flight: the messages, the first mission, when it began."""
@@ -418,10 +412,10 @@ def recorded_flight(path: Path, namespace: str = "") -> RecordedFlight:
         The file cannot be read, or it holds no odometry of that vehicle.
     """
     from msg_adapters import AdapterError, mission_from_pose_array
-    from vhmpc_ros.ros.names import status_prefix
+    from vhmpc_ros.ros.names import status_prefix, topic_name, vehicle_frames
     from vhmpc_ros.tools.demo import FlightLog, _number
 
-    log = FlightLog(status_prefix=status_prefix(namespace))
+    log = FlightLog(status_prefix=status_prefix(namespace), frames=vehicle_frames(namespace))
     odom, cmd, waypoints = (topic_name(namespace, t) for t in ("odom", "cmd_wrench", "waypoints"))
     mission = None
     counts: dict[str, int] = {}

@@ -59,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_two_host_arguments(p)
     p.add_argument(
+        "--vehicles",
+        type=cli_common.int_in_range(1, 9),
+        default=1,
+        metavar="N",
+        help="fly N plant/planner pairs in one domain, in namespaces /uav1../uavN, each the mission "
+        "shifted 8 m in x from the last (default 1: one pair in the root namespace)",
+    )
+    p.add_argument(
         "--record",
         nargs="?",
         const="",
@@ -177,6 +185,10 @@ def run(args: argparse.Namespace) -> int:
         raise cli_common.CliError(f"--link-loss must be in [0, 1), got {args.link_loss:g}")
     if (args.link_delay_ms or args.link_loss) and not args.two_hosts:
         raise cli_common.CliError("--link-delay-ms and --link-loss need --two-hosts")
+    if args.vehicles > 1:
+        if args.two_hosts:
+            raise cli_common.CliError("--vehicles and --two-hosts do not go together")
+        return run_vehicles(options, cfg, out, args.vehicles, record_path)
     try:
         record, link = fly(options, cfg, out, args)
     except (DemoError, LinkError) as exc:
@@ -199,6 +211,43 @@ def run(args: argparse.Namespace) -> int:
     if record_path is not None:
         print(f"recorded the flight to {record_path} (vhmpc plot {record_path} draws these figures from it)")
     return 0 if record.success else 1
+
+
+def run_vehicles(options: Any, cfg: Any, out: Path, n: int, record_path: Path | None) -> int:
+    """Fly n vehicles; write each one's sim.json and figures to out/uav<i>/, and fleet.json."""
+    from vhmpc_ros.tools import sim_figures
+    from vhmpc_ros.tools.demo import DemoError
+    from vhmpc_ros.tools.fleet import run_fleet
+
+    try:
+        fleet = run_fleet(options, cfg, n, out)
+    except DemoError as exc:
+        print(f"vhmpc demo: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("vhmpc demo: interrupted; every node stopped", file=sys.stderr)
+        return 130
+    rows = []
+    for ns, record in fleet.records.items():
+        summary = record.result.summary()
+        summary.update(record.extra)
+        summary["success"] = record.success
+        figures = sim_figures.write_all(record.result, cfg.mpc.waypoint_tolerance_m, out / ns)
+        summary["figures"] = [f.name for f in figures]
+        summary = json_safe(summary)
+        cli_common.write_json(out / ns / "sim.json", summary)
+        print(f"---- /{ns} (mission shifted by {summary['offset_m']} m)")
+        print(format_summary(summary))
+        keys = ("namespace", "success", "flight_time_s", "final_error_m", "deadline_misses", "exit_codes")
+        rows.append({k: summary[k] for k in keys})
+    path = cli_common.write_json(out / "fleet.json", {"vehicles": rows, "success": fleet.success})
+    ok = sum(r["success"] for r in rows)
+    print(
+        f"{ok} of {n} vehicles succeeded; wrote {path} and each vehicle's sim.json and figures to {out}/uav*/"
+    )
+    if record_path is not None:
+        print(f"recorded every vehicle to {record_path} (vhmpc plot {record_path} --namespace uav1)")
+    return 0 if fleet.success else 1
 
 
 def main(argv: list[str] | None = None) -> int:
