@@ -371,3 +371,32 @@ def test_the_plant_applies_a_setpoint_sent_ahead_at_its_stamp_not_on_arrival(pro
     assert int(values["setpoints_waiting"]) > 0  # sent ahead, held for their time
     assert values["failsafe_active"] == "false"
     assert procs.stop_all() == {"plant": 0}, procs.report()
+
+
+def test_the_planner_stamps_setpoints_ahead_by_the_odometry_age_and_predicts_to_then():
+    from vhmpc_ros.core.delay import predict_state
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.core.runtime import PlannerRuntime, RuntimeSettings
+
+    cfg = load_config()
+    clock = {"t": 0.0}
+    rt = PlannerRuntime(cfg, RuntimeSettings(lockstep=False), clock=lambda: clock["t"])
+    x = np.zeros(12)
+    x[3] = 1.0  # drifting at 1 m/s: the prediction has something to do
+    for k in range(20):
+        t_meas = 0.01 * k
+        clock["t"] = t_meas + 0.05  # every sample arrives 50 ms after it was measured
+        rt.on_odometry(t_meas, x)
+    assert rt.link_delay_s() == pytest.approx(0.05)
+    assert rt.lead_s() == pytest.approx(0.06)
+    now = clock["t"]
+    law = rt.law
+    t_apply, u = rt.setpoint_at(now)
+    assert t_apply == pytest.approx(now + 0.06)
+    x_then = predict_state(law.command, cfg.vehicle, x, 0.19, t_apply)
+    assert x_then[0] > 0.1  # 110 ms of drift to account for
+    assert u == pytest.approx(law.command(t_apply, x_then))
+    # Lockstep (simulated time has no transport delay) and without compensation: stamped now.
+    off = PlannerRuntime(cfg, RuntimeSettings(lockstep=False, latency_compensation=False), clock=lambda: 1.0)
+    off.on_odometry(0.5, x)
+    assert off.lead_s() == 0.0 and off.setpoint_at(1.0)[0] == 1.0

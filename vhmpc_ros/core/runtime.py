@@ -53,7 +53,8 @@ from typing import Protocol
 import numpy as np
 
 from vhmpc_ros.core.controller import CommandLaw, CommandSource, CycleReport, Phase, VhMpc, brake_state
-from vhmpc_ros.core.delay import predict_state
+from vhmpc_ros.core.delay import PREDICTION_STEP_S as SETPOINT_STEP_S
+from vhmpc_ros.core.delay import LinkDelayEstimate, SentSetpoints, predict_state
 from vhmpc_ros.core.params import Config, Mission, PlannerSettings
 from vhmpc_ros.core.trajectory import Trajectory
 
@@ -297,6 +298,9 @@ class PlannerRuntime:
         self._tick_gap_max_s = 0.0
         self._blind_since_s: float | None = None
         self._gap_s = 0.0  # how long the latest odometry gap lasted [s]
+        # The link: how old odometry arrives (the setpoints' lead) and the setpoints sent, by apply time.
+        self._link = LinkDelayEstimate()
+        self._sent = SentSetpoints()
         self._errors: list[str] = []  # faults since the last report (exceptions, fallbacks, restarts)
         self.counters: collections.Counter[str] = collections.Counter()
         # ---- owned by the cycle thread
@@ -449,6 +453,8 @@ class PlannerRuntime:
         with self._lock:
             self._odom_error = None
             previous = self._latest
+            if not self._settings.lockstep and self._clock is not None:
+                self._link.observe(t_s, self._clock())  # realtime: how old the odometry arrives
             if previous is None or t_s > previous.t_s + STAMP_EPS_S:  # not a repeat or out of order
                 self._latest = Measurement(t_s, x)
                 self._observations.append((t_s, x))
@@ -622,7 +628,30 @@ class PlannerRuntime:
         )
 
     def setpoint(self, now_s: float) -> np.ndarray | None:
-        """Return the setpoint for time now [s], or None when nothing may be published.
+        """Return the setpoint computed at time now [s] (see :meth:`setpoint_at`), or None."""
+        return self.setpoint_at(now_s)[1]
+
+    def lead_s(self) -> float:
+        """Return how far ahead of now setpoints are stamped: the odometry's one-way delay + margin.
+
+        Realtime with latency compensation only (0 otherwise): the link back is assumed as slow
+        as the odometry's way here, and the vehicle applies a setpoint at its stamp.
+        """
+        with self._lock:
+            on = not self._settings.lockstep and self._settings.latency_compensation
+            return self._link.lead_s() if on else 0.0
+
+    def link_delay_s(self) -> float:
+        """Return the median age of odometry on arrival [s] (realtime; 0 before any)."""
+        with self._lock:
+            return self._link.one_way_s()
+
+    def setpoint_at(self, now_s: float) -> tuple[float, np.ndarray | None]:
+        """Return (the time it applies, the setpoint) computed at time now [s]; None: publish nothing.
+
+        The setpoint applies at ``now + lead_s()``: it is the law's command for the state
+        predicted from the latest odometry (stamped when measured) to that time, under the
+        setpoints already sent until they run out and the law after.
 
         None: no odometry yet, odometry stale or invalid (the autopilot's failsafe
         takes over), or leaving the command topic to another planner. When odometry
@@ -661,22 +690,35 @@ class PlannerRuntime:
         if gap > SETPOINT_GAP_WARN_S and self._throttle.ready("gap"):
             self._log.warning(f"setpoint stream stalled for {gap * 1e3:.0f} ms")
         if latest is None:
-            return None
+            return now_s, None
         if problem is not None:
             if self._throttle.ready("blind"):
                 self._log.error(f"{problem}: not commanding (the autopilot's failsafe holds the vehicle)")
-            return None
+            return now_s, None
         if yielding:
-            return None
+            return now_s, None
+        t_apply = now_s + self.lead_s()
         try:
-            u = law.command(now_s, latest.x)
+            x = self._predicted(law, latest, t_apply)
+            u = law.command(t_apply, x)
         except Exception as exc:  # noqa: BLE001 - a broken law must not stop the stream
             u, why = None, f"command raised {exc!r}"
         else:
             why = "command not finite"
-        if u is not None and np.all(np.isfinite(u)):
-            return u
-        return self._command_fallback(now_s, latest, law, why)
+        if u is None or not np.all(np.isfinite(u)):
+            t_apply, u = now_s, self._command_fallback(now_s, latest, law, why)
+        if u is not None:
+            with self._lock:
+                self._sent.record(t_apply, u)
+        return t_apply, u
+
+    def _predicted(self, law: CommandLaw, latest: Measurement, t_s: float) -> np.ndarray:
+        """Return the state predicted from the latest odometry to t under the setpoints sent, then law."""
+        if t_s <= latest.t_s + STAMP_EPS_S:
+            return latest.x
+        with self._lock:
+            command = self._sent.then(law.command, SETPOINT_STEP_S)
+        return predict_state(command, self.cfg.vehicle, latest.x, latest.t_s, t_s)
 
     def _command_fallback(
         self, now_s: float, latest: Measurement, law: CommandLaw, why: str
@@ -822,11 +864,12 @@ class PlannerRuntime:
                 law = self._brake_law()
         if settings.lockstep or not settings.latency_compensation:
             return meas.t_s, meas.x, 0.0
-        t_start = max(now_s, meas.t_s) + self._expected_latency_s(first)
+        # The plan starts when its first setpoint can apply: after the solve, and the link's lead.
+        t_start = max(now_s, meas.t_s) + self._expected_latency_s(first) + self.lead_s()
         plan = self._controller.plan
         if plan is not None:  # plan start times never go back, even as the expectation drops
             t_start = max(t_start, plan.t0_s)
-        x0 = predict_state(law.command, self.cfg.vehicle, meas.x, meas.t_s, t_start)
+        x0 = self._predicted(law, meas, t_start)
         return t_start, x0, t_start - meas.t_s
 
     def _build(self, request: _Request) -> _Ready | None:
@@ -942,6 +985,8 @@ class PlannerRuntime:
             "deadline_misses": counters.get("deadline_misses", 0),
             "latency_compensation_ms": latency_s * 1e3,
             "expected_latency_ms": self._expected_latency_s(first=False) * 1e3,
+            "odom_age_ms": self.link_delay_s() * 1e3,  # median on arrival: the link's one-way delay
+            "setpoint_lead_ms": self.lead_s() * 1e3,
             "mission_start_s": seconds_text(self._mission_start_s),
             "capture_time_s": seconds_text(self._epoch_s + ctrl.capture_time_s if ctrl.done else math.nan),
             "missions_rejected": counters.get("missions_rejected", 0),

@@ -193,10 +193,9 @@ class PlannerNode(Node):
     # ---- outputs
     def _on_control_tick(self) -> None:
         """Realtime: publish the setpoint for now, if the runtime has one."""
-        now = self._now_s()
-        u = self.runtime.setpoint(now)
+        t_apply, u = self.runtime.setpoint_at(self._now_s())  # ahead of now over a slow link
         if u is not None:
-            self._publish_setpoint(now, u)
+            self._publish_setpoint(t_apply, u)
 
     def _publish_setpoint(self, t_s: float, u: np.ndarray) -> None:
         """Publish u stamped with the time it applies to; never a non-finite number."""
