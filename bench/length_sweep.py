@@ -54,9 +54,13 @@ def lawnmower(n: int):
     return Mission(np.array(points), np.array([0.0, -ROW_SPACING_M, ALTITUDE_M]))
 
 
-def _stopped(report: Any) -> bool:
-    """Return True for a cycle whose solve ended without a converged plan (budget, cap or failure)."""
-    return report.status is not None and (report.fallback or not report.status.usable)
+def random_mission(n: int, seed: int):
+    """Return n waypoints drawn uniformly in [-10, 10]^2 x [2, 8] m (seeded), final rest at (0, 0, 3)."""
+    from vhmpc_ros.core.params import Mission
+
+    rng = np.random.default_rng(seed)
+    wps = np.column_stack([rng.uniform(-10, 10, n), rng.uniform(-10, 10, n), rng.uniform(2, 8, n)])
+    return Mission(wps, np.array([0.0, 0.0, 3.0]))
 
 
 def fly(n: int, reference: bool, max_time_s: float, budget_s: float | None = None) -> dict[str, Any]:
@@ -65,7 +69,7 @@ def fly(n: int, reference: bool, max_time_s: float, budget_s: float | None = Non
     ``budget_s``: the warm solves' wall-time budget (None: the config's; 0: none,
     so that the flight and its iteration counts do not depend on the machine's load).
     """
-    from bench.run_bench import _peak_rss_mb, _time_cpu
+    from bench.run_bench import _peak_rss_mb, _stopped, _time_cpu
     from vhmpc_ros.core.controller import FAST_PROFILE, REFERENCE_PROFILE, VhMpc
     from vhmpc_ros.core.params import load_config
     from vhmpc_ros.tools.simulation import percentiles, run_closed_loop

@@ -34,20 +34,41 @@ from typing import Any
 
 import numpy as np
 
-METHODS = ("vhmpc", "reference", "naive", "rockit")
+METHODS = ("vhmpc", "reference", "naive", "rockit", "fatrop")
 BASELINE_CYCLES = 40
 DISTURBANCE_SEED = 1
 ADMISSIBLE_W = 1.0
 SUCCESS_W = 2.0
 MAX_TIME_S = 30.0
 
-# name: (W, capped to --cycles)
+# name: (W, capped to --cycles, mission: "thesis" or "random16-SEED", 16 random waypoints)
 RUNS = {
-    "vhmpc": ((0.0, False), (ADMISSIBLE_W, False), (SUCCESS_W, False)),
-    "reference": ((0.0, False), (ADMISSIBLE_W, False)),
-    "naive": ((0.0, True),),
-    "rockit": ((0.0, True),),
+    "vhmpc": (
+        (0.0, False, "thesis"),
+        (ADMISSIBLE_W, False, "thesis"),
+        (SUCCESS_W, False, "thesis"),
+        (0.0, False, "random16-1"),
+        (0.0, False, "random16-2"),
+    ),
+    "reference": ((0.0, False, "thesis"), (ADMISSIBLE_W, False, "thesis")),
+    "naive": ((0.0, True, "thesis"),),
+    "rockit": ((0.0, True, "thesis"),),
+    "fatrop": ((0.0, True, "thesis"),),
 }
+
+
+def mission_of(name: str, cfg: Any) -> Any:
+    """Return the mission a run names: the thesis mission, or random16-SEED."""
+    if name == "thesis":
+        return cfg.mission
+    from bench.length_sweep import random_mission
+
+    return random_mission(16, int(name.split("-")[1]))
+
+
+def _stopped(report: Any) -> bool:
+    """Return True for a cycle whose solve ended without a converged plan (budget, cap or failure)."""
+    return report.status is not None and (report.fallback or not report.status.usable)
 
 
 def _percentiles(values_ms: np.ndarray) -> dict[str, float]:
@@ -63,16 +84,22 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
     from vhmpc_ros.tools.simulation import disturbance_from_args, run_closed_loop
 
     cfg = load_config()
-    if method == "reference":
-        cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, lookahead_phases=0))
+    if method == "reference":  # every remaining phase, however many
+        cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, lookahead_phases=50))
     runs, all_ms, all_iters, all_cpu, cold_ms = [], [], [], [], []
+    stopped = [0, 0]  # warm cycles stopped, warm cycles
     steal0 = _steal_s()
     first_cycles_ms = []
-    for bound, capped in RUNS[method]:
+    for bound, capped, mission_name in RUNS[method]:
+        mission = mission_of(mission_name, cfg)
         if method in ("naive", "rockit"):
             from bench.baselines import make_controller
 
             ctrl = make_controller(method, cfg)
+        elif method == "fatrop":
+            from vhmpc_ros.core.backends import make_backend
+
+            ctrl = VhMpc(cfg, backend=make_backend("fatrop"))
         else:
             from vhmpc_ros.core.controller import FAST_PROFILE, REFERENCE_PROFILE
 
@@ -83,9 +110,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         cpu_ms = _time_cpu(ctrl)
         max_time = (cycles - 0.5) * cfg.mpc.cycle_period_s if capped else MAX_TIME_S
         start = time.perf_counter()
-        result = run_closed_loop(
-            cfg, cfg.mission, disturbance=disturbance, max_time_s=max_time, controller=ctrl
-        )
+        result = run_closed_loop(cfg, mission, disturbance=disturbance, max_time_s=max_time, controller=ctrl)
         _release(ctrl)
         summary = result.summary()
         solve_ms = result.solve_times_ms(cold=False)  # the cycles' solves
@@ -94,10 +119,15 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         all_ms.extend(solve_ms.tolist())
         all_cpu.extend(c for c, cold in cpu_ms if not cold)
         all_iters.extend(iters)
-        if bound == 0.0:
+        warm = [r for r in result.reports if r.status is not None and not r.cold]
+        run_stopped = sum(map(_stopped, warm))
+        stopped[0] += run_stopped
+        stopped[1] += len(warm)
+        if bound == 0.0 and mission_name == "thesis":
             first_cycles_ms = solve_ms[:cycles].tolist()
         runs.append(
             {
+                "mission": mission_name,
                 "disturbance_bound": bound,
                 "disturbance": {"profile": "random" if bound > 0 else "none", "components": "all"},
                 "seed": DISTURBANCE_SEED,
@@ -107,6 +137,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
                 "cold_solve_ms": summary["cold_solve_ms"],
                 "solve_cpu_ms": _percentiles(np.asarray([c for c, cold in cpu_ms if not cold])),
                 "iterations_median": summary["iterations_median"],
+                "stopped_pct": 100.0 * run_stopped / max(len(warm), 1),
                 "deadline_misses": summary["deadline_misses"],
                 "success": summary["success"] if not capped else None,
                 "captured": result.captured,
@@ -117,7 +148,7 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
                 "wall_time_s": time.perf_counter() - start,
             }
         )
-    capped_any = any(c for _, c in RUNS[method])
+    capped_any = any(c for _, c, _ in RUNS[method])
     nominal = runs[0]
     ms = np.asarray(all_ms)
     every = np.concatenate([ms, np.asarray(cold_ms)])
@@ -130,6 +161,9 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
         "solve_ms_with_cold": _percentiles(every),
         "solve_cpu_ms": _percentiles(np.asarray(all_cpu)),
         "iterations_median": float(np.median(all_iters)) if all_iters else 0.0,
+        # Warm cycles whose solve ended without a converged plan: stopped by the budget
+        # or the iteration cap (a feasible enough iterate may still be flown) or failed.
+        "stopped_pct": 100.0 * stopped[0] / max(stopped[1], 1),
         "deadline_misses": int(np.sum(every > cfg.mpc.cycle_period_s * 1e3)),
         "success": None if capped_any else all(r["success"] for r in runs),
         "flight_time_s": nominal["flight_time_s"],
@@ -267,6 +301,12 @@ def derived(methods: dict[str, Any], cycles: int, cycle_ms: float) -> tuple[dict
         targets["ge_20x_naive_median"] = None if r_naive is None else r_naive >= 20.0
         targets["faster_than_rockit"] = None if r_rockit is None else r_rockit > 1.0
         targets["flight_time_within_3pct_of_reference"] = None if ft is None else abs(ft - 1.0) <= 0.03
+        # The real-time goals: every cycle solved, fast enough to leave the core to others.
+        targets["median_le_3ms"] = v["solve_ms"]["median"] <= 3.0
+        targets["p99_le_15ms"] = v["solve_ms"]["p99"] <= 15.0
+        targets["stopped_le_1pct"] = v.get("stopped_pct", 100.0) <= 1.0
+        targets["flight_time_within_1pct_of_reference"] = None if ft is None else abs(ft - 1.0) <= 0.01
+        targets["ge_300x_rockit_median"] = None if r_rockit is None else r_rockit >= 300.0
     return ratios, targets
 
 
@@ -310,8 +350,11 @@ def run(out_dir: Path, methods: tuple[str, ...], cycles: int, log: Any = sys.std
         "machine": info,
         "mission": "thesis mission (config/vhmpc.yaml), default configuration",
         "notes": {
-            "runs": "vhmpc: W=0, 1, 2 (random, all components, seed 1); reference: W=0, 1; "
-            f"naive, rockit: W=0, first {cycles} cycles only",
+            "runs": "vhmpc: thesis mission at W=0, 1, 2 (random, all components, seed 1) and two "
+            "16-waypoint random missions (bench.length_sweep.random_mission, seeds 1, 2) at W=0; "
+            f"reference: W=0, 1; naive, rockit, fatrop: W=0, first {cycles} cycles only",
+            "stopped_pct": "warm cycles whose solve ended without a converged plan (budget, iteration "
+            "cap or failure), pooled over the method's runs",
             "pooling": "solve_ms, iterations_median, deadline_misses pool every run of a method; "
             "flight_time_s is the W=0 run's",
             "cold": "solve_ms covers the cycles' warm-started solves; cold solves (a mission's first, "
@@ -335,10 +378,10 @@ def run(out_dir: Path, methods: tuple[str, ...], cycles: int, log: Any = sys.std
 def table(record: dict[str, Any]) -> str:
     """Return the README's Markdown table of one bench.json."""
     head = (
-        "| method | median ms | p95 ms | p99 ms | max ms | iter. median | misses | success "
-        "| flight s | RSS MB |"
+        "| method | median ms | p95 ms | p99 ms | max ms | CPU median ms | iter. median | stopped % "
+        "| misses | success | flight s | RSS MB |"
     )
-    rows = [head, "|" + "---|" * 10]
+    rows = [head, "|" + "---|" * 12]
     for name, m in record["methods"].items():
         if "error" in m:
             continue
@@ -347,7 +390,9 @@ def table(record: dict[str, Any]) -> str:
         ok = "—" if m["success"] is None else ("yes" if m["success"] else "no")
         rows.append(
             f"| {name} | {s['median']:.1f} | {s['p95']:.1f} | {s['p99']:.1f} | {s['max']:.0f} | "
-            f"{m['iterations_median']:.0f} | {m['deadline_misses']}/{m['solves']} | {ok} | {ft} | "
+            f"{m['solve_cpu_ms']['median']:.1f} | {m['iterations_median']:.0f} | "
+            f"{m.get('stopped_pct', 0.0):.1f} | "
+            f"{m['deadline_misses']}/{m['solves']} | {ok} | {ft} | "
             f"{m['peak_rss_mb']:.0f} |"
         )
     return "\n".join(rows)

@@ -88,3 +88,28 @@ def test_every_backend_the_setting_offers_is_registered():
     from vhmpc_ros.core.params import SOLVER_BACKENDS
 
     assert set(SOLVER_BACKENDS) <= set(BACKENDS)
+
+
+@pytest.fixture(scope="module")
+def thesis_plans() -> dict:
+    """Solve the thesis mission's OCP from rest with every shipped backend (N = 8 on every phase)."""
+    from vhmpc_ros.core.params import SOLVER_BACKENDS
+
+    cfg = load_config()
+    targets = cfg.mission.targets()
+    settings = OcpSettings.from_mpc(cfg.mpc, targets.shape[0], tol=1e-6, max_iter=400)
+    plans = {}
+    for name in SOLVER_BACKENDS:
+        ocp = make_backend(name).build(cfg, settings)
+        plans[name] = ocp.solve(np.zeros(12), targets[:-1], cfg.mission.final_state(), cfg.mpc.gamma)
+    return plans
+
+
+@pytest.mark.parametrize("name", ["fatrop"])
+def test_each_backend_solves_the_thesis_mission_to_the_ipopt_plan(thesis_plans, name):
+    ref, sol = thesis_plans["ipopt"], thesis_plans[name]
+    assert ref.status.usable, ref.solver_status
+    assert sol.trajectory is not None and sol.constraint_violation < 1e-6, sol.solver_status
+    assert sol.cost == pytest.approx(ref.cost, rel=1e-5)
+    np.testing.assert_allclose(sol.trajectory.durations_s, ref.trajectory.durations_s, atol=2e-3)
+    np.testing.assert_allclose(sol.trajectory.states[:, :, 0:3], ref.trajectory.states[:, :, 0:3], atol=1e-2)

@@ -87,7 +87,19 @@ class IpoptBackend(SolverBackend):
         return WaypointOcp(cfg.vehicle, cfg.limits, tuned)
 
 
-BACKENDS: dict[str, Callable[[], SolverBackend]] = {"ipopt": IpoptBackend}
+class FatropBackend(SolverBackend):
+    """The same NLP in FATROP's stage-wise layout (``backends_fatrop.FatropOcp``)."""
+
+    name = "fatrop"
+
+    def build(self, cfg: Config, settings: OcpSettings) -> WaypointOcp:
+        """Return the FatropOcp of these settings."""
+        from vhmpc_ros.core.backends_fatrop import FatropOcp
+
+        return FatropOcp(cfg.vehicle, cfg.limits, settings)
+
+
+BACKENDS: dict[str, Callable[[], SolverBackend]] = {"ipopt": IpoptBackend, "fatrop": FatropBackend}
 
 
 def register_backend(name: str, factory: Callable[[], SolverBackend]) -> None:

@@ -35,7 +35,7 @@ NX = 12  # state dimension [px,py,pz, vx,vy,vz, phi,theta,psi, p,q,r]
 NU = 4  # input dimension [Fz, tau_x, tau_y, tau_z]
 
 
-SOLVER_BACKENDS = ("ipopt",)  # the names of vhmpc_ros.core.backends.BACKENDS that ship
+SOLVER_BACKENDS = ("ipopt", "fatrop")  # the names of vhmpc_ros.core.backends.BACKENDS that ship
 
 
 class ConfigError(ValueError):
