@@ -79,7 +79,8 @@ def test_reduced_report_matches_a_fresh_run(name: str, main: object, tmp_path: P
     assert main([*argv, "--out", str(tmp_path), "--quiet"]) == 0  # type: ignore[operator]
     fresh = (tmp_path / "report.md").read_text()
     bad = _numbers_match(fresh, committed)
-    assert not bad, "\n".join(bad[:20])
+    hint = f"docs/theory_reports/{name} is stale: re-run the command at its top and update docs/theory.md"
+    assert not bad, hint + "\n" + "\n".join(bad[:20])
 
 
 def test_the_comparison_catches_a_changed_figure() -> None:
