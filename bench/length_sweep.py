@@ -130,6 +130,7 @@ def run(
     info = machine_info()
     rows, refs = [], {}
     jobs = [(n, False) for n in lengths] + [(n, True) for n in lengths if n <= reference_max]
+    record: dict = {}
     for n, reference in jobs:
         part = out_dir / f".{n}-{int(reference)}.json"
         cmd = [sys.executable, "-m", "bench.length_sweep", "--worker", str(n), "--out", str(part)]
@@ -150,16 +151,24 @@ def run(
                 flush=True,
             )
         (refs.__setitem__(n, rec) if reference else rows.append(rec))
+        # Written after every flight: a long sweep stopped early keeps what it measured.
+        record = _record(info, rows, refs, budget_s)
+        (out_dir / "length_sweep.json").write_text(json.dumps(record, indent=1) + "\n")
+        figure(record, out_dir / "length_sweep.png")
+    return record
+
+
+def _record(info: dict, rows: list[dict], refs: dict[int, dict], budget_s: float | None) -> dict:
+    """Return the sweep's JSON record from the flights so far."""
+    from vhmpc_ros.core.controller import WINDOW_PHASES, WINDOW_TERMINAL
+
     for rec in rows:
         ref = refs.get(rec["waypoints"])
         ok = ref is not None and "error" not in ref and "error" not in rec
         rec["reference_flight_time_s"] = ref["flight_time_s"] if ok else None
         rec["flight_time_vs_reference"] = rec["flight_time_s"] / ref["flight_time_s"] if ok else None
-    info["load_average_end"] = list(os.getloadavg())
-    from vhmpc_ros.core.controller import WINDOW_PHASES, WINDOW_TERMINAL
-
-    record = {
-        "machine": info,
+    return {
+        "machine": {**info, "load_average_now": list(os.getloadavg())},
         "mission": f"lawnmower: rows of {POINTS_PER_ROW} waypoints over {ROW_LENGTH_M} m, "
         f"{ROW_SPACING_M} m apart at {ALTITUDE_M} m, final rest at (0, -{ROW_SPACING_M}, {ALTITUDE_M})",
         "window": {"phases": WINDOW_PHASES, "terminal": WINDOW_TERMINAL},
@@ -170,9 +179,6 @@ def run(
         "lengths": rows,
         "references": list(refs.values()),
     }
-    (out_dir / "length_sweep.json").write_text(json.dumps(record, indent=1) + "\n")
-    figure(record, out_dir / "length_sweep.png")
-    return record
 
 
 def figure(record: dict, path: Path) -> Path:

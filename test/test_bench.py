@@ -40,3 +40,16 @@ def test_ablation_variants_parse_into_profile_overrides():
     assert name == "x" and over == {"carry_iterates": False, "max_iter": 9, "rescue_violation": 0.5}
     with pytest.raises(ValueError, match="not a SolverProfile field"):
         parse_variant("bad:no_such_field=1")
+
+
+def test_the_length_sweep_writes_its_json_and_figure(tmp_path):
+    from bench.length_sweep import run as sweep
+
+    record = sweep(tmp_path, (2,), reference_max=2, budget_s=0.0, log=io.StringIO())
+    assert json.loads((tmp_path / "length_sweep.json").read_text()) == record
+    assert (tmp_path / "length_sweep.png").stat().st_size > 0
+    (row,) = record["lengths"]
+    assert row["success"] and row["waypoints"] == 2 and row["nlps"] >= 2
+    assert 0.0 <= row["stopped_pct"] <= 100.0 and row["peak_rss_mb"] > 50
+    # The window equals the whole mission here, so the converged reference flies it too.
+    assert row["flight_time_vs_reference"] is not None

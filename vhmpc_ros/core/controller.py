@@ -38,7 +38,7 @@ WINDOW_PHASES = 6
 WINDOW_TERMINAL = "position"
 
 # What a solve takes beyond IPOPT's own wall-time limit: the iteration running when
-# the limit passes, building the guess and unpacking the plan (README, Performance).
+# the limit passes, building the guess and unpacking the plan (docs/performance.md).
 BUDGET_MARGIN_S = 0.004
 
 
@@ -46,7 +46,7 @@ BUDGET_MARGIN_S = 0.004
 class SolverProfile:
     """How the per-cycle NLPs are built and solved, beyond what cfg.mpc fixes.
 
-    ``FAST_PROFILE`` is the product's default (README, Performance: each choice
+    ``FAST_PROFILE`` is the product's default (docs/performance.md: each choice
     and its measured effect); ``REFERENCE_PROFILE`` is the full-accuracy method the
     benchmark compares it with: every phase at N nodes, solved to 1e-8, no budget.
     """
@@ -81,7 +81,7 @@ class SolverProfile:
     extra_options: tuple = ()  # further IPOPT options
 
 
-# Each setting with its measured effect is in the README (Performance).
+# Each setting with its measured effect is in docs/performance.md.
 FAST_PROFILE = SolverProfile(
     nodes_later_phases=5,  # later phases are re-solved at N as they become the first
     tol=1e-4,
@@ -503,7 +503,7 @@ class VhMpc:
 
         Converged (optimal or acceptable) solutions always; an iterate stopped by the
         iteration or time limit only when its collocation defect is below
-        ``profile.early_stop_violation`` (README, Performance).
+        ``profile.early_stop_violation`` (docs/performance.md).
         """
         if sol.trajectory is None:
             return False
