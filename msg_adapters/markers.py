@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import threading
 from collections.abc import Iterable
 
 import numpy as np
@@ -106,7 +107,10 @@ class MissionScene:
 
 
 class Trail:
-    """The flown positions, thinned to a minimum spacing and capped in length (oldest dropped)."""
+    """The flown positions, thinned to a minimum spacing and capped in length (oldest dropped).
+
+    One thread may add while another reads (a lock guards the points).
+    """
 
     def __init__(self, min_spacing_m: float = 0.05, max_points: int = 2000) -> None:
         if not (math.isfinite(min_spacing_m) and min_spacing_m >= 0):
@@ -116,27 +120,31 @@ class Trail:
         self.min_spacing_m = float(min_spacing_m)
         self.max_points = int(max_points)
         self._points: list[np.ndarray] = []
+        self._lock = threading.Lock()
 
     def add(self, position_m: Iterable[float]) -> bool:
         """Append a finite position farther than the spacing from the last; return whether it was."""
         p = np.asarray(position_m, dtype=float).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             return False
-        if self._points and np.linalg.norm(p - self._points[-1]) < self.min_spacing_m:
-            return False
-        self._points.append(p.copy())
-        if len(self._points) > self.max_points:
-            del self._points[0]
+        with self._lock:
+            if self._points and np.linalg.norm(p - self._points[-1]) < self.min_spacing_m:
+                return False
+            self._points.append(p.copy())
+            if len(self._points) > self.max_points:
+                del self._points[0]
         return True
 
     def clear(self) -> None:
         """Forget every point."""
-        self._points.clear()
+        with self._lock:
+            self._points.clear()
 
     @property
     def points_m(self) -> np.ndarray:
         """Return the positions, shape (M, 3)."""
-        return np.array(self._points).reshape(-1, 3)
+        with self._lock:
+            return np.array(self._points).reshape(-1, 3)
 
 
 def _rgba(rgb_or_rgba: tuple[float, ...], alpha: float | None = None) -> ColorRGBA:
@@ -259,11 +267,18 @@ def markers_from_scene(
         dots.points = [_point(p) for p in knots]
         out.markers.append(dots)
     drawn = frozenset((m.ns, m.id) for m in out.markers)
-    for ns, marker_id in sorted(set(shown) - drawn):
-        gone = _marker(ns, marker_id, Marker.ARROW, header_stamp, frame_id)
+    out.markers.extend(deletions(set(shown) - drawn, header_stamp, frame_id).markers)
+    return out, drawn
+
+
+def deletions(shown: Iterable[MarkerKey], stamp: Stamp, frame_id: str = "odom") -> MarkerArray:
+    """Return DELETE markers for every key shown (the scene is gone: no mission any more)."""
+    out = MarkerArray()
+    for ns, marker_id in sorted(set(shown)):
+        gone = _marker(ns, marker_id, Marker.ARROW, as_time(stamp), frame_id)
         gone.action = Marker.DELETE
         out.markers.append(gone)
-    return out, drawn
+    return out
 
 
 def scene_knots(states: np.ndarray) -> np.ndarray:

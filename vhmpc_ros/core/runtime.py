@@ -154,6 +154,14 @@ class MissionAnswer:
 
 
 @dataclasses.dataclass(frozen=True)
+class VerbAnswer:
+    """What ``hold``, ``resume`` or ``cancel`` did: whether it acted, and a sentence saying what."""
+
+    success: bool
+    message: str
+
+
+@dataclasses.dataclass(frozen=True)
 class StepAnswer:
     """Lockstep: the setpoint answering one step (None: no answer) and a cycle's output, if one ran."""
 
@@ -231,7 +239,8 @@ class PlannerRuntime:
     """The planner between its inputs and its outputs: missions, odometry, cycles, setpoints.
 
     Public API: ``start`` / ``close``; inputs ``on_odometry``, ``on_odometry_invalid``,
-    ``submit_mission``, ``set_conflict``, ``update_settings``; outputs ``setpoint``
+    ``submit_mission``, ``set_conflict``, ``update_settings``; commands ``hold``,
+    ``resume``, ``cancel`` (each a :class:`VerbAnswer`); outputs ``setpoint``
     (realtime, None means "publish nothing"), ``answer_step`` (lockstep),
     ``run_cycle`` / ``request_cycle`` (a cycle's :class:`CycleOutput` goes to
     ``publish``); read-only ``controller``, ``mission_id``, ``latest``, ``law``,
@@ -294,6 +303,9 @@ class PlannerRuntime:
         self._yielding = False  # a conflict found us idle: leave the command topic to the other
         self._needs_replan = False  # odometry (or the command topic) was lost: replan before commanding
         self._idle_hold: np.ndarray | None = None  # where the vehicle is held before any mission
+        self._held: np.ndarray | None = None  # hold(): the point hovered at, the mission kept
+        self._restart_requested = False  # resume(): the next cycle plans cold from where it is
+        self._cancel_requested = False  # cancel(): the next cycle drops the controller's mission
         self._tick_wall_s: float | None = None
         self._tick_gap_max_s = 0.0
         self._blind_since_s: float | None = None
@@ -419,8 +431,9 @@ class PlannerRuntime:
             return False
         ready = self._build(request)
         with self._lock:
+            current = self._building is request  # cancel() forgets the mission being built
             self._building = None
-            if ready is not None and self._requested is None:
+            if ready is not None and self._requested is None and current:
                 self._ready = ready
         return True
 
@@ -594,6 +607,81 @@ class PlannerRuntime:
         elif over:
             self._log.info("the command topic has no other publisher any more")
             self.request_cycle()
+
+    # ---- commands (the planner's hold / resume / cancel services)
+    def hold(self) -> VerbAnswer:
+        """Stop and hover where the vehicle is, keeping the mission (``resume`` goes on with it)."""
+        with self._lock:
+            latest = self._latest
+            if latest is None:
+                return VerbAnswer(False, "no odometry yet: nothing to hold")
+            if self._held is not None:
+                at = np.round(self._held[0:3], 2).tolist()
+                return VerbAnswer(True, f"already holding at {at} m; mission {self._mission_id} kept")
+            self._held = brake_state(latest.x)
+            self._law = self._hold_law(self._held)
+            mission = self._mission_id
+        at = np.round(latest.x[0:3], 2).tolist()
+        kept = f"mission {mission} kept, resume goes on with it" if mission else "no mission flying"
+        message = f"holding at {at} m: {kept}"
+        self._log.info(f"hold: {message}")
+        return VerbAnswer(True, message)
+
+    def resume(self) -> VerbAnswer:
+        """End a hold: the next cycle replans the mission from the current state."""
+        with self._lock:
+            if self._held is None:
+                return VerbAnswer(False, "not holding: nothing to resume")
+            self._held = None
+            self._restart_requested = True
+            self._needs_replan = True  # lockstep: the next step runs the cycle
+            self._law = self._brake_law()  # brake in place until that cycle's plan
+            latest, mission = self._latest, self._mission_id
+        self.request_cycle()
+        at = np.round(latest.x[0:3], 2).tolist() if latest is not None else "?"
+        message = (
+            f"resumed mission {mission}: replanning from {at} m" if mission else "resumed: no mission to fly"
+        )
+        self._log.info(f"resume: {message}")
+        return VerbAnswer(True, message)
+
+    def cancel(self) -> VerbAnswer:
+        """Drop the mission (and any waiting to start) and hover where the vehicle is."""
+        with self._lock:
+            latest = self._latest
+            pending = [r.mission_id for r in (self._requested, self._building, self._ready) if r is not None]
+            flying = self._law.phase is Phase.FLYING or self._held is not None
+            if not pending and not flying:
+                return VerbAnswer(False, "no mission flying or waiting: nothing to cancel")
+            self._requested = self._building = self._ready = None
+            self._last_accepted = None  # the same list published again is a new mission
+            self._held = None
+            self._cancel_requested = True
+            self._needs_replan = True
+            if latest is not None:
+                self._idle_hold = brake_state(latest.x)
+                self._law = self._hold_law(self._idle_hold)
+            mission = self._mission_id
+        self.request_cycle()
+        at = np.round(latest.x[0:3], 2).tolist() if latest is not None else "?"
+        dropped = [f"mission {mission}"] if flying and mission else []
+        dropped += [f"mission {m} (waiting)" for m in pending]
+        message = f"cancelled {', '.join(dropped)}: hovering at {at} m"
+        self._log.info(f"cancel: {message}")
+        return VerbAnswer(True, message)
+
+    def _hold_law(self, point: np.ndarray) -> CommandLaw:
+        """Return the hover LQR toward a hold point (level, motionless); call under _lock."""
+        return dataclasses.replace(
+            self._law, phase=Phase.IDLE, source=CommandSource.HOVER, plan=None, hold_state=point.copy()
+        )
+
+    def _drop_mission(self, ctrl: VhMpc) -> VhMpc:
+        """Replace the controller by one with no mission, keeping its built NLPs (cycle thread)."""
+        idle = VhMpc(self.cfg)
+        idle.reuse_solvers(ctrl)
+        self._controller = idle
+        return idle
 
     # ---- setpoints
     def _odom_problem(self, now_s: float) -> str | None:
@@ -786,10 +874,16 @@ class PlannerRuntime:
             replan = self._needs_replan
             gap_s = self._gap_s if replan else 0.0
             losses = self.counters["odom_losses"]
+            cancel, self._cancel_requested = self._cancel_requested, False
+            restart, self._restart_requested = self._restart_requested, False
         report: CycleReport | None = None
         latency = 0.0
         ctrl = self._controller
         try:
+            if cancel:
+                ctrl = self._drop_mission(ctrl)
+            elif restart:
+                ctrl.restart()  # the plan from before the hold is no warm start for where it is now
             for t, x in observations:
                 ctrl.observe(t, x)
             if request is not None:  # lockstep: build inline
@@ -799,8 +893,13 @@ class PlannerRuntime:
             with self._lock:
                 ready = self._ready if problem is None else None
                 self._ready = None if ready is not None else self._ready
+                held = self._held is not None and ready is None
+                if ready is not None:
+                    self._held = None  # a new mission is a new command: the hold ends
             if ready is not None:
                 report, latency = self._start_mission(now_s, ready)
+            elif held:
+                pass  # holding: no new plan until resume()
             elif ctrl.phase is Phase.FLYING and problem is None:
                 if gap_s > self.cfg.mpc.plan_max_age_s:
                     ctrl.restart()  # the plan from before the gap is no warm start for where it is now
@@ -817,6 +916,8 @@ class PlannerRuntime:
                 law = self._brake_law()  # odometry was lost during the cycle: its plan is from before
             elif problem is None:
                 self._needs_replan = False
+            if self._held is not None:
+                law = self._hold_law(self._held)
             self._law = law
             rejections, self._rejections = self._rejections, []
         if replan and not self._needs_replan:
@@ -961,6 +1062,7 @@ class PlannerRuntime:
             counters = dict(self.counters)
             last_rejection = self._last_rejection
             law = self._law
+            held = None if self._held is None else self._held.copy()
         flying = ctrl.phase is Phase.FLYING
         commanding = problem is None and not yielding
         values = {
@@ -1002,11 +1104,16 @@ class PlannerRuntime:
             "nonfinite_plans": counters.get("nonfinite_plans", 0),
             "thread_restarts": counters.get("thread_restarts", 0),
             "conflict": conflict or "",
+            "held": held is not None,
             "clock_mode": "lockstep" if self.lockstep else "realtime",
             "solve_budget_ms": self.cfg.mpc.solve_budget_s * 1e3,  # effective: 0 in lockstep
             "setpoint_gap_max_ms": gap_max_s * 1e3,
         }
         level, message = self._level(ctrl, report, problem, errors, conflict, yielding, pending)
+        if held is not None and level < Level.ERROR:  # no cycle runs while held: that is no warning
+            level = Level.OK
+            at = np.round(held[0:3], 2).tolist()
+            message = f"holding at {at} m (hold service): mission {self._mission_id} kept, resume goes on"
         return CycleOutput(
             time_s=now_s,
             status=Status(level, message, values),
@@ -1067,6 +1174,7 @@ __all__ = [
     "Status",
     "StepAnswer",
     "Verdict",
+    "VerbAnswer",
     "minimum_mission_time_s",
     "same_mission",
     "seconds_text",

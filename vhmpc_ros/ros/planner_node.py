@@ -44,6 +44,8 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import (
     AdapterError,
@@ -55,7 +57,9 @@ from msg_adapters import (
     time_from_seconds,
     wrench_from_control,
 )
+from msg_adapters.markers import MissionScene, Trail, deletions, markers_from_scene, scene_knots
 from msg_adapters.waypoints import final_orientation_norm
+from vhmpc_ros.core.controller import Phase
 from vhmpc_ros.core.params import Config, load_config
 from vhmpc_ros.core.runtime import CycleOutput, PlannerRuntime, RuntimeSettings, Status, Verdict
 from vhmpc_ros.ros import qos
@@ -63,6 +67,10 @@ from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_name
 from vhmpc_ros.ros.node_common import ClockMode, declare_settings, publish_if_up, run_node
 
 MPC_STATUS = "planner: mpc"
+MARKERS_TOPIC = "vhmpc/markers"
+TRAIL_SPACING_M = 0.2  # the flown trail in the markers keeps a point every 20 cm ...
+TRAIL_POINTS = 500  # ... the latest 100 m of it
+MARKERS_PERIOD_S = 0.5  # markers are re-sent this often, and at once when a target changes state
 WAYPOINTS_STATUS = "planner: waypoints"
 SHUTDOWN_WAIT_S = 5.0
 CONFLICT_CHECK_PERIOD_S = 1.0  # wall time between looks at the graph for a second commander
@@ -106,6 +114,14 @@ class PlannerNode(Node):
         self.target_pub = self.create_publisher(PointStamped, section.target_topic, qos.PREDICTED_PATH)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, qos.DIAGNOSTICS)
         self.odom_frame, self.base_frame = section.odom_frame, section.base_frame
+        self.markers_pub = self.create_publisher(MarkerArray, MARKERS_TOPIC, qos.MARKERS)
+        self._trail = Trail(TRAIL_SPACING_M, TRAIL_POINTS)
+        self._markers_sent: tuple[object, float] = (None, -float("inf"))  # (what the scene said, when)
+        self._knots = np.zeros((0, 3))
+        self._shown: frozenset = frozenset()  # marker keys the viewers hold
+        self._scene_mission = -1
+        for verb in ("hold", "resume", "cancel"):
+            self.create_service(Trigger, f"~/{verb}", self._service(verb))
         self.create_subscription(Odometry, section.odom_topic, self._on_odom, qos.ODOM)
         self.create_subscription(
             PoseArray, section.waypoints_topic, self._on_waypoints, qos.WAYPOINTS_SUBSCRIPTION
@@ -153,6 +169,7 @@ class PlannerNode(Node):
             self.runtime.on_odometry_invalid(t_s, str(exc))
         else:
             self.runtime.on_odometry(t_s, x)
+            self._trail.add(x[0:3])
         if self.mode is ClockMode.LOCKSTEP:
             answer = self.runtime.answer_step(t_s)
             if answer.output is not None:
@@ -227,6 +244,61 @@ class PlannerNode(Node):
         if output.mission_status is not None:
             self._publish_status(WAYPOINTS_STATUS, output.mission_status, stamp)
         self._publish_status(MPC_STATUS, output.status, stamp)
+        self._publish_markers(output, stamp)
+
+    def _publish_markers(self, output: CycleOutput, stamp: Any) -> None:
+        """Publish the mission's markers (the cycle thread owns the controller read here)."""
+        ctrl = self.runtime.controller
+        mission = ctrl.mission
+        if mission is None:
+            if self._shown:
+                self._publish(self.markers_pub, deletions(self._shown, stamp, self.odom_frame))
+                self._shown = frozenset()
+            return
+        if self.runtime.mission_id != self._scene_mission:  # a new mission: a new trail
+            self._scene_mission = self.runtime.mission_id
+            self._trail.clear()
+            self._knots = np.zeros((0, 3))
+        if output.plan is not None:
+            self._knots = scene_knots(output.plan.states)
+        elif ctrl.phase is not Phase.FLYING:
+            self._knots = np.zeros((0, 3))
+        passed = np.array([r.passed for r in ctrl.records], dtype=bool)
+        passed[-1] |= ctrl.done  # the final point counts as passed once captured
+        # Building the markers costs milliseconds the solver thread shares with the setpoint
+        # stream: re-send them every MARKERS_PERIOD_S, at once when a target changed state.
+        key = (self.runtime.mission_id, ctrl.active, ctrl.phase, tuple(passed))
+        last_key, last_s = self._markers_sent
+        if key == last_key and output.time_s < last_s + MARKERS_PERIOD_S:
+            return
+        self._markers_sent = (key, output.time_s)
+        scene = MissionScene(
+            targets_m=mission.targets(),
+            passed=passed,
+            active=ctrl.active if ctrl.phase is Phase.FLYING else ctrl.n_targets,
+            tolerance_m=self.cfg.mpc.waypoint_tolerance_m,
+            final_yaw_rad=mission.final_yaw_rad,
+            trail_m=self._trail.points_m,
+            knots_m=self._knots,
+        )
+        try:
+            msg, self._shown = markers_from_scene(scene, stamp, self.odom_frame, self._shown)
+        except AdapterError as exc:
+            self.get_logger().error(f"markers not published: {exc}", throttle_duration_sec=1.0)
+            return
+        self._publish(self.markers_pub, msg)
+
+    def _service(self, verb: str):
+        """Return the callback of the ``~/<verb>`` service: the runtime's verb, its answer as the reply."""
+        act = getattr(self.runtime, verb)
+
+        def serve(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+            answer = act()
+            response.success, response.message = answer.success, answer.message
+            self.get_logger().info(f"~/{verb}: {answer.message}")
+            return response
+
+        return serve
 
     def _publish_status(self, name: str, status: Status, stamp: Any = None) -> None:
         stamp = self.get_clock().now() if stamp is None else stamp

@@ -46,4 +46,7 @@ PREDICTED_PATH = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLA
 # which the ROS tools that read them match; rclpy's own /clock subscription is
 # best effort, depth 1, and accepts a reliable writer.
 DIAGNOSTICS = _keep_last(10, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+
+# vhmpc/markers: latched, so a viewer started late still gets the latest scene.
+MARKERS = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 CLOCK = _keep_last(10, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
