@@ -192,6 +192,8 @@ def figure(record: dict, path: Path) -> Path:
     ax_t.plot(n, [r["solve_ms"]["median"] for r in rows], "o-", label="median")
     ax_t.plot(n, [r["solve_ms"]["p99"] for r in rows], "s-", label="p99")
     ax_t.plot(n, [r["solve_cpu_ms"]["median"] for r in rows], "^--", label="median, thread CPU")
+    ax_t.plot(n, [r["solve_cpu_ms"]["p99"] for r in rows], "v--", label="p99, thread CPU")
+    ax_t.set_yscale("log")
     ax_t.set_ylabel("warm solve [ms]")
     ax_t.legend()
     ax_s.plot(n, [r["stopped_pct"] for r in rows], "o-", label="stopped")
@@ -220,12 +222,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--budget-s", type=float, help="warm solve budget [s] (default: config; 0: none, deterministic)"
     )
+    parser.add_argument("--figure-from", type=Path, help="only redraw the figure of this length_sweep.json")
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--reference", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker is not None:
         rec = fly(args.worker, args.reference, 30.0 + 6.0 * args.worker, args.budget_s)
         args.out.write_text(json.dumps(rec))
+        return 0
+    if args.figure_from is not None:
+        figure(json.loads(args.figure_from.read_text()), args.out)
         return 0
     lengths = tuple(int(v) for v in args.lengths.split(",") if v)
     record = run(args.out, lengths, args.reference_max, args.budget_s)
