@@ -400,3 +400,36 @@ def test_the_planner_stamps_setpoints_ahead_by_the_odometry_age_and_predicts_to_
     off = PlannerRuntime(cfg, RuntimeSettings(lockstep=False, latency_compensation=False), clock=lambda: 1.0)
     off.on_odometry(0.5, x)
     assert off.lead_s() == 0.0 and off.setpoint_at(1.0)[0] == 1.0
+
+
+DEMO_TIMEOUT_S = 400.0  # lockstep: every 10 ms step costs a round trip of the link (and its losses)
+
+
+@pytest.mark.ros
+@needs_namespaces
+def test_demo_flies_the_thesis_mission_over_a_slow_lossy_link_between_two_hosts(procs, tmp_path):
+    import json
+
+    from ros_harness import executable
+
+    delay_ms, loss = 20.0, 0.05
+    out = tmp_path / "demo"
+    argv = [executable("vhmpc"), "demo", "--lockstep", "--two-hosts", "--link-delay-ms", str(delay_ms),
+            "--link-loss", str(loss), "--link-seed", "1", "--timeout-s", "300",
+            "--out", str(out)]  # fmt: skip
+    proc = procs.start("demo", argv)
+    assert proc.wait(timeout=DEMO_TIMEOUT_S) == 0, procs.report()
+    summary = json.loads((out / "sim.json").read_text())
+    assert summary["success"] is True
+    for rec in [*summary["waypoints"], summary["final"]]:
+        assert rec["passed"] and rec["min_distance_m"] <= 0.5
+    assert len(summary["waypoints"]) == 4 and 8.0 < summary["flight_time_s"] < 14.0
+    assert summary["exit_codes"] == {"plant": 0, "planner": 0}
+    link = summary["link"]
+    assert link["delay_ms"] == delay_ms and link["loss"] == loss
+    for counts in link["directions"].values():  # both ways carried the flight and lost about P of it
+        assert counts["forwarded"] > 1000
+        assert 0.5 * loss <= counts["dropped"] / counts["received"] <= 1.5 * loss
+    assert "frames forwarded" in proc.output()
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert f"vhmpc_{proc.pid}_" not in listed  # torn down

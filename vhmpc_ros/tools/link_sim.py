@@ -152,7 +152,10 @@ def fly_over_link(
         "success": bool(success),
         "flight_time_s": judge.capture_time_s if success else None,
         "waypoints_passed": sum(r.passed for r in interior),
-        "closest_approach_m": [float(r.min_distance_m) for r in judge.records],
+        # None: a target never made active (the flight ended before it).
+        "closest_approach_m": [
+            float(r.min_distance_m) if math.isfinite(r.min_distance_m) else None for r in judge.records
+        ],  # fmt: skip
         "final_error_m": float(np.linalg.norm(x_end[0:3] - mission.final_position_m)),
         "max_tilt_rad": max_tilt,
         "fallbacks": ctrl.fallbacks,

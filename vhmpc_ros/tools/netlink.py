@@ -43,6 +43,7 @@ TUNSETIFF = 0x400454CA
 IFF_TAP = 0x0002
 IFF_NO_PI = 0x1000
 CLONE_NEWNET = 0x40000000
+PR_SET_PDEATHSIG = 1
 FRAME_MAX_BYTES = 65536
 SUBNET_PREFIX = "10.77.0"  # private; exists only inside the two namespaces
 HOST_NAMES = ("plant", "planner")
@@ -223,6 +224,8 @@ def serve(namespaces: tuple[str, str], taps: tuple[str, str], spec: LinkSpec, st
         _ip("-n", ns, "link", "set", "lo", "up")
         _ip("-n", ns, "route", "add", "224.0.0.0/4", "dev", tap)  # DDS discovery multicast
     emulator = Emulator(fds[0], fds[1], spec)
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)  # dies with its parent
 
     def stop(*_: Any) -> None:
         emulator.running = False
@@ -235,6 +238,20 @@ def serve(namespaces: tuple[str, str], taps: tuple[str, str], spec: LinkSpec, st
 
 
 # ---- setting up and tearing down
+
+
+def remove_stale_namespaces() -> list[str]:
+    """Delete namespaces ``vhmpc_<pid>_*`` whose creating process is gone (killed before its teardown)."""
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split("\n")
+    removed = []
+    for line in listed:
+        name = line.split(" ")[0]
+        parts = name.split("_")
+        if len(parts) == 3 and parts[0] == "vhmpc" and parts[1].isdigit() and parts[2] in HOST_NAMES:
+            if not os.path.exists(f"/proc/{parts[1]}"):
+                subprocess.run(["ip", "netns", "del", name], capture_output=True)
+                removed.append(name)
+    return removed
 
 
 class TwoHosts:
@@ -260,6 +277,7 @@ class TwoHosts:
         self._last_stats: dict[str, Any] | None = None
 
     def __enter__(self) -> TwoHosts:
+        remove_stale_namespaces()
         try:
             for ns in self.namespaces.values():
                 _ip("netns", "add", ns)
