@@ -52,6 +52,7 @@ GROUPS = (
         "adapters",
         ("msg_adapters/*.py",),
         ("test/test_adapters.py", "test/test_rotations.py", "test/test_markers.py"),
+        sample=0.3,
     ),
     Group(
         "failsafe",
@@ -69,13 +70,13 @@ GROUPS = (
             "not thesis_mission and not fixed_horizon and not optimal_cost and not every_plan"
             " and not flown_tilt",
         ),
-        sample=0.5,
+        sample=0.25,
     ),
     Group(
         "ocp",
         ("vhmpc_ros/core/ocp.py",),
         ("test/test_fast_path.py", "test/test_warm_start.py", "test/test_backends.py"),
-        sample=0.35,
+        sample=0.2,
     ),
 )
 

@@ -136,8 +136,14 @@ def test_degree_out_of_range_is_refused(bad: int) -> None:
 @pytest.mark.parametrize("bad", [2.0, 2.5, "3", True, None])
 def test_degree_of_wrong_type_is_refused(bad: object) -> None:
     for fn in (lgl_nodes, lgl_weights, lgl_diff_matrix):
-        with pytest.raises(TypeError):
+        with pytest.raises(TypeError, match=f"must be an integer, got {type(bad).__name__}$"):
             fn(bad)  # type: ignore[arg-type]
+
+
+def test_the_largest_degree_is_accepted() -> None:
+    tau = lgl_nodes(MAX_DEGREE)
+    assert tau.shape == (MAX_DEGREE + 1,) and tau[0] == -1.0 and tau[-1] == 1.0
+    assert np.all(np.diff(tau) > 0)
 
 
 def test_nodes_are_returned_as_fresh_copies() -> None:
@@ -150,6 +156,14 @@ def test_legendre_recurrence_matches_numpy() -> None:
     x = np.linspace(-1, 1, 11)
     for n in range(8):
         np.testing.assert_allclose(legendre(n, x), npleg.legval(x, np.eye(n + 1)[n]), atol=1e-14)
+
+
+def test_legendre_of_integer_points_is_a_float_array() -> None:
+    """Points given as integers still give floats (P_1 at integers is not truncated)."""
+    for n in (0, 1, 2):
+        out = legendre(n, np.array([-1, 0, 1]))
+        assert out.dtype == np.float64
+        np.testing.assert_allclose(out, npleg.legval([-1.0, 0.0, 1.0], np.eye(n + 1)[n]))
 
 
 @pytest.mark.parametrize("n", [1, 4, 9, 20])
@@ -181,8 +195,25 @@ def test_interpolation_shapes_and_guards() -> None:
     assert interpolate(tau, vals, np.array([0.1, 0.2, 0.3])).shape == (3, 2)
     assert interpolate(tau, vals[:, 0], np.array([0.1, 0.2])).shape == (2,)
     assert np.ndim(interpolate(tau, vals[:, 0], 0.1)) == 0
-    with pytest.raises(ValueError, match="rows"):
+    with pytest.raises(ValueError, match="values has 4 rows for 5 nodes"):
         interpolate(tau, vals[:4], 0.0)
+    with pytest.raises(ValueError, match="values has 3 rows for 5 nodes"):
+        interpolate(tau, vals[:3, 0], 0.0)
+
+
+def test_precomputed_weights_are_used_not_recomputed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The trajectory evaluates plans with cached weights: interpolate must not rebuild them."""
+    from vhmpc_ros.core import lgl
+
+    tau = lgl_nodes(5)
+    w = barycentric_weights(tau)
+    expected = interpolate(tau, tau**3, 0.37)
+
+    def rebuilt(_nodes):
+        raise AssertionError("barycentric weights recomputed although given")
+
+    monkeypatch.setattr(lgl, "barycentric_weights", rebuilt)
+    assert interpolate(tau, tau**3, 0.37, weights=w) == pytest.approx(expected, abs=1e-15)
 
 
 def test_barycentric_weights_are_the_classical_ones_up_to_scale() -> None:
