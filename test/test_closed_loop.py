@@ -132,6 +132,29 @@ def test_the_flown_tilt_stays_near_its_bound_under_the_admissible_disturbance(di
     assert_flown_within_tilt(result.states, CFG.limits, 2 * NOMINAL_TILT_MARGIN_RAD)
 
 
+def test_a_limited_look_ahead_flies_the_thesis_mission(monkeypatch, _every_plan_within_bounds):
+    """K = 2 phases at a time: each passage slides the window onto a phase the last plan lacks."""
+    cfg = deterministic_config(lookahead_phases=2)
+    extended = []
+    original = VhMpc._extended_plan
+
+    def counted(self, *args, **kwargs):
+        extended.append(self.active)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(VhMpc, "_extended_plan", counted)
+    result = run_closed_loop(cfg, cfg.mission, make_disturbance("none", 0.0), max_time_s=20.0)
+    verdict = judge(result.times_s, result.states, cfg.mission, RHO_M, cfg.mpc.capture_speed_mps)
+    assert verdict.success, verdict
+    # Measured: the window slid on at 3 passages (waypoints 1-3), the last one ends at rest.
+    assert extended == [1, 2, 3]
+    assert max(verdict.closest_m) < 0.05, verdict.closest_m  # measured 27 mm at most
+    assert 9.6 < result.summary()["flight_time_s"] < 10.3  # measured 9.975 s
+    assert _every_plan_within_bounds.checked >= 90  # measured 100
+    assert_commands_within_bounds(result.commands, CFG.limits)
+    assert_flown_within_tilt(result.states, CFG.limits, NOMINAL_TILT_MARGIN_RAD)  # measured 1.2297 rad
+
+
 def test_fixed_horizon_mpc_does_not_reach_first_waypoint_in_vhmpc_mission_time(nominal_run):
     """Case A: VH-MPC finishes the whole mission before fixed-horizon MPC reaches waypoint 1."""
     vh_time = nominal_run.summary()["flight_time_s"]
