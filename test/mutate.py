@@ -93,23 +93,23 @@ def _equivalent() -> dict[str, str]:
     return out
 
 
-def _existing(patterns: tuple[str, ...]) -> list[str]:
-    return [p for p in patterns if list(ROOT.glob(p))]
+def _existing(patterns: tuple[str, ...], root: Path = ROOT) -> list[str]:
+    return [p for p in patterns if list(root.glob(p))]
 
 
-def _prepare(group: Group, work: Path) -> tuple[list[str], list[str]]:
-    """Copy the sources to work and write its [mutmut] section; return (files, tests)."""
+def _prepare(group: Group, work: Path, root: Path = ROOT) -> tuple[list[str], list[str]]:
+    """Copy the sources of root to work and write its [mutmut] section; return (files, tests)."""
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
     for name in COPIED:
-        src = ROOT / name
+        src = root / name
         if src.is_dir():
             shutil.copytree(src, work / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         else:
             shutil.copy2(src, work / name)
-    files = _existing(group.files)
-    tests = [t for t in group.tests if not t.startswith("test/") or (ROOT / t.split("::")[0]).is_file()]
+    files = _existing(group.files, root)
+    tests = [t for t in group.tests if not t.startswith("test/") or (root / t.split("::")[0]).is_file()]
     lines = ["", "[mutmut]", "source_paths =", "    vhmpc_ros", "    msg_adapters", "    sim_plant"]
     lines += ["only_mutate =", *(f"    {f}" for f in files)]
     lines += ["pytest_add_cli_args_test_selection =", *(f"    {t}" for t in tests)]
@@ -151,25 +151,33 @@ def _status(code: int | None) -> str:
     return STATUS_BY_EXIT_CODE.get(code, "suspicious")
 
 
-def run_group(group: Group, out: Path, max_children: int) -> dict:
-    """Run one group; return its summary."""
+def run_group(
+    group: Group, out: Path, max_children: int, report_only: bool = False, root: Path = ROOT
+) -> dict:
+    """Run one group (or, with report_only, read its last run's results); return its summary."""
     work = out / "work" / group.name
     log = out / f"{group.name}.log"
-    log.unlink(missing_ok=True)
-    files, tests = _prepare(group, work)
-    if not files:
-        return {"group": group.name, "skipped": "none of its files exist yet", "files": list(group.files)}
     start = time.monotonic()
-    args = ["run", "--max-children", str(max_children)]
-    if group.sample < 1.0:
-        # Generate the mutants and the test statistics without running any mutant, then
-        # run a seeded sample of them by name.
-        _mutmut(work, [*args, "none.x_no_such_mutant__mutmut_0"], log)
-        names = sorted(_meta(work))
-        chosen = sorted(random.Random(SEED).sample(names, round(group.sample * len(names))))
-        _mutmut(work, [*args, *chosen], log)
+    load_start = os.getloadavg()[0]
+    if report_only:
+        files, tests = _existing(group.files), list(group.tests)
+        if not (work / "mutants").is_dir():
+            return {"group": group.name, "skipped": "not run yet", "files": list(group.files)}
     else:
-        _mutmut(work, args, log)
+        log.unlink(missing_ok=True)
+        files, tests = _prepare(group, work, root)
+        if not files:
+            return {"group": group.name, "skipped": "none of its files exist yet", "files": list(group.files)}
+        args = ["run", "--max-children", str(max_children)]
+        if group.sample < 1.0:
+            # Generate the mutants and the test statistics without running any mutant, then
+            # run a seeded sample of them by name.
+            _mutmut(work, [*args, "none.x_no_such_mutant__mutmut_0"], log)
+            names = sorted(_meta(work))
+            chosen = sorted(random.Random(SEED).sample(names, round(group.sample * len(names))))
+            _mutmut(work, [*args, *chosen], log)
+        else:
+            _mutmut(work, args, log)
     wall_s = time.monotonic() - start
     codes = _meta(work)
     ran = {k: v for k, v in codes.items() if v is not None}
@@ -204,7 +212,9 @@ def run_group(group: Group, out: Path, max_children: int) -> dict:
         "other": sorted({s for s in statuses.values()} - {*DETECTED, "survived", "no tests"}),
         "score": killed / judged if judged else None,
         "score_counting_equivalent_as_killed": (killed + len(listed)) / judged if judged else None,
-        "wall_time_s": wall_s,
+        "wall_time_s": None if report_only else wall_s,
+        "load_average_1min": [load_start, os.getloadavg()[0]],  # at the start and at the end
+        "max_children": max_children,
         "survivors": {k: {"diff": diffs[k], "equivalent": equivalent.get(k)} for k in survivors},
     }
 
@@ -228,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "mutate")
     parser.add_argument("--groups", default=",".join(g.name for g in GROUPS))
     parser.add_argument("--max-children", type=int, default=max(1, (os.cpu_count() or 2) - 1))
+    parser.add_argument("--source", type=Path, default=ROOT, help="the checkout whose sources are mutated")
+    parser.add_argument("--report-only", action="store_true", help="read the groups' last runs, run nothing")
     parser.add_argument("--sample", action="append", default=[], metavar="GROUP=FRACTION",
                         help="override a group's sampled fraction of mutants")  # fmt: skip
     args = parser.parse_args(argv)
@@ -249,17 +261,23 @@ def main(argv: list[str] | None = None) -> int:
     groups = [dataclasses.replace(g, sample=overrides.get(g.name, g.sample)) for g in GROUPS]
     for group in (g for g in groups if g.name in wanted):
         print(f"mutate: {group.name} ...", flush=True)
-        result = run_group(group, args.out, args.max_children)
+        result = run_group(group, args.out, args.max_children, args.report_only, args.source.resolve())
         results.append(result)
         if "score" in result:
             print(
                 f"mutate: {group.name}: {result['killed']} of {result['mutants_run']} killed "
-                f"({result['survived']} survived, {result['wall_time_s']:.0f} s)",
+                f"({result['survived']} survived)",
                 flush=True,
             )
-    summary = {"load_average": os.getloadavg(), "max_children": args.max_children, "groups": results}
-    (args.out / "mutate.json").write_text(json.dumps(summary, indent=2) + "\n")
-    write_survivors(results, args.out / "survivors.md")
+    # Runs of some groups update those groups in an existing mutate.json and keep the others.
+    path = args.out / "mutate.json"
+    previous = json.loads(path.read_text())["groups"] if path.is_file() else []
+    ran = {r["group"] for r in results}
+    merged = [r for r in previous if r["group"] not in ran] + results
+    order = [g.name for g in GROUPS]
+    merged.sort(key=lambda r: order.index(r["group"]) if r["group"] in order else len(order))
+    path.write_text(json.dumps({"groups": merged}, indent=2) + "\n")
+    write_survivors(merged, args.out / "survivors.md")
     print(f"mutate: wrote {args.out / 'mutate.json'} and {args.out / 'survivors.md'}")
     return 0
 

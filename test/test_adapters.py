@@ -426,17 +426,19 @@ def test_non_finite_wrench_rejected_naming_the_field(attr: str, c: str, bad: flo
         control_from_wrench(msg)
 
 
-def test_lateral_force_rejected() -> None:
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_lateral_force_rejected(axis: str) -> None:
     msg = wrench_from_control(np.array([4.6, 0, 0, 0]), 0.0)
-    msg.wrench.force.y = 0.1
+    setattr(msg.wrench.force, axis, 0.1)
     with pytest.raises(AdapterError, match="lateral force"):
         control_from_wrench(msg)
 
 
 def test_wrench_frame_checked() -> None:
     msg = wrench_from_control(np.array([4.6, 0, 0, 0]), 0.0, frame_id="odom")
-    with pytest.raises(AdapterError, match="frame 'odom'"):
+    with pytest.raises(AdapterError, match="frame 'odom'") as refused:
         control_from_wrench(msg)
+    assert "wrench header.frame_id" in str(refused.value)  # which field of which message
     msg.header.frame_id = ""  # a bare `ros2 topic pub`
     np.testing.assert_array_equal(control_from_wrench(msg), [4.6, 0, 0, 0])
 
