@@ -209,3 +209,30 @@ def test_bad_library_input_is_refused(cfg: Config) -> None:
         check_mission(Mission(np.array([[1.0, np.inf, 3.0]]), np.array([0.0, 0.0, 1.0])))
     with pytest.raises(ValueError, match="at least one waypoint"):
         check_mission(Mission(np.zeros((0, 3)), np.array([0.0, 0.0, 1.0])))
+
+
+@pytest.mark.parametrize(
+    ("settings", "reason"),
+    [
+        ({"n_phases": 0}, r"n_phases must be in \[1, 50\], got 0"),
+        ({"n_phases": 51}, r"n_phases must be in \[1, 50\], got 51"),
+        ({"n_phases": 1, "nodes_per_phase": 1}, r"nodes_per_phase N must be in \[2, 60\], got 1"),
+        ({"n_phases": 1, "nodes_per_phase": 61}, r"nodes_per_phase N must be in \[2, 60\], got 61"),
+        ({"n_phases": 2, "nodes_later_phases": 1}, r"nodes_later_phases must be in \[2, 60\], got 1"),
+        ({"n_phases": 1, "terminal": "hover"}, r"terminal must be one of .*, got 'hover'"),
+        ({"n_phases": 1, "duration_min_s": 0.0}, r"need 0 < duration_min_s < duration_max_s"),
+        ({"n_phases": 1, "duration_min_s": 2.0, "duration_max_s": 1.0}, r"need 0 < duration_min_s"),
+    ],
+)
+def test_bad_nlp_settings_are_refused_with_the_reason(settings: dict, reason: str) -> None:
+    from vhmpc_ros.core.ocp import OcpSettings
+
+    with pytest.raises(ValueError, match=reason):
+        OcpSettings(**settings)
+
+
+def test_the_extreme_nlp_settings_are_accepted() -> None:
+    from vhmpc_ros.core.ocp import OcpSettings
+
+    OcpSettings(n_phases=50, nodes_per_phase=60, nodes_later_phases=2)
+    OcpSettings(n_phases=1, nodes_per_phase=2, nodes_later_phases=60)
