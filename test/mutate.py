@@ -75,7 +75,12 @@ GROUPS = (
     Group(
         "ocp",
         ("vhmpc_ros/core/ocp.py",),
-        ("test/test_fast_path.py", "test/test_warm_start.py", "test/test_backends.py", "test/test_costates.py"),
+        (
+            "test/test_fast_path.py",
+            "test/test_warm_start.py",
+            "test/test_backends.py",
+            "test/test_costates.py",
+        ),
         sample=0.2,
     ),
 )
