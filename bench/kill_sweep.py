@@ -14,7 +14,8 @@ kill is judged against:
 
 Modes:
 
-- ``inprocess``: one in-process closed-loop flight (``vhmpc sim``'s loop) per W;
+- ``inprocess``: one in-process closed-loop flight (``vhmpc sim``'s loop, no wall-time solve
+  budget so that it is deterministic) per W;
   each kill restarts the plant (its RK4, its disturbance) from the flown state
   at t_k, holds the last command, then runs the failsafe. Deterministic, seconds.
 - ``realtime``: real ``planner`` and ``plant`` processes over DDS (the demo's
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -65,9 +67,26 @@ def limits_for(
     return {"altitude_loss_max_m": alt, "horizontal_max_m": 2.0 + vh**2 / (2 * gravity_mps2) + 0.5 * vh}
 
 
+def _rest_time_s(t: np.ndarray, speed: np.ndarray, rate: np.ndarray) -> float | None:
+    """Return the time from which speed and rate stay below the rest thresholds (None: not at the end)."""
+    moving = (speed >= REST_SPEED_MPS) | (rate >= REST_RATE_RADPS)
+    if moving[-1]:
+        return None
+    last = np.nonzero(moving)[0]
+    return float(t[last[-1] + 1]) if last.size else 0.0
+
+
+def _moving_mean(t: np.ndarray, v: np.ndarray, window_s: float) -> np.ndarray:
+    """Return the mean of v over the trailing window_s [s] at every sample (shorter at the start)."""
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    start = np.searchsorted(t, t - window_s + 1e-12)
+    idx = np.arange(t.size)
+    return (c[idx + 1] - c[start]) / (idx + 1 - start)
+
+
 def judge(
     times_s: np.ndarray, states: np.ndarray, t_kill_s: float, thrust_max_n: float, mass_kg: float,
-    gravity_mps2: float,
+    gravity_mps2: float, disturbed: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Judge the path after a kill at t_kill_s against the limits; return figures and pass flags.
 
@@ -77,6 +96,12 @@ def judge(
         Sample times [s], covering t_kill_s and at least ``REST_WITHIN_S`` after it.
     states : (n, 12) array
         States at those times.
+    disturbed : bool
+        W > 0: judge rest on the 1 s mean speed alone ("settled": the position is held). The
+        random profile changes w every 0.5 s, by about W; the vehicle must re-tilt by about
+        |dw| / g (~0.15 rad at W = 2) to answer each change, so over any 1 s the body rates
+        integrate to ~0.3 rad whatever the controller: no controller keeps them under 0.2 rad/s,
+        not even on average. Both strict and mean figures are reported.
     """
     times_s = np.asarray(times_s, float)
     states = np.asarray(states, float)
@@ -88,14 +113,11 @@ def judge(
     late = t >= LATE_TILT_AFTER_S
     loss = float(x_kill[2] - np.min(x[:, 2]))
     dist = float(np.max(np.linalg.norm(x[:, 0:2] - x_kill[0:2], axis=1)))
-    moving = (np.linalg.norm(x[:, 3:6], axis=1) >= REST_SPEED_MPS) | (
-        np.linalg.norm(x[:, 9:12], axis=1) >= REST_RATE_RADPS
-    )
-    if not moving[-1]:
-        last = np.nonzero(moving)[0]
-        rest_s: float | None = float(t[last[-1] + 1]) if last.size else 0.0
-    else:
-        rest_s = None
+    speed, rate = np.linalg.norm(x[:, 3:6], axis=1), np.linalg.norm(x[:, 9:12], axis=1)
+    strict_rest_s = _rest_time_s(t, speed, rate)
+    mean_speed = _moving_mean(t, speed, 1.0)
+    settled_s = _rest_time_s(t, mean_speed, np.zeros_like(rate))
+    rest_s = settled_s if disturbed else strict_rest_s
     out = {
         "t_kill_s": float(t_kill_s),
         "vz_at_kill_mps": float(x_kill[5]),
@@ -106,6 +128,11 @@ def judge(
         "altitude_loss_m": loss,
         "horizontal_distance_m": dist,
         "time_to_rest_s": rest_s,
+        "time_to_strict_rest_s": strict_rest_s,
+        "time_to_settled_s": settled_s,
+        "rest_judged_on": "1 s mean speed" if disturbed else "instantaneous speed and body rate",
+        "mean_rate_last_2s_radps": float(np.mean(rate[t >= t[-1] - 2.0])),
+        "max_mean_speed_last_2s_mps": float(np.max(mean_speed[t >= t[-1] - 2.0])),
         "observed_s": float(t[-1]),
         **lim,
     }
@@ -121,8 +148,17 @@ def judge(
 
 
 # ---- in-process
-def inprocess_sweep(bound: float, seed: int, kill_times_s: tuple[float, ...], hold_s: float,
-                    action: str) -> list[dict[str, Any]]:  # fmt: skip
+@dataclasses.dataclass(frozen=True)
+class SweepOptions:
+    """How every kill of a sweep is flown."""
+
+    seed: int = 0  # of the random disturbance
+    hold_s: float = 0.05  # the plant's setpoint_hold_s
+    action: str = "hold"  # the plant's failsafe_action
+    components: str = "all"  # what the disturbance acts on: all 12 rows, or the velocity rows
+
+
+def inprocess_sweep(bound: float, kill_times_s: tuple[float, ...], opt: SweepOptions) -> list[dict[str, Any]]:
     """Fly the mission once in-process, then fail it at every kill time; return the judged kills."""
     from sim_plant.disturbances import make_disturbance
     from sim_plant.failsafe import Failsafe, fly_failsafe
@@ -131,9 +167,11 @@ def inprocess_sweep(bound: float, seed: int, kill_times_s: tuple[float, ...], ho
     from vhmpc_ros.tools.simulation import run_closed_loop
 
     cfg = load_config()
+    # No wall-time budget: the flight (and every kill state) is the same on any machine, at any load.
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
 
     def disturbance():
-        return make_disturbance("random" if bound > 0 else "none", bound, "all", seed, 0.5)
+        return make_disturbance("random" if bound > 0 else "none", bound, opt.components, opt.seed, 0.5)
 
     flight = run_closed_loop(cfg, cfg.mission, disturbance=disturbance(), max_time_s=15.0)
     out = []
@@ -142,13 +180,13 @@ def inprocess_sweep(bound: float, seed: int, kill_times_s: tuple[float, ...], ho
         j = max(int(np.searchsorted(flight.command_times_s, t_kill + 1e-9)) - 1, 0)
         plant = Plant(cfg.vehicle, cfg.limits, disturbance=disturbance(), x0=flight.states[k],
                       t0_s=float(flight.times_s[k]), u0=flight.commands[j])  # fmt: skip
-        held = plant.advance_dense(None, hold_s)
-        failsafe = Failsafe(plant.vehicle, cfg.limits, action)
-        path = fly_failsafe(plant, failsafe, OBSERVE_S - hold_s)
+        held = plant.advance_dense(None, opt.hold_s)
+        failsafe = Failsafe(plant.vehicle, cfg.limits, opt.action)
+        path = fly_failsafe(plant, failsafe, OBSERVE_S - opt.hold_s)
         times = np.concatenate([held.times_s, path.times_s[1:]])
         states = np.concatenate([held.states, path.states[1:]])
         result = judge(times, states, float(flight.times_s[k]), cfg.limits.thrust_max_n, cfg.vehicle.mass_kg,
-                       cfg.vehicle.gravity_mps2)  # fmt: skip
+                       cfg.vehicle.gravity_mps2, disturbed=bound > 0)  # fmt: skip
         result["final_phase"] = failsafe.phase.value
         out.append(result)
     return out
@@ -267,21 +305,20 @@ class Flight:
         return codes
 
 
-def plant_arguments(bound: float, seed: int, hold_s: float, action: str) -> list[str]:
+def plant_arguments(bound: float, opt: SweepOptions) -> list[str]:
     """Return the plant's -p overrides for a sweep run."""
-    args = ["-p", f"setpoint_hold_s:={hold_s!r}", "-p", f"failsafe_action:={action}",
+    args = ["-p", f"setpoint_hold_s:={opt.hold_s!r}", "-p", f"failsafe_action:={opt.action}",
             "-p", "lockstep_timeout_s:=1.0"]  # fmt: skip
     if bound > 0:
         args += ["-p", f"disturbance.bound:={float(bound)!r}", "-p", "disturbance.profile:=random",
-                 "-p", f"disturbance.seed:={int(seed)}"]  # fmt: skip
+                 "-p", f"disturbance.seed:={int(opt.seed)}",
+                 "-p", f"disturbance.components:={opt.components}"]  # fmt: skip
     return args
 
 
-def process_kill(
-    mode: str, bound: float, seed: int, t_kill_s: float, hold_s: float, action: str
-) -> dict[str, Any]:
+def process_kill(mode: str, bound: float, t_kill_s: float, opt: SweepOptions) -> dict[str, Any]:
     """Fly the thesis mission with real processes, kill (realtime) or freeze (lockstep) the planner at t_k."""
-    flight = Flight(mode == "lockstep", plant_arguments(bound, seed, hold_s, action))
+    flight = Flight(mode == "lockstep", plant_arguments(bound, opt))
     try:
         start = flight.start_mission()
         flight.wait(
@@ -296,8 +333,9 @@ def process_kill(
         flight.watcher.spin_for(0.3)  # the last setpoints in flight
         last_command_s = flight.watcher.commands[-1][0]
         times, states = flight.odometry()
-        result = judge(times, states, last_command_s, flight.cfg.limits.thrust_max_n,
-                       flight.cfg.vehicle.mass_kg, flight.cfg.vehicle.gravity_mps2)  # fmt: skip
+        vp = flight.cfg.vehicle
+        result = judge(times, states, last_command_s, flight.cfg.limits.thrust_max_n, vp.mass_kg,
+                       vp.gravity_mps2, disturbed=bound > 0)  # fmt: skip
         result["t_kill_mission_s"] = float(last_command_s - start)
         result["failsafe_engagements_before_kill"] = engagements_before
         keys = ("failsafe_engagements", "failsafe_releases", "failsafe_phase", "skipped_s", "resends")
@@ -309,8 +347,9 @@ def process_kill(
     return result
 
 
-def process_sweep(mode: str, bound: float, seed: int, kill_times_s: tuple[float, ...], hold_s: float,
-                  action: str) -> list[dict[str, Any]]:  # fmt: skip
+def process_sweep(
+    mode: str, bound: float, kill_times_s: tuple[float, ...], opt: SweepOptions
+) -> list[dict[str, Any]]:
     """Run one process flight per kill time; a run that failed to fly is recorded with its error."""
     from vhmpc_ros.tools.cli_common import eta_text
 
@@ -318,7 +357,7 @@ def process_sweep(mode: str, bound: float, seed: int, kill_times_s: tuple[float,
     start = time.perf_counter()
     for t_kill in kill_times_s:
         try:
-            result = process_kill(mode, bound, seed, t_kill, hold_s, action)
+            result = process_kill(mode, bound, t_kill, opt)
         except RuntimeError as exc:
             result = {"t_kill_s": t_kill, "error": str(exc)[-2000:], "passed": False}
         keys = ("max_tilt_deg", "altitude_loss_m", "horizontal_distance_m", "time_to_rest_s")
@@ -346,7 +385,9 @@ def worst(results: list[dict[str, Any]]) -> dict[str, Any]:
         "errors": len(errors),
         "passed": sum(r["passed"] for r in results),
         "max_tilt_deg": max(r["max_tilt_deg"] for r in results),
-        "max_tilt_late_deg": max((r["max_tilt_late_deg"] or math.inf) for r in results),
+        "max_tilt_late_deg": max(
+            math.inf if r["max_tilt_late_deg"] is None else r["max_tilt_late_deg"] for r in results
+        ),
         "altitude_loss_m": max(r["altitude_loss_m"] for r in results),
         "least_altitude_margin_m": min(margin(r, "altitude_loss_m", "altitude_loss_max_m") for r in results),
         "horizontal_distance_m": max(r["horizontal_distance_m"] for r in results),
@@ -407,30 +448,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--hold-s", type=float, default=0.05, help="setpoint_hold_s of the plant")
     parser.add_argument("--action", choices=("hold", "land"), default="hold")
+    parser.add_argument("--components", choices=("all", "translational"), default="all")
     args = parser.parse_args(argv)
+    opt = SweepOptions(args.seed, args.hold_s, args.action, args.components)
     args.out.mkdir(parents=True, exist_ok=True)
-    info: dict[str, Any] = {"mode": args.mode, "load_average_start": list(os.getloadavg()), "seed": args.seed,
-                            "setpoint_hold_s": args.hold_s, "action": args.action}  # fmt: skip
+    info: dict[str, Any] = {"mode": args.mode, "load_average_start": list(os.getloadavg()),
+                            **dataclasses.asdict(opt)}  # fmt: skip
     start = time.perf_counter()
     runs: dict[str, list[dict[str, Any]]] = {}
     for bound in args.bounds:
         name = f"W={bound:g}"
         if args.mode == "inprocess":
-            runs[name] = inprocess_sweep(bound, args.seed, tuple(args.kill_times), args.hold_s, args.action)
+            runs[name] = inprocess_sweep(bound, tuple(args.kill_times), opt)
         else:
-            runs[name] = process_sweep(args.mode, bound, args.seed, tuple(args.kill_times), args.hold_s,
-                                       args.action)  # fmt: skip
+            runs[name] = process_sweep(args.mode, bound, tuple(args.kill_times), opt)
         print(f"{name}: {json.dumps(worst(runs[name]))}", flush=True)
     info["load_average_end"] = list(os.getloadavg())
     info["wall_time_s"] = time.perf_counter() - start
     summary = {"info": info, "worst": {k: worst(v) for k, v in runs.items()}, "kills": runs}
-    (args.out / f"kill_sweep_{args.mode}.json").write_text(json.dumps(summary, indent=1))
-    figure(runs, args.out / f"kill_sweep_{args.mode}.png")
+    stem = f"kill_sweep_{args.mode}" + ("_translational" if args.components == "translational" else "")
+    (args.out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
+    figure(runs, args.out / f"{stem}.png")
     failed = [(k, r["t_kill_s"], [c for c, ok in r.get("ok", {"ran": False}).items() if not ok])
               for k, v in runs.items() for r in v if not r["passed"]]  # fmt: skip
     for f in failed:
         print(f"FAILED {f}")
-    print(f"wrote {args.out / f'kill_sweep_{args.mode}.json'}")
+    print(f"wrote {args.out / stem}.json")
     return 1 if failed else 0
 
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.kill_sweep import Flight, finish_figure, plant_arguments
+from bench.kill_sweep import Flight, SweepOptions, finish_figure, plant_arguments
 from vhmpc_ros.tools.cli_common import eta_text
 
 GAPS_S = (0.3, 0.6, 1.0)
@@ -54,7 +54,7 @@ def gap_run(
     mode: str, gap_s: float, start_s: float, bound: float, seed: int, timeout_s: float
 ) -> dict[str, Any]:
     """Fly the mission with one odometry gap; return the judged run."""
-    flight = Flight(mode == "lockstep", plant_arguments(bound, seed, 0.05, "hold"))
+    flight = Flight(mode == "lockstep", plant_arguments(bound, SweepOptions(seed=seed)))
     try:
         t0 = flight.start_mission()
         window = [t0 + start_s, t0 + start_s + gap_s]

@@ -37,7 +37,7 @@ import math
 import numpy as np
 
 from sim_plant.plant import Plant, Trajectory
-from vhmpc_ros.core.model import rotation_matrix
+from vhmpc_ros.core.model import dynamics_numpy, rotation_matrix
 from vhmpc_ros.core.params import NU, NX, Limits, VehicleParams
 
 
@@ -78,6 +78,7 @@ class FailsafeGains:
     )
     thrust_cos_min: float = 0.5  # below this cos(tilt) the 1 / cos compensation fades out
     latch_speed_mps: float = 0.5
+    horizontal_share: float = 1.0  # side acceleration [g] kept for braking while the vertical is served
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -153,6 +154,8 @@ class Failsafe:
         self.phase = FailsafePhase.ARREST
         self.hold_position_m: np.ndarray | None = None
         self.engaged_s = float(t_s)
+        self._previous: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, x, u) of the last command
+        self.disturbance_estimate = np.zeros(NX)  # w the last step showed (velocity and rate rows used)
 
     def tilt_bound_rad(self, t_s: float) -> float:
         """Return the commanded-tilt bound [rad] at time t_s: larger while arresting, early on."""
@@ -215,19 +218,25 @@ class Failsafe:
             ah_brake = grav * math.tan(tilt_bound)
             speed = _shaped_demand(dist, g.position_gain_per_s, 0.5 * ah_brake, g.horizontal_speed_max_mps)
             vh_des = e / dist * speed if dist > 1e-9 else np.zeros(2)
-        ah = g.horizontal_velocity_gain_per_s * (vh_des - v[0:2])
-        az = g.vertical_velocity_gain_per_s * (vz_des - v[2])
+        w = self.disturbance_estimate[3:6]  # the estimated force disturbance, cancelled
+        ah = g.horizontal_velocity_gain_per_s * (vh_des - v[0:2]) - w[0:2]
+        az = g.vertical_velocity_gain_per_s * (vz_des - v[2]) - w[2]
         # Slowing a climb must not take the lift the horizontal braking needs (a climb loses no height).
         lift_for_horizontal = float(np.linalg.norm(ah)) / math.tan(tilt_bound)
         az = max(az, min(lift_for_horizontal - grav, 0.0))
         az = float(np.clip(az, -min(g.descent_accel_max_mps2, 0.9 * grav), a_thrust_max - grav))
         lift = grav + az  # > 0
-        # Horizontal: what the thrust limit leaves, no more than the tilt bound.
-        ah_max = min(lift * math.tan(tilt_bound), math.sqrt(max(a_thrust_max**2 - lift**2, 0.0)))
+        # Horizontal: what the thrust limit leaves, no more than the tilt bound, and at least a small
+        # share: at full thrust (2.5 g) a side force of 1 g costs 8 % of the lift (the thrust is a vector).
         norm = float(np.linalg.norm(ah))
+        ah_share = min(norm, g.horizontal_share * grav)
+        ah_max = min(
+            lift * math.tan(tilt_bound), max(math.sqrt(max(a_thrust_max**2 - lift**2, 0.0)), ah_share)
+        )
         if norm > ah_max:
             ah = ah * (ah_max / norm)
-        return np.array([ah[0], ah[1], az])
+        lift = min(lift, math.sqrt(max(a_thrust_max**2 - float(ah @ ah), 0.0)))
+        return np.array([ah[0], ah[1], lift - grav])
 
     # ---- thrust and attitude
     def thrust_n(self, x: np.ndarray, a_des: np.ndarray) -> float:
@@ -260,17 +269,38 @@ class Failsafe:
         return rate * axis_body
 
     def torque_nm(self, x: np.ndarray, rate_des: np.ndarray) -> np.ndarray:
-        """Return the body torque (3,) [N m] tracking rate_des, gyroscopic term cancelled, saturated."""
+        """Return the body torque (3,) [N m] tracking rate_des, gyroscopic term and estimated w cancelled."""
         omega = x[9:12]
         jw = self._inertia * omega
-        tau = self._inertia * self.gains.rate_gain_per_s * (rate_des - omega) + np.cross(omega, jw)
-        return np.clip(tau, -self._torque_max, self._torque_max)
+        tau = self._inertia * (
+            self.gains.rate_gain_per_s * (rate_des - omega) - self.disturbance_estimate[9:12]
+        )
+        return np.clip(tau + np.cross(omega, jw), -self._torque_max, self._torque_max)
+
+    def _estimate_disturbance(self, x: np.ndarray, t_s: float) -> None:
+        """Estimate w as the last step's state change minus the model's (trapezoid), as an estimator would.
+
+        Only the velocity and body-rate rows are used (forces and torques the inputs can cancel);
+        they are bounded by g and by the torque limit's angular acceleration.
+        """
+        if self._previous is None:
+            return
+        t0, x0, u0 = self._previous
+        dt = t_s - t0
+        if not 1e-6 < dt <= 0.1:
+            return
+        model = 0.5 * (dynamics_numpy(x0, u0, self.vehicle) + dynamics_numpy(x, u0, self.vehicle))
+        w = (x - x0) / dt - model
+        w[3:6] = np.clip(w[3:6], -self.vehicle.gravity_mps2, self.vehicle.gravity_mps2)
+        w[9:12] = np.clip(w[9:12], -self._torque_max / self._inertia, self._torque_max / self._inertia)
+        self.disturbance_estimate = w
 
     def command(self, x: np.ndarray, t_s: float) -> np.ndarray:
         """Return u = [Fz, tau_x, tau_y, tau_z] (4,) within the limits for the true state x (12,) at t_s."""
         x = np.asarray(x, dtype=float)
         if x.shape != (NX,) or not np.all(np.isfinite(x)):
             raise ValueError(f"failsafe needs a finite state of {NX} numbers, got {x!r}")
+        self._estimate_disturbance(x, t_s)
         self._update_phase(x)
         a_des = self.desired_acceleration(x, t_s)
         f_des = a_des + np.array([0.0, 0.0, self.vehicle.gravity_mps2])
@@ -278,7 +308,9 @@ class Failsafe:
         u = np.empty(NU)
         u[0] = self.thrust_n(x, a_des)
         u[1:4] = self.torque_nm(x, self.body_rate_demand(x, b3_des))
-        return self.limits.clip_input(u)
+        u = self.limits.clip_input(u)
+        self._previous = (float(t_s), x.copy(), u.copy())
+        return u
 
 
 def fly_failsafe(plant: Plant, failsafe: Failsafe, duration_s: float, period_s: float = 0.01) -> Trajectory:

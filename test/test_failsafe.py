@@ -215,3 +215,52 @@ def test_odometry_drop_delay_and_noise() -> None:
     for bad in ({"noise_std": (0.1, -1.0, 0, 0)}, {"noise_std": (0.1,)}, {"delay_s": -0.1}):
         with pytest.raises(ValueError):
             OdometryFaults(**bad)
+
+
+def test_a_steady_force_is_estimated_and_cancelled_in_the_hold() -> None:
+    # A wind-like constant force (1.5, -1.0, 0.8) m/s^2 and a torque disturbance: the failsafe's estimate
+    # of them (from its own state history, as an estimator would) keeps the hold point without drift.
+    w = np.zeros(12)
+    w[3:6] = (1.5, -1.0, 0.8)
+    w[9:12] = (2.0, -1.0, 0.5)  # rad/s^2
+    plant = Plant(VP, LIM, x0=_state(z=10.0), disturbance=lambda t, x, target: w)
+    failsafe = Failsafe(plant.vehicle, LIM)
+    path = fly_failsafe(plant, failsafe, 5.0)
+    x = path.states
+    np.testing.assert_allclose(failsafe.disturbance_estimate[3:6], w[3:6], atol=1e-3)
+    np.testing.assert_allclose(failsafe.disturbance_estimate[9:12], w[9:12], atol=1e-2)
+    assert np.linalg.norm(x[-1, 0:3] - failsafe.hold_position_m) < 0.02
+    assert np.linalg.norm(x[-1, 3:6]) < 0.01 and np.linalg.norm(x[-1, 9:12]) < 0.01
+    assert np.linalg.norm(x[-1, 0:3] - x[0, 0:3]) < 0.3  # latched close to where it engaged
+
+
+@pytest.fixture(scope="module")
+def thesis_flight():
+    """The thesis mission flown in-process with no wall-time budget (deterministic), every fine step."""
+    import dataclasses
+
+    from vhmpc_ros.tools.simulation import run_closed_loop
+
+    cfg = dataclasses.replace(CFG, mpc=dataclasses.replace(CFG.mpc, solve_budget_s=0.0))
+    return run_closed_loop(cfg, cfg.mission, max_time_s=9.0)  # the last kill is at 8.5 s
+
+
+@pytest.mark.parametrize("t_kill_s", [1.0, 3.0, 4.0, 6.5, 8.5])
+def test_killed_mid_mission_the_failsafe_meets_the_kill_limits(thesis_flight, t_kill_s: float) -> None:
+    # The planner dies at t_kill_s: its last setpoint is held 0.05 s (setpoint_hold_s), then the failsafe.
+    flight = thesis_flight
+    k = int(np.searchsorted(flight.times_s, t_kill_s))
+    j = int(np.searchsorted(flight.command_times_s, flight.times_s[k], side="right")) - 1
+    x0 = flight.states[k]
+    plant = Plant(VP, LIM, x0=x0, t0_s=float(flight.times_s[k]), u0=flight.commands[j])
+    held = plant.advance_dense(None, 0.05)
+    rest = fly_failsafe(plant, Failsafe(VP, LIM), 6.0)
+    t = np.concatenate([held.times_s, rest.times_s[1:]]) - held.times_s[0]
+    x = np.concatenate([held.states, rest.states[1:]])
+    assert np.linalg.norm(x0[3:6]) > 1.0 or _tilt_deg(x0[None])[0] > 10.0  # moving or tilted at the kill
+    vz, vh = x0[5], math.hypot(x0[3], x0[4])
+    tilt = _tilt_deg(x)
+    assert np.max(tilt) < 90.0 and np.max(tilt[t >= 1.5]) <= 30.0
+    assert x0[2] - np.min(x[:, 2]) <= 1.0 + (vz**2 / (2 * A_UP) + 0.5 * abs(vz) if vz < 0 else 0.0)
+    assert np.max(np.linalg.norm(x[:, 0:2] - x0[0:2], axis=1)) <= 2.0 + vh**2 / (2 * G) + 0.5 * vh
+    assert _time_to_rest(t, x) <= 5.0
