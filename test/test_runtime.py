@@ -277,7 +277,8 @@ def test_a_mission_the_controller_cannot_build_is_refused_and_the_flying_one_kep
 
 
 def test_stale_odometry_stops_commanding_then_replans_from_the_current_state() -> None:
-    rt, log = realtime_runtime(odom_timeout_s=0.3)
+    # No latency compensation: the prediction horizon would follow the wall time of the solves.
+    rt, log = realtime_runtime(odom_timeout_s=0.3, latency_compensation=False)
     plant = Plant(CFG.vehicle, CFG.limits)
     t = 0.0
     rt.on_odometry(t, plant.state)
@@ -293,7 +294,7 @@ def test_stale_odometry_stops_commanding_then_replans_from_the_current_state() -
         if k % 10 == 0:
             outputs.append(rt.run_cycle(t))
         plant.advance(rt.setpoint(t), STEP_S)
-    assert outputs[-1].status.level is Level.OK
+    assert outputs[-1].status.values["phase"] == "flying" and outputs[-1].status.level is not Level.ERROR
 
     # Odometry stops: after the timeout, no setpoint at all and ERROR diagnostics.
     t_lost = t
@@ -561,3 +562,30 @@ def test_replanning_goes_on_while_a_new_mission_is_built(monkeypatch: pytest.Mon
     assert all(o.status.values["source"] == "solved" for o in during)  # every cycle re-planned
     assert after.status.values["mission_id"] == 2
     assert log.count("info", "mission 2 started") == 1
+
+
+def test_a_lockstep_odometry_gap_brakes_then_replans_and_the_mission_completes() -> None:
+    rt, log, f = flying_short(40)
+    # 0.5 s of simulated time without odometry; the autopilot levels and holds the vehicle.
+    held = f.plant.state
+    held[3:12] = 0.0
+    f.plant.reset(held, f.plant.time_s + 0.5)
+    u = f.step()
+    out = f.outputs[-1]
+
+    assert out.time_s == pytest.approx(f.plant.time_s - STEP_S)  # the cycle ran at once
+    assert np.all(np.isfinite(u))
+    assert log.count("error", "no odometry for 0.5") == 1
+    assert out.status.values["odom_losses"] == 1
+    f.fly_until(lambda: rt.controller.done, 15.0)
+    assert rt.controller.done and rt.mission_id == 1
+
+
+def test_nothing_is_commanded_before_the_graph_was_watched() -> None:
+    rt, _ = realtime_runtime(await_graph=True)
+    rt.on_odometry(0.0, np.zeros(12))
+    assert rt.setpoint(0.0) is None
+    rt.set_conflict(None, settled=False)
+    assert rt.setpoint(0.01) is None
+    rt.set_conflict(None, settled=True)
+    assert rt.setpoint(0.02) == pytest.approx([HOVER_N, 0, 0, 0])

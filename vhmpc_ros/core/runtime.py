@@ -99,11 +99,14 @@ class RuntimeSettings:
     max_waypoints: int = _PLANNER.max_waypoints
     workspace_radius_m: float = _PLANNER.workspace_radius_m
     max_mission_time_s: float = _PLANNER.max_mission_time_s
+    # No setpoint before the caller has looked for another commander (``set_conflict`` with
+    # settled=True): a second planner must not publish before discovery could show the first.
+    await_graph: bool = False
 
     @classmethod
     def from_planner(cls, planner: PlannerSettings, lockstep: bool) -> RuntimeSettings:
         """Return the runtime's part of the planner parameters."""
-        names = {f.name for f in dataclasses.fields(cls)} - {"lockstep"}
+        names = {f.name for f in dataclasses.fields(cls)} - {"lockstep", "await_graph"}
         return cls(lockstep=lockstep, **{k: getattr(planner, k) for k in names})
 
 
@@ -300,6 +303,7 @@ class PlannerRuntime:
         self._rejections: list[Status] = []  # refused after the door, not reported yet
         self._last_rejection = ""
         self._conflict: str | None = None
+        self._graph_settled = False
         self._yielding = False  # a conflict found us idle: leave the command topic to the other
         self._needs_replan = False  # odometry (or the command topic) was lost: replan before commanding
         self._idle_hold: np.ndarray | None = None  # where the vehicle is held before any mission
@@ -313,6 +317,7 @@ class PlannerRuntime:
         # The link: how old odometry arrives (the setpoints' lead) and the setpoints sent, by apply time.
         self._link = LinkDelayEstimate()
         self._sent = SentSetpoints()
+        self._gap_logs: list[float] = []  # lockstep gaps not logged yet
         self._errors: list[str] = []  # faults since the last report (exceptions, fallbacks, restarts)
         self.counters: collections.Counter[str] = collections.Counter()
         # ---- owned by the cycle thread
@@ -469,12 +474,28 @@ class PlannerRuntime:
             if not self._settings.lockstep and self._clock is not None:
                 self._link.observe(t_s, self._clock())  # realtime: how old the odometry arrives
             if previous is None or t_s > previous.t_s + STAMP_EPS_S:  # not a repeat or out of order
+                gap_s = t_s - previous.t_s if previous is not None else 0.0
+                if self._settings.lockstep and gap_s > self._settings.odom_timeout_s:
+                    # Simulated time went on without odometry (dropped on the way): the autopilot
+                    # held the vehicle meanwhile. Brake where it is now and replan at once.
+                    self.counters["odom_losses"] += 1
+                    self._gap_s = gap_s
+                    self._needs_replan = True
+                    self._latest = Measurement(t_s, x)
+                    self._resume_law(self._latest)
+                    self._gap_logs.append(gap_s)
                 self._latest = Measurement(t_s, x)
                 self._observations.append((t_s, x))
                 if self._idle_hold is None:
                     self._idle_hold = brake_state(x)
                     if self._law.phase is Phase.IDLE:
                         self._law = dataclasses.replace(self._law, hold_state=self._idle_hold)
+
+    def _log_gaps(self) -> None:
+        with self._lock:
+            gaps, self._gap_logs = self._gap_logs, []
+        for gap_s in gaps:
+            self._log.error(f"no odometry for {gap_s:.2f} s (simulated time): braking in place, replanning")
 
     def on_odometry_invalid(self, t_s: float, reason: str) -> None:
         """Take a rejected odometry sample: stop commanding until a valid one arrives."""
@@ -581,14 +602,18 @@ class PlannerRuntime:
             self.counters["missions_received"] += 1
         return self._reject(reason)
 
-    def set_conflict(self, reason: str | None) -> None:
+    def set_conflict(self, reason: str | None, settled: bool = True) -> None:
         """Report another publisher on the command topic (None: it is gone).
+
+        ``settled``: the graph has been watched long enough for discovery to show
+        another commander (before that, with ``await_graph``, nothing is commanded).
 
         A planner that is idle when it sees one stops commanding while the conflict
         lasts (the other one was there first or is flying); one that is flying a
         mission keeps flying it. Both say so in their diagnostics.
         """
         with self._lock:
+            self._graph_settled = self._graph_settled or settled
             onset = reason is not None and self._conflict is None
             over = reason is None and self._conflict is not None
             self._conflict = reason
@@ -770,7 +795,7 @@ class PlannerRuntime:
                 self._gap_s = back_after_s
                 self._blind_since_s = None
                 law = self._resume_law(latest)
-            yielding = self._yielding
+            yielding = self._yielding or (self._settings.await_graph and not self._graph_settled)
         if back_after_s is not None:
             what = "braking in place until the replan" if law.phase is Phase.FLYING else "holding"
             self._log.info(f"odometry back after {back_after_s:.2f} s: {what}")
@@ -833,6 +858,7 @@ class PlannerRuntime:
             started = self._last_id > 0
             pending = self._requested is not None
             waiting = self._needs_replan
+        self._log_gaps()
         if not started:
             return StepAnswer(None, None)
         if self._last_answer is not None:

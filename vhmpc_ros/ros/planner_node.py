@@ -73,7 +73,8 @@ TRAIL_POINTS = 500  # ... the latest 100 m of it
 MARKERS_PERIOD_S = 0.5  # markers are re-sent this often, and at once when a target changes state
 WAYPOINTS_STATUS = "planner: waypoints"
 SHUTDOWN_WAIT_S = 5.0
-CONFLICT_CHECK_PERIOD_S = 1.0  # wall time between looks at the graph for a second commander
+CONFLICT_CHECK_PERIOD_S = 0.5  # wall time between looks at the graph for a second commander
+GRAPH_SETTLE_S = 2.0  # no setpoint before discovery (0.3-2 s) could show another commander
 QUATERNION_NORM_TOLERANCE = 1e-3  # a final orientation further from unit norm is normalised with a warning
 RUNTIME_PARAMETERS = ("odom_timeout_s", "latency_compensation")  # settable while running
 
@@ -102,7 +103,7 @@ class PlannerNode(Node):
         self._epoch_s = 0.0 if lockstep else self.get_clock().now().nanoseconds * 1e-9
         self.runtime = PlannerRuntime(
             cfg,
-            RuntimeSettings.from_planner(section, lockstep=lockstep),
+            dataclasses.replace(RuntimeSettings.from_planner(section, lockstep=lockstep), await_graph=True),
             clock=self._now_s,
             publish=self._publish_output,
             log=self.get_logger(),
@@ -126,8 +127,9 @@ class PlannerNode(Node):
         self.create_subscription(
             PoseArray, section.waypoints_topic, self._on_waypoints, qos.WAYPOINTS_SUBSCRIPTION
         )
-        wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(CONFLICT_CHECK_PERIOD_S, self._check_conflict, clock=wall)
+        self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self._up_ns = self._wall.now().nanoseconds
+        self.create_timer(CONFLICT_CHECK_PERIOD_S, self._check_conflict, clock=self._wall)
         if not lockstep:
             self.create_timer(1.0 / section.control_rate_hz, self._on_control_tick)
             self.create_timer(cfg.mpc.cycle_period_s, self.runtime.request_cycle)
@@ -205,7 +207,8 @@ class PlannerNode(Node):
             reason = f"another publisher on {topic} ({others + 1} in all)"
         elif twins > 0:
             reason = f"another node named {namespace.rstrip('/')}/{name} on the graph"
-        self.runtime.set_conflict(reason)
+        settled = (self._wall.now().nanoseconds - self._up_ns) * 1e-9 >= GRAPH_SETTLE_S
+        self.runtime.set_conflict(reason, settled=settled)
 
     # ---- outputs
     def _on_control_tick(self) -> None:

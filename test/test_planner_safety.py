@@ -1,0 +1,304 @@
+"""The planner under bad input and faults of its own, over DDS with real processes.
+
+Each test is a row of the safety issue's fault table or a fault injected into the
+planner process itself (its controller patched before the node starts), and asserts
+the outcome: the mission kept and completed, the planner alive, nothing non-finite
+published, and the diagnostics or log saying why. Lockstep wherever the outcome
+does not depend on wall time.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from nodes_support import LOCKSTEP, REALTIME, SHORT, THESIS, Recorder, assert_flown, start_nodes
+from ros_harness import ProbeNode, ProcessGroup, executable
+from vhmpc_ros.core.params import Mission
+
+pytestmark = pytest.mark.ros
+
+STARTUP_TIMEOUT_S = 60.0
+EXIT_TIMEOUT_S = 20.0  # a clean stop takes 0.2-0.3 s idle; a hung one never ends
+ERROR = 2
+ODOM_TIMEOUT_S = 0.3  # the planner's odom_timeout_s
+NO_BUDGET = ("-p", "mpc.solve_budget_s:=0.0")  # realtime flights that complete on a loaded machine
+
+
+def _odometry(x: np.ndarray, probe: ProbeNode):
+    """Return odometry of x stamped now; a non-finite x gives a message with a NaN velocity."""
+    from msg_adapters import odometry_from_state
+
+    msg = odometry_from_state(np.nan_to_num(x), probe.node.get_clock().now())
+    if not np.all(np.isfinite(x)):
+        msg.twist.twist.linear.x = float("nan")
+    return msg
+
+
+def test_stale_or_invalid_odometry_stops_the_setpoints_and_says_so(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    from nav_msgs.msg import Odometry
+
+    from vhmpc_ros.ros import qos
+
+    procs.start("planner", [executable("planner"), "--ros-args", *REALTIME])
+    rec = Recorder(ros_node)
+    odom_pub = ros_node.node.create_publisher(Odometry, "odom", qos.ODOM)
+    x = np.zeros(12)
+    x[2] = 1.0
+
+    def pumping(done, state=x):
+        odom_pub.publish(_odometry(state, ros_node))
+        return done()
+
+    procs.wait_for(lambda: pumping(lambda: rec.waypoints_pub.get_subscription_count() > 0 and rec.commands),
+                   STARTUP_TIMEOUT_S, what="setpoints", spin=ros_node)  # fmt: skip
+    rec.publish(SHORT)
+    procs.wait_for(lambda: pumping(lambda: (s := rec.status(1)) and s["source"] == "solved"),
+                   STARTUP_TIMEOUT_S, what="a solved cycle", spin=ros_node)  # fmt: skip
+
+    def reported(text: str) -> float | None:
+        hits = [v for level, message, v in rec.planner if level == ERROR and text in message]
+        return float(hits[0]["time_s"]) if hits else None
+
+    # Odometry stops: the planner stops commanding (no open-loop hover) and says so.
+    last_odom_s = ros_node.node.get_clock().now().nanoseconds * 1e-9
+    odom_pub.publish(_odometry(x, ros_node))
+
+    def stale_reports() -> list[float]:
+        return [float(v["time_s"]) for level, m, v in rec.planner if level == ERROR and "odometry stale" in m]
+
+    procs.wait_for(lambda: len([t for t in stale_reports() if t > last_odom_s]) >= 3, 10.0,
+                   what="three stale reports", spin=ros_node)  # fmt: skip
+    # A setpoint is stamped with the time it applies: now + the link's lead (diagnostics).
+    lead_s = max(float(v["setpoint_lead_ms"]) for _, _, v in rec.planner) * 1e-3
+    late = [t for t, _ in rec.commands if t > last_odom_s + ODOM_TIMEOUT_S + lead_s + 1e-3]
+    assert not late, f"{len(late)} setpoints computed more than {ODOM_TIMEOUT_S} s after the last odometry"
+    # Invalid odometry: the same.
+    procs.wait_for(lambda: pumping(lambda: reported("odometry invalid"), x * np.nan),
+                   10.0, what="the non-finite report", spin=ros_node)  # fmt: skip
+    invalid_s = reported("odometry invalid")
+    for _ in range(20):
+        pumping(lambda: None, x * np.nan)
+        ros_node.spin_once(0.01)
+    assert not [t for t, _ in rec.commands if t > invalid_s]
+    # Odometry back: setpoints again, closed loop.
+    n_before = len(rec.commands)
+    procs.wait_for(lambda: pumping(lambda: len(rec.commands) > n_before + 20), 10.0,
+                   what="setpoints after the odometry came back", spin=ros_node)  # fmt: skip
+
+    assert rec.rejected["cmd_wrench"] == 0
+    status = rec.status(1)
+    assert int(status["odom_losses"]) >= 1 and int(status["odom_errors"]) >= 1
+    procs.wait_for_output("planner", r"odometry stale .*: not commanding", 5.0)
+    procs.wait_for_output(
+        "planner", r"odometry rejected: odometry: non-finite value nan at twist\.linear\.x", 5.0
+    )
+    procs.wait_for_output("planner", r"odometry back after", 5.0)
+    assert procs.stop_all() == {"planner": 0}, procs.report()
+
+
+def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    """1000 poses, a pose at 1e9 m, then the flying mission itself at 50 Hz: mission 1 flies on."""
+    start_nodes(procs)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(SHORT)
+    procs.wait_for(lambda: rec.status(1) is not None, STARTUP_TIMEOUT_S, "mission 1", spin=ros_node)
+    start = rec.mission_start_s(1)
+    procs.wait_for(lambda: rec.odom[-1][0] > start + 0.5, 60.0, "0.5 s of flight", spin=ros_node)
+
+    ring = np.array([[np.cos(a), np.sin(a), 1.0] for a in np.linspace(0.0, 2 * np.pi, 1000)]) * [5, 5, 1]
+    refused = [Mission(ring[:-1], ring[-1]), Mission(np.zeros((0, 3)), np.array([1e9, 1e9, 1e9]))]
+    for k, mission in enumerate(refused, start=1):
+        rec.publish(mission)
+        procs.wait_for(lambda n=k: len(rec.waypoint_errors) >= n, 20.0, f"refusal {k}", spin=ros_node)
+    copies = 0
+    until = time.monotonic() + 2.0
+    while time.monotonic() < until:  # the same mission at 50 Hz
+        rec.publish(SHORT)
+        copies += 1
+        ros_node.spin_once(0.02)
+    rec.wait_captured(procs, 1)
+
+    reasons = [message for _, message, _ in rec.waypoint_errors]
+    assert (
+        "1000 poses, more than max_waypoints = 200" in reasons[0] and "mission 1 keeps flying" in reasons[0]
+    )
+    assert "outside the workspace" in reasons[1] and "mission 1 keeps flying" in reasons[1]
+    assert all(level == ERROR for level, _, _ in rec.waypoint_errors)
+    assert {v["mission_id"] for _, _, v in rec.planner} == {"1"}  # no restart, no new number
+    assert rec.mission_start_s(1) == start
+    assert int(rec.status(1)["missions_duplicate"]) >= 5  # the copies that arrived (depth 1), all ignored
+    assert copies >= 50
+    assert_flown(rec, SHORT)
+    log = procs["planner"].output()
+    assert log.count("identical to mission 1") == 1  # logged once
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+def test_a_second_planner_is_detected_and_yields(procs: ProcessGroup, ros_node: ProbeNode) -> None:
+    """A second planner comes up while mission 1 flies; mission 2 then reaches both."""
+    start_nodes(procs)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(SHORT)
+    procs.wait_for(lambda: rec.status(1) is not None, STARTUP_TIMEOUT_S, "mission 1", spin=ros_node)
+
+    procs.start("planner2", [executable("planner"), "--ros-args", *LOCKSTEP])
+    procs.wait_for_output("planner2", r"another (publisher|node named).*: not commanding while it lasts",
+                          STARTUP_TIMEOUT_S)  # fmt: skip
+    procs.wait_for_output("planner", r"another (publisher|node named).*: keeping mission 1 flying", 30.0)
+    rec.wait_captured(procs, 1)
+    second = Mission(np.array([[2.0, 2.0, 3.0]]), np.array([0.0, 2.0, 3.0]), 0.0)
+    rec.publish(second)
+    procs.wait_for(lambda: rec.captured(2) and rec.odom[-1][0] > float(rec.status(2)["capture_time_s"]) + 0.5,
+                   150.0, "mission 2 captured", spin=ros_node)  # fmt: skip
+
+    # Each planner numbers its own missions: planner2 calls the second mission its first.
+    mine = [v for level, m, v in rec.planner if v["mission_id"] == "2" and "keeps flying" in m]
+    theirs = [v for level, m, v in rec.planner if v["phase"] != "idle" and "not commanding" in m]
+    assert mine and all(v["commanding"] == "true" for v in mine)
+    assert theirs and all(v["commanding"] == "false" for v in theirs)  # planner2 flew it silently
+    assert all(level == ERROR for level, m, _ in rec.planner if "another" in m)
+    assert_flown(rec, second, mission_id=2)
+    assert procs.stop("planner2") == 0, procs.report()
+    procs.wait_for_output("planner", r"no other publisher any more", 30.0)
+    assert procs.stop_all() == {"plant": 0, "planner": 0, "planner2": 0}, procs.report()
+
+
+@pytest.mark.parametrize("count", [2, 3])
+def test_sigints_in_quick_succession_mid_flight_stop_the_planner_cleanly(
+    procs: ProcessGroup, ros_node: ProbeNode, count: int
+) -> None:
+    """What Ctrl-C on ``timeout 90 planner`` does: SIGINT direct and forwarded, and once more."""
+    start_nodes(procs, clock=REALTIME)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(THESIS)
+    procs.wait_for(lambda: (s := rec.status(1)) is not None and int(s["cycle"]) >= 10, 60.0,
+                   what="ten MPC cycles of the mission", spin=ros_node)  # fmt: skip
+
+    planner = procs["planner"]
+    planner.interrupted = True  # the harness must not add a SIGINT of its own
+    for _ in range(count):
+        planner.signal_group(signal.SIGINT)
+        time.sleep(0.001)
+
+    assert planner.wait(timeout=EXIT_TIMEOUT_S) == 0, procs.report()
+    assert "Traceback" not in planner.output(), procs.report()
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+# ---- faults injected into the planner process
+
+INJECT = """
+import dataclasses, os, sys
+import numpy as np
+from vhmpc_ros.core import controller, runtime
+from vhmpc_ros.ros import planner_node
+
+FAULT = os.environ["VHMPC_TEST_FAULT"]
+calls = {"cycle": 0, "runtime": 0}
+real_cycle = controller.VhMpc.cycle
+real_runtime_cycle = runtime.PlannerRuntime._cycle
+
+
+class Killed(BaseException):
+    pass
+
+
+def cycle(self, t_s, x):
+    calls["cycle"] += 1
+    n = calls["cycle"]
+    if FAULT == "controller" and 10 <= n < 15:
+        raise RuntimeError("injected cycle fault")
+    report = real_cycle(self, t_s, x)
+    if FAULT == "controller" and 20 <= n < 25 and self.plan is not None:
+        self.plan = dataclasses.replace(self.plan, controls=self.plan.controls * np.nan)
+    return report
+
+
+def runtime_cycle(self, now_s):
+    calls["runtime"] += self.controller.phase.value == "flying"
+    if FAULT == "thread" and calls["runtime"] == 5:  # mid-flight
+        raise Killed()  # escapes every handler: the solver thread dies
+    return real_runtime_cycle(self, now_s)
+
+
+controller.VhMpc.cycle = cycle
+runtime.PlannerRuntime._cycle = runtime_cycle
+sys.argv[0] = "planner"
+raise SystemExit(planner_node.main())
+"""
+
+
+def _start_faulty(procs: ProcessGroup, fault: str, clock, planner_args=()) -> None:
+    procs.start("plant", [executable("plant"), "--ros-args", *clock])
+    procs.start("planner", [sys.executable, "-c", INJECT, "--ros-args", *clock, *planner_args],
+                env={"VHMPC_TEST_FAULT": fault})  # fmt: skip
+
+
+def test_a_controller_that_raises_or_plans_nan_never_reaches_the_vehicle(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    _start_faulty(procs, "controller", LOCKSTEP)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(SHORT)
+    rec.wait_captured(procs, 1)
+
+    faulty = [(m, v) for level, m, v in rec.planner if level == ERROR]
+    assert any("injected cycle fault" in m and v["command_source"] == "brake" for m, v in faulty), faulty
+    assert any("not finite" in m for m, _ in faulty), faulty
+    status = rec.status(1)
+    assert int(status["cycle_exceptions"]) == 5 and int(status["nonfinite_plans"]) >= 1
+    assert_flown(rec, SHORT)  # every setpoint finite and in the box, nothing rejected, mission flown
+    procs.wait_for_output("planner", r"raised RuntimeError\('injected cycle fault'\)[\s\S]*Traceback", 5.0)
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_a_solver_thread_that_dies_mid_flight_is_restarted(procs: ProcessGroup, ros_node: ProbeNode) -> None:
+    _start_faulty(procs, "thread", REALTIME, NO_BUDGET)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(THESIS)
+    procs.wait_for_output("planner", r"vhmpc_solver thread died; restarted", 120.0)
+    n_before = len(rec.planner)
+    procs.wait_for(
+        lambda: sum(v["source"] == "solved" for _, _, v in rec.planner[n_before:]) >= 5,
+        60.0, "five solved cycles after the restart", spin=ros_node,
+    )  # fmt: skip
+
+    restarts = [v for level, m, v in rec.planner if level == ERROR and "thread died" in m]
+    assert restarts and restarts[0]["thread_restarts"] == "1" and restarts[0]["phase"] == "flying"
+    assert rec.commands and rec.rejected["cmd_wrench"] == 0  # every setpoint finite
+    # The flight itself is not judged: in real time on a loaded machine its outcome depends on
+    # the load (the lockstep fault tests judge flights).
+    procs.wait_for_output("planner", r"vhmpc_solver thread died; restarted", 5.0)
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+@pytest.mark.parametrize("count", [1, 3])
+def test_the_sigint_handler_only_raises_a_flag(count: int) -> None:
+    """The handler a second signal can interrupt must hold no lock: it assigns one attribute."""
+    from vhmpc_ros.ros.node_common import quiet_sigint
+
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        stop = quiet_sigint()
+        handler = signal.getsignal(signal.SIGINT)
+        for _ in range(count):
+            signal.raise_signal(signal.SIGINT)
+        assert stop.is_set()
+        assert set(handler.__code__.co_names) == {"raised"}  # no call, so no lock taken
+    finally:
+        signal.signal(signal.SIGINT, previous)
