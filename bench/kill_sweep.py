@@ -205,13 +205,14 @@ class Flight:
 
         from vhmpc_ros.core.params import load_config
         from vhmpc_ros.tools import demo
+        from vhmpc_ros.tools.ros_isolation import adopt_isolated_env, isolated_env, lease_domain_id
 
         self.cfg = load_config()
         self.lockstep = lockstep
-        self.lease = demo.lease_domain()
+        self.lease = lease_domain_id()
         self.log_dir = Path(tempfile.mkdtemp(prefix="vhmpc_faults_"))
-        env = demo.child_environment(self.lease.domain_id, self.log_dir)
-        demo.adopt_environment(env)
+        env = isolated_env(self.lease.domain_id, self.log_dir)
+        adopt_isolated_env(env)
         clock = ["-p", "clock_mode:=lockstep", "-p", "use_sim_time:=true"] if lockstep else [
             "-p", "clock_mode:=realtime"]  # fmt: skip
         self.procs: dict[str, demo.NodeProcess] = {}
