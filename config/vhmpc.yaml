@@ -55,7 +55,7 @@ planner:
     latency_window: 20             # recent solves whose median is that expected solve time
     initial_latency_s: 0.05        # expected solve time before any solve was timed
     path_samples_per_phase: 10     # poses per phase in vhmpc/predicted_path
-    max_waypoints: 200             # a longer waypoint list is refused, the flying mission kept
+    max_waypoints: 500             # a longer waypoint list is refused, the flying mission kept
     workspace_radius_m: 1000.0     # a waypoint farther from the odom origin is refused
     max_mission_time_s: 3600.0     # a mission planned (or bound) to take longer is refused
     odom_topic: odom

@@ -130,7 +130,7 @@ def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
 
     reasons = [message for _, message, _ in rec.waypoint_errors]
     assert (
-        "1000 poses, more than max_waypoints = 200" in reasons[0] and "mission 1 keeps flying" in reasons[0]
+        "1000 poses, more than max_waypoints = 500" in reasons[0] and "mission 1 keeps flying" in reasons[0]
     )
     assert "outside the workspace" in reasons[1] and "mission 1 keeps flying" in reasons[1]
     assert all(level == ERROR for level, _, _ in rec.waypoint_errors)

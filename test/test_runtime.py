@@ -215,8 +215,8 @@ def test_identical_missions_are_ignored_and_numbers_increase() -> None:
     [
         (Mission(np.zeros((0, 3)), np.array([1e9, 1e9, 1e9])), "outside the workspace"),
         (Mission(np.array([[0.0, 0.0, 1.0], [0.0, 1200.0, 1.0]]), np.array([0.0, 0.0, 2.0])), "poses[1]"),
-        (Mission(np.tile([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]], (150, 1)), np.array([3.0, 3.0, 3.0])),
-         "301 poses, more than max_waypoints = 200"),
+        (Mission(np.tile([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]], (300, 1)), np.array([3.0, 3.0, 3.0])),
+         "601 poses, more than max_waypoints = 500"),
     ],
     ids=["far", "far-waypoint", "too-many"],
 )  # fmt: skip

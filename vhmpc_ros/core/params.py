@@ -311,7 +311,7 @@ class PlannerSettings:
     latency_window: int = param(20, "recent solves whose median is the expected solve latency", "", 1, 1000)
     initial_latency_s: float = param(0.05, "expected solve latency before any solve was timed", "s", 0.0, 1.0)
     path_samples_per_phase: int = param(10, "poses per phase in vhmpc/predicted_path", "", 2, 200)
-    max_waypoints: int = param(200, "most poses (waypoints + final point) in one mission", "", 1, 100000)
+    max_waypoints: int = param(500, "most poses (waypoints + final point) in one mission", "", 1, 100000)
     workspace_radius_m: float = param(
         1000.0, "every waypoint within this distance of the odom origin", "m", 1.0, 1e7
     )
