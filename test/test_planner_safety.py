@@ -106,11 +106,15 @@ def test_stale_or_invalid_odometry_stops_the_setpoints_and_says_so(
 def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     procs: ProcessGroup, ros_node: ProbeNode
 ) -> None:
-    """1000 poses, a pose at 1e9 m, then the flying mission itself at 50 Hz: mission 1 flies on."""
+    """1000 poses, a pose at 1e9 m, then the flying mission itself at 50 Hz: mission 1 flies on.
+
+    The thesis mission (9.9 s), so that it is still flying when the refusals arrive: a
+    lockstep flight may run faster than the wall clock on an idle machine.
+    """
     start_nodes(procs)
     rec = Recorder(ros_node)
     rec.wait_ready(procs)
-    rec.publish(SHORT)
+    rec.publish(THESIS)
     procs.wait_for(lambda: rec.status(1) is not None, STARTUP_TIMEOUT_S, "mission 1", spin=ros_node)
     start = rec.mission_start_s(1)
     procs.wait_for(lambda: rec.odom[-1][0] > start + 0.5, 60.0, "0.5 s of flight", spin=ros_node)
@@ -123,7 +127,7 @@ def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     copies = 0
     until = time.monotonic() + 2.0
     while time.monotonic() < until:  # the same mission at 50 Hz
-        rec.publish(SHORT)
+        rec.publish(THESIS)
         copies += 1
         ros_node.spin_once(0.02)
     rec.wait_captured(procs, 1)
@@ -138,7 +142,7 @@ def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     assert rec.mission_start_s(1) == start
     assert int(rec.status(1)["missions_duplicate"]) >= 5  # the copies that arrived (depth 1), all ignored
     assert copies >= 50
-    assert_flown(rec, SHORT)
+    assert_flown(rec, THESIS)
     log = procs["planner"].output()
     assert log.count("identical to mission 1") == 1  # logged once
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
@@ -272,14 +276,20 @@ def test_a_solver_thread_that_dies_mid_flight_is_restarted(procs: ProcessGroup, 
     rec.wait_ready(procs)
     rec.publish(THESIS)
     procs.wait_for_output("planner", r"vhmpc_solver thread died; restarted", 120.0)
-    n_before = len(rec.planner)
+
+    def restart_index() -> int | None:
+        return next((k for k, s in enumerate(rec.planner) if s[2].get("thread_restarts") == "1"), None)
+
+    # Diagnostics may arrive after the log line: wait for the status that counts the restart,
+    # then for five solved cycles after it.
+    procs.wait_for(lambda: restart_index() is not None, 30.0, "the restart status", spin=ros_node)
+    first = restart_index()
     procs.wait_for(
-        lambda: sum(v["source"] == "solved" for _, _, v in rec.planner[n_before:]) >= 5,
+        lambda: sum(v["source"] == "solved" for _, _, v in rec.planner[first:]) >= 5,
         60.0, "five solved cycles after the restart", spin=ros_node,
     )  # fmt: skip
-
-    restarts = [v for level, m, v in rec.planner if level == ERROR and "thread died" in m]
-    assert restarts and restarts[0]["thread_restarts"] == "1" and restarts[0]["phase"] == "flying"
+    level, message, values = rec.planner[first]  # the first status counting the restart reports it
+    assert level == ERROR and "vhmpc_solver thread died" in message and values["phase"] == "flying", message
     assert rec.commands and rec.rejected["cmd_wrench"] == 0  # every setpoint finite
     # The flight itself is not judged: in real time on a loaded machine its outcome depends on
     # the load (the lockstep fault tests judge flights).

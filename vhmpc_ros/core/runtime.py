@@ -1158,13 +1158,17 @@ class PlannerRuntime:
         yielding: bool,
         pending: object,
     ) -> tuple[Level, str]:
+        # Faults since the last report are always named, also beside a conflict or stale odometry.
+        faults = "; ".join(dict.fromkeys(errors))
+        also = f"; {faults}" if faults else ""
         if conflict is not None:
             what = "not commanding" if yielding else f"mission {self._mission_id} keeps flying"
-            return Level.ERROR, f"{conflict}: {what}"
+            return Level.ERROR, f"{conflict}: {what}{also}"
         if problem is not None and problem != "no odometry yet":
-            return Level.ERROR, f"{problem}: not commanding, no new plan (the autopilot's failsafe holds)"
+            held = "not commanding, no new plan (the autopilot's failsafe holds)"
+            return Level.ERROR, f"{problem}: {held}{also}"
         if errors:
-            return Level.ERROR, "; ".join(dict.fromkeys(errors))
+            return Level.ERROR, faults
         if ctrl.phase is Phase.IDLE:
             waiting = "mission pending" if pending is not None else "waiting for waypoints"
             if problem is not None:
