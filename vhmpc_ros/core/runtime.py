@@ -917,7 +917,9 @@ class PlannerRuntime:
                 with self._lock:
                     self._ready = ready if self._requested is None else None
             with self._lock:
-                ready = self._ready if problem is None else None
+                # A mission starts only once setpoints may flow (its plan starts now).
+                unsettled = self._settings.await_graph and not self._graph_settled
+                ready = self._ready if problem is None and not unsettled else None
                 self._ready = None if ready is not None else self._ready
                 held = self._held is not None and ready is None
                 if ready is not None:
