@@ -917,8 +917,10 @@ class PlannerRuntime:
                 with self._lock:
                     self._ready = ready if self._requested is None else None
             with self._lock:
-                # A mission starts only once setpoints may flow (its plan starts now).
-                unsettled = self._settings.await_graph and not self._graph_settled
+                # Realtime: a mission starts only once setpoints may flow (its plan starts now).
+                # Lockstep: simulated time waits for the answers anyway.
+                settings = self._settings
+                unsettled = settings.await_graph and not self._graph_settled and not settings.lockstep
                 ready = self._ready if problem is None and not unsettled else None
                 self._ready = None if ready is not None else self._ready
                 held = self._held is not None and ready is None
