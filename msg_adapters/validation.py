@@ -55,7 +55,8 @@ def require_finite(values: np.ndarray, what: str, labels: list[str] | None = Non
     bad = np.flatnonzero(~np.isfinite(flat))
     if bad.size:
         i = int(bad[0])
-        where = labels[i] if labels is not None else f"entry {np.unravel_index(i, np.shape(values))}"
+        index = tuple(int(k) for k in np.unravel_index(i, np.shape(values)))
+        where = labels[i] if labels is not None else f"entry {index}"
         raise AdapterError(f"{what}: non-finite value {flat[i]} at {where}")
 
 

@@ -14,6 +14,7 @@ diff, or the reason it is listed as equivalent in ``test/equivalent_mutants.txt`
 Usage::
 
     python test/mutate.py --out runs/mutate [--groups lgl,adapters] [--max-children 1]
+        [--sample runtime=0.1] [--tests failsafe="test/test_failsafe.py -k hold"]
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import json
 import os
 import random
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -46,31 +48,45 @@ class Group:
     sample: float = 1.0  # fraction of the mutants run (seeded)
 
 
+# Each group's selection is the fast tests that execute its file (a test whose fixture flies
+# a whole mission costs that flight for every mutant it judges, so those are left out; the
+# slow outcome tests still run in `make test`). `--tests GROUP="ARGS"` replaces a selection.
 GROUPS = (
     Group("lgl", ("vhmpc_ros/core/lgl.py",), ("test/test_lgl.py",)),
     Group(
         "adapters",
         ("msg_adapters/*.py",),
-        ("test/test_adapters.py", "test/test_rotations.py", "test/test_markers.py"),
+        (
+            "test/test_adapters.py",
+            "test/test_rotations.py",
+            "test/test_markers.py",
+            "test/test_mutation_adapters.py",
+        ),
         sample=0.3,
     ),
     Group(
         "failsafe",
         ("sim_plant/failsafe.py",),
-        ("test/test_failsafe.py",),
+        ("test/test_failsafe.py", "test/test_mutation_failsafe.py", "-k", "not killed_mid_mission"),
+        sample=0.3,
+    ),
+    Group(
+        "runtime",
+        ("vhmpc_ros/core/runtime.py",),
+        ("test/test_runtime.py", "test/test_mutation_runtime.py"),
+        sample=0.05,
     ),
     Group(
         "controller",
-        ("vhmpc_ros/core/controller.py", "vhmpc_ros/core/runtime.py"),
+        ("vhmpc_ros/core/controller.py",),
         (
             "test/test_closed_loop.py",
-            "test/test_runtime.py",
             "test/test_warm_start.py",
             "-k",
             "not thesis_mission and not fixed_horizon and not optimal_cost and not every_plan"
-            " and not flown_tilt",
+            " and not flown_tilt and not limited_look_ahead",
         ),
-        sample=0.25,
+        sample=0.1,
     ),
     Group(
         "ocp",
@@ -81,7 +97,7 @@ GROUPS = (
             "test/test_backends.py",
             "test/test_costates.py",
         ),
-        sample=0.2,
+        sample=0.1,
     ),
 )
 
@@ -150,6 +166,29 @@ STATUS_BY_EXIT_CODE = {
 DETECTED = ("killed", "timeout", "segfault")
 
 
+def _rerun_survivors(work: Path, root: Path, max_children: int, log: Path) -> None:
+    """Run the survivors of work's last run again with root's current test/ directory.
+
+    mutmut copies test/ into its mutants/ tree on every run and collects the statistics
+    of tests it has not seen, so new tests judge the reset mutants; the selection must
+    be the same as in the first run (a changed selection makes mutmut reset every verdict).
+    """
+    shutil.rmtree(work / "test")
+    shutil.copytree(root / "test", work / "test", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    names = []
+    for meta in (work / "mutants").rglob("*.meta"):
+        data = json.loads(meta.read_text())
+        codes = data["exit_code_by_key"]
+        again = [k for k, v in codes.items() if v is not None and _status(v) in ("survived", "no tests")]
+        for name in again:
+            codes[name] = None
+        if again:
+            meta.write_text(json.dumps(data, indent=4))
+        names += again
+    if names:
+        _mutmut(work, ["run", "--max-children", str(max_children), *sorted(names)], log)
+
+
 def _status(code: int | None) -> str:
     if code is None:
         return "not run"
@@ -157,18 +196,30 @@ def _status(code: int | None) -> str:
 
 
 def run_group(
-    group: Group, out: Path, max_children: int, report_only: bool = False, root: Path = ROOT
+    group: Group,
+    out: Path,
+    max_children: int,
+    report_only: bool = False,
+    root: Path = ROOT,
+    rerun: bool = False,
 ) -> dict:
-    """Run one group (or, with report_only, read its last run's results); return its summary."""
+    """Run one group (or, with report_only, read its last run's results); return its summary.
+
+    With rerun, only the last run's survivors are run again, against root's current tests
+    (the mutated sources, the selection and every other verdict are kept).
+    """
     work = out / "work" / group.name
     log = out / f"{group.name}.log"
     start = time.monotonic()
     load_start = os.getloadavg()[0]
-    if report_only:
+    if report_only or rerun:
         files, tests = _existing(group.files), list(group.tests)
         if not (work / "mutants").is_dir():
             return {"group": group.name, "skipped": "not run yet", "files": list(group.files)}
-    else:
+    if rerun:
+        log.unlink(missing_ok=True)
+        _rerun_survivors(work, root, max_children, log)
+    elif not report_only:
         log.unlink(missing_ok=True)
         files, tests = _prepare(group, work, root)
         if not files:
@@ -245,8 +296,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-children", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     parser.add_argument("--source", type=Path, default=ROOT, help="the checkout whose sources are mutated")
     parser.add_argument("--report-only", action="store_true", help="read the groups' last runs, run nothing")
-    parser.add_argument("--sample", action="append", default=[], metavar="GROUP=FRACTION",
-                        help="override a group's sampled fraction of mutants")  # fmt: skip
+    parser.add_argument("--rerun-survivors", action="store_true",
+                        help="run the last run's survivors again with the current tests")  # fmt: skip
+    parser.add_argument(
+        "--sample",
+        action="append",
+        default=[],
+        metavar="GROUP=FRACTION",
+        help="override a group's sampled fraction of mutants",
+    )
+    parser.add_argument("--tests", action="append", default=[], metavar='GROUP="PYTEST ARGS"',
+                        help="replace a group's test selection (files and -k, shell-quoted)")  # fmt: skip
     args = parser.parse_args(argv)
     wanted = args.groups.split(",")
     unknown = set(wanted) - {g.name for g in GROUPS}
@@ -261,12 +321,23 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--sample wants GROUP=FRACTION, got {item!r}")
         if not 0 < overrides[name] <= 1:
             parser.error(f"--sample fraction must be in (0, 1], got {item!r}")
+    selections = {}
+    for item in args.tests:
+        name, _, value = item.partition("=")
+        if name not in {g.name for g in GROUPS} or not value.strip():
+            parser.error(f'--tests wants GROUP="PYTEST ARGS" with a known group, got {item!r}')
+        selections[name] = tuple(shlex.split(value))
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
-    groups = [dataclasses.replace(g, sample=overrides.get(g.name, g.sample)) for g in GROUPS]
+    groups = [
+        dataclasses.replace(g, sample=overrides.get(g.name, g.sample), tests=selections.get(g.name, g.tests))
+        for g in GROUPS
+    ]
     for group in (g for g in groups if g.name in wanted):
         print(f"mutate: {group.name} ...", flush=True)
-        result = run_group(group, args.out, args.max_children, args.report_only, args.source.resolve())
+        result = run_group(
+            group, args.out, args.max_children, args.report_only, args.source.resolve(), args.rerun_survivors
+        )
         results.append(result)
         if "score" in result:
             print(
