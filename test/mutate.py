@@ -82,6 +82,7 @@ GROUPS = (
         (
             "test/test_closed_loop.py",
             "test/test_warm_start.py",
+            "test/test_mutation_controller.py",
             "-k",
             "not thesis_mission and not fixed_horizon and not optimal_cost and not every_plan"
             " and not flown_tilt and not limited_look_ahead",
@@ -96,6 +97,7 @@ GROUPS = (
             "test/test_warm_start.py",
             "test/test_backends.py",
             "test/test_costates.py",
+            "test/test_mutation_ocp.py",
         ),
         sample=0.1,
     ),

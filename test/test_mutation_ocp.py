@@ -1,0 +1,297 @@
+"""The NLP's pieces against hand-computed values (found by `make mutate`).
+
+test_ocp.py and the flights judge solved plans; a bound moved to the wrong column, a
+cost term scaled wrongly or a resampling off by a row can still give a plan that
+passes there. Here the bounds, the running cost, the straight-line guess, the
+decision-vector layout and the multiplier carry-over are checked entry by entry on
+small NLPs that are built but (but for one) not solved.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from vhmpc_ros.core.lgl import lgl_nodes, lgl_weights
+from vhmpc_ros.core.model import hover_input
+from vhmpc_ros.core.ocp import (
+    NORM_SMOOTHING,
+    OcpSettings,
+    SolveStatus,
+    WaypointOcp,
+    _resample_density,
+    running_cost,
+    status_from_ipopt,
+    straight_line_guess,
+)
+from vhmpc_ros.core.params import NU, NX, load_config
+from vhmpc_ros.core.trajectory import Trajectory
+
+CFG = load_config()
+VP, LIM = CFG.vehicle, CFG.limits
+TILT = LIM.tilt_max_rad
+
+
+@pytest.fixture(scope="module")
+def ocp3() -> WaypointOcp:
+    return WaypointOcp(VP, LIM, OcpSettings(n_phases=3, nodes_per_phase=4))
+
+
+@pytest.fixture(scope="module")
+def mixed() -> WaypointOcp:
+    return WaypointOcp(VP, LIM, OcpSettings(n_phases=2, nodes_per_phase=6, nodes_later_phases=3))
+
+
+def split(ocp: WaypointOcp, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    k = ocp.settings.n_phases
+    nx = NX * ocp.n_state_cols
+    return v[:k], v[k : k + nx].reshape(ocp.n_state_cols, NX), v[k + nx :].reshape(ocp.n_control_cols, NU)
+
+
+def test_the_running_cost_is_one_plus_gamma_norm_plus_the_torque_term() -> None:
+    u = np.array([[3.0, 0.0], [0.0, 0.3], [4.0, 0.0], [0.0, 0.1]])  # columns: |u| = 5 and 0.316
+    np.testing.assert_allclose(running_cost(u, 0.0), [1.0, 1.0])
+    np.testing.assert_allclose(
+        running_cost(u, 2.0), 1 + 2.0 * np.sqrt([25.0 + NORM_SMOOTHING**2, 0.1 + NORM_SMOOTHING**2])
+    )
+    np.testing.assert_allclose(running_cost(np.zeros((4, 1)), 1.0), [1.0 + NORM_SMOOTHING])
+    # torque term: w ||tau / tau_max||^2 with tau_max = (0.3, 0.3, 0.1): column 0 has tau_y = 4 / 0.3
+    with_torque = running_cost(u, 0.0, 0.5, LIM)
+    np.testing.assert_allclose(with_torque, [1 + 0.5 * (4.0 / 0.3) ** 2, 1 + 0.5 * (1.0 + 1.0)])
+    with pytest.raises(ValueError, match="the torque term needs the limits"):
+        running_cost(u, 0.0, 0.5)
+    sym = ca.SX.sym("u", 4, 2)
+    f = ca.Function("L", [sym], [running_cost(sym, 2.0, 0.5, LIM)])
+    np.testing.assert_allclose(np.asarray(f(u)).ravel(), running_cost(u, 2.0, 0.5, LIM))
+
+
+def test_ipopt_statuses_map_and_unknown_ones_fail() -> None:
+    assert status_from_ipopt("Solve_Succeeded") is SolveStatus.OPTIMAL
+    assert status_from_ipopt("Solved_To_Acceptable_Level") is SolveStatus.ACCEPTABLE
+    assert status_from_ipopt("Maximum_Iterations_Exceeded") is SolveStatus.ITERATION_LIMIT
+    assert status_from_ipopt("Maximum_CpuTime_Exceeded") is SolveStatus.TIME_LIMIT
+    assert status_from_ipopt("Maximum_WallTime_Exceeded") is SolveStatus.TIME_LIMIT
+    assert status_from_ipopt("Infeasible_Problem_Detected") is SolveStatus.INFEASIBLE
+    assert status_from_ipopt("Restoration_Failed") is SolveStatus.FAILED
+    assert [s.usable for s in SolveStatus] == [True, True, False, False, False, False]
+
+
+def test_the_straight_line_guess_is_a_smoothstep_at_bang_bang_durations() -> None:
+    x0 = np.zeros(12)
+    x0[3] = 1.0  # moving: the first sample is still exactly x0
+    final = np.zeros(12)
+    final[0:3] = [4.0, 4.0, 0.0]
+    final[8] = 0.7
+    sigma = np.array([0.0, 0.5, 1.0])
+    durations, states, controls = straight_line_guess(x0, [[4.0, 0.0, 0.0]], final, VP, [sigma, sigma])
+    np.testing.assert_allclose(durations, [2.0, 2.0])  # 2 sqrt(4 / 4)
+    np.testing.assert_array_equal(states[0][0], x0)
+    np.testing.assert_allclose(states[0][1, 0:3], [2.0, 0.0, 0.0])
+    np.testing.assert_allclose(states[0][2, 0:3], [4.0, 0.0, 0.0])
+    np.testing.assert_allclose(states[0][1, 3:6], [1.5 * 4.0 / 2.0, 0.0, 0.0])  # 6 s (1 - s) d / T
+    np.testing.assert_allclose(states[1][1, 0:3], [4.0, 2.0, 0.0])
+    np.testing.assert_allclose(states[1][2, 3:6], [0.0, 0.0, 0.0])
+    assert np.all(states[1][:, 8] == 0.7) and np.all(states[0][1:, 8] == 0.7)
+    for c in controls:
+        np.testing.assert_array_equal(c, np.tile(hover_input(VP), (3, 1)))
+    short, _, _ = straight_line_guess(x0, np.zeros((0, 3)), np.r_[0.01, np.zeros(11)], VP, [sigma])
+    np.testing.assert_allclose(short, [0.5])  # never below 0.5 s
+    long, _, _ = straight_line_guess(x0, np.zeros((0, 3)), np.r_[1e4, np.zeros(11)], VP, [sigma], 30.0)
+    np.testing.assert_allclose(long, [30.0])
+    fixed, _, _ = straight_line_guess(x0, [[4.0, 0.0, 0.0]], final, VP, [sigma, sigma], fixed_duration_s=3.0)
+    np.testing.assert_allclose(fixed, [3.0, 3.0])
+
+
+def test_settings_from_the_mpc_and_their_phase_nodes() -> None:
+    s = OcpSettings.from_mpc(CFG.mpc, 3, terminal="stop")
+    assert (s.n_phases, s.nodes_per_phase, s.terminal) == (3, CFG.mpc.nodes_per_phase, "stop")
+    assert (s.duration_min_s, s.duration_max_s) == (
+        CFG.mpc.phase_duration_min_s,
+        CFG.mpc.phase_duration_max_s,
+    )
+    assert s.torque_regularization == CFG.mpc.torque_regularization
+    assert OcpSettings.from_mpc(CFG.mpc, 2, nodes_per_phase=5).nodes_per_phase == 5
+    mixed = OcpSettings(n_phases=3, nodes_per_phase=6, nodes_later_phases=3)
+    assert mixed.phase_nodes == (6, 3, 3) and mixed.trajectory_nodes == 6
+    assert OcpSettings(n_phases=2, nodes_per_phase=3, nodes_later_phases=5).trajectory_nodes == 5
+    assert OcpSettings(n_phases=1, nodes_per_phase=4).phase_nodes == (4,)
+
+
+def test_the_layout_counts_shared_knot_states_once(ocp3: WaypointOcp, mixed: WaypointOcp) -> None:
+    assert (ocp3.n_state_cols, ocp3.n_control_cols) == (13, 15)  # 3 * 4 + 1 states, 3 * 5 controls
+    assert ocp3.n_vars == 3 + 13 * NX + 15 * NU
+    assert (mixed.n_state_cols, mixed.n_control_cols) == (10, 11)
+    assert ocp3._x_start.tolist() == [0, 4, 8, 12] and ocp3._u_start.tolist() == [0, 5, 10, 15]
+
+
+def test_the_bounds_pin_the_start_the_knots_and_the_end(ocp3: WaypointOcp) -> None:
+    x0 = np.arange(12.0) * 0.01
+    x0[6:8] = [1.3, -1.5]  # tilted past the bound (1.2 rad)
+    interior = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    final = np.arange(12.0) + 100.0
+    lbx, ubx = ocp3.bounds(x0, interior, final)
+    (t_lo, x_lo, u_lo), (t_hi, x_hi, u_hi) = split(ocp3, lbx), split(ocp3, ubx)
+    np.testing.assert_array_equal(t_lo, [0.02] * 3)
+    np.testing.assert_array_equal(t_hi, [30.0] * 3)
+    np.testing.assert_array_equal(x_lo[0], x0)
+    np.testing.assert_array_equal(x_hi[0], x0)
+    np.testing.assert_array_equal(x_lo[1, 6:8], [-1.3, -1.5])  # the node after x0 may stay as tilted
+    np.testing.assert_array_equal(x_hi[1, 6:8], [1.3, 1.5])
+    lbx_in, _ = ocp3.bounds(np.r_[np.zeros(6), 0.3, -1.5, np.zeros(4)], interior, final)
+    np.testing.assert_array_equal(split(ocp3, lbx_in)[1][1, 6:8], [-TILT, -1.5])  # per axis
+    for col in range(2, 12):
+        np.testing.assert_array_equal(x_lo[col, 6:8], [-TILT, -TILT])
+        np.testing.assert_array_equal(x_hi[col, 6:8], [TILT, TILT])
+    assert np.all(np.isinf(x_lo[2, [0, 1, 2, 3, 4, 5, 8, 9, 10, 11]]))
+    np.testing.assert_array_equal(x_lo[4, 0:3], interior[0])
+    np.testing.assert_array_equal(x_hi[8, 0:3], interior[1])
+    assert np.all(np.isinf(x_hi[4, 3:6])) and np.all(np.isinf(x_lo[8, 9:12]))  # only positions at knots
+    np.testing.assert_array_equal(x_lo[12], final)
+    np.testing.assert_array_equal(x_hi[12], final)
+    lower, upper = LIM.input_bounds()
+    np.testing.assert_array_equal(u_lo, np.tile(lower, (15, 1)))
+    np.testing.assert_array_equal(u_hi, np.tile(upper, (15, 1)))
+    lbx, ubx = ocp3.bounds(np.zeros(12), interior, final)
+    _, x_lo, _ = split(ocp3, lbx)
+    np.testing.assert_array_equal(x_lo[1, 6:8], [-TILT, -TILT])  # a level start: the bound itself
+
+
+@pytest.mark.parametrize("terminal", ["stop", "position"])
+def test_the_other_terminals_free_what_they_say(terminal: str) -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, terminal=terminal))
+    final = np.arange(12.0) + 1.0
+    lbx, ubx = ocp.bounds(np.zeros(12), np.zeros((0, 3)), final)
+    _, x_lo, _ = split(ocp, lbx)
+    _, x_hi, _ = split(ocp, ubx)
+    pinned = [i for i in range(12) if i != 8] if terminal == "stop" else [0, 1, 2]
+    free = [i for i in range(12) if i not in pinned]
+    np.testing.assert_array_equal(x_lo[-1, pinned], final[pinned])
+    np.testing.assert_array_equal(x_hi[-1, pinned], final[pinned])
+    tilt_free = [i for i in free if i not in (6, 7)]
+    assert np.all(np.isneginf(x_lo[-1, tilt_free])) and np.all(np.isposinf(x_hi[-1, tilt_free]))
+
+
+def test_a_fixed_horizon_fixes_every_duration() -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=2, nodes_per_phase=3, fixed_duration_s=2.5))
+    lbx, ubx = ocp.bounds(np.zeros(12), np.ones((1, 3)), np.zeros(12))
+    np.testing.assert_array_equal(lbx[:2], [2.5, 2.5])
+    np.testing.assert_array_equal(ubx[:2], [2.5, 2.5])
+    guess = ocp.initial_guess(np.zeros(12), np.ones((1, 3)), np.zeros(12))
+    np.testing.assert_array_equal(guess.durations_s, [2.5, 2.5])
+
+
+def polynomial_trajectory(n: int, k: int, degree: int) -> Trajectory:
+    """States and controls that are polynomials of the given degree in each phase (exact on any grid)."""
+    tau = lgl_nodes(n)
+    states = np.zeros((k, n + 1, NX))
+    controls = np.zeros((k, n + 1, NU))
+    for p in range(k):
+        s = p + 0.5 * (tau + 1.0)  # one polynomial through all phases: the knots are shared
+        for i in range(NX):
+            states[p, :, i] = 1.0 + 0.1 * i * s**degree - 0.01 * i * s
+        for i in range(NU):
+            controls[p, :, i] = 2.0 + p + 0.3 * i * tau ** max(degree - 1, 0)
+    return Trajectory(1.5, np.arange(1.0, k + 1.0), states, controls)
+
+
+def test_pack_and_unpack_are_inverse_on_the_shared_knot_layout(ocp3: WaypointOcp) -> None:
+    traj = polynomial_trajectory(4, 3, 4)
+    w = ocp3.pack(traj)
+    assert w.shape == (ocp3.n_vars,)
+    t, x, u = split(ocp3, w)
+    np.testing.assert_array_equal(t, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(x[4], traj.states[1, 0])  # the knot column is the shared state
+    np.testing.assert_array_equal(u[5], traj.controls[1, 0])  # controls are per phase: 5 columns each
+    back = ocp3.unpack(w, t0_s=7.0)
+    assert back.t0_s == 7.0
+    np.testing.assert_array_equal(back.durations_s, traj.durations_s)
+    np.testing.assert_allclose(back.states, traj.states, atol=1e-12)
+    np.testing.assert_allclose(back.controls, traj.controls, atol=1e-12)
+    with pytest.raises(ValueError, match="trajectory shape does not match the NLP"):
+        ocp3.pack(polynomial_trajectory(4, 2, 1))
+    with pytest.raises(ValueError, match="trajectory shape does not match the NLP"):
+        ocp3.pack(polynomial_trajectory(5, 3, 1))
+
+
+def test_later_phases_with_fewer_nodes_resample_polynomials_exactly(mixed: WaypointOcp) -> None:
+    traj = polynomial_trajectory(6, 2, 3)  # degree 3: exact on the later phase's 4 nodes
+    back = mixed.unpack(mixed.pack(traj), t0_s=1.5)
+    np.testing.assert_allclose(back.states, traj.states, atol=1e-10)
+    np.testing.assert_allclose(back.controls, traj.controls, atol=1e-10)
+    w = mixed.pack(traj)
+    _, x, _ = split(mixed, w)
+    np.testing.assert_array_equal(x[6], traj.states[1, 0])
+    np.testing.assert_allclose(x[9], traj.states[1, -1], atol=1e-12)
+    assert back.states[1, -1].tolist() == x[9].tolist()  # knots bit-exact after unpacking
+
+
+def test_the_initial_guess_ends_on_the_final_state_or_position() -> None:
+    final = np.zeros(12)
+    final[0:3] = [3.0, 0.0, 1.0]
+    final[3] = 0.5  # a final velocity (a "position" terminal ignores it)
+    final[8] = 0.2
+    for terminal, end_velocity in [("rest", 0.5), ("stop", 0.5), ("position", 0.0)]:
+        ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, terminal=terminal))
+        guess = ocp.initial_guess(np.zeros(12), np.zeros((0, 3)), final)
+        assert guess.t0_s == 0.0
+        np.testing.assert_array_equal(guess.states[-1, -1, 0:3], final[0:3])
+        assert guess.states[-1, -1, 3] == end_velocity
+        sigma = 0.5 * (lgl_nodes(3) + 1.0)
+        np.testing.assert_allclose(guess.states[0, :, 0], 3.0 * sigma**2 * (3 - 2 * sigma))
+
+
+def test_multipliers_carry_per_unit_weight_and_past_the_source_are_zero(ocp3: WaypointOcp) -> None:
+    rng = np.random.default_rng(5)
+    lam_g = rng.normal(size=ocp3._n_g)
+    lam_x = rng.normal(size=ocp3.n_vars)
+    same_g, same_x = ocp3.carry_multipliers(ocp3, lam_g, lam_x, first_phase=0)
+    np.testing.assert_array_equal(same_g, lam_g)
+    t, xs, us = ocp3._phase_vars(same_x)
+    t0, xs0, us0 = ocp3._phase_vars(lam_x)
+    np.testing.assert_array_equal(t, t0)
+    for a, b in zip(xs + us, xs0 + us0, strict=True):
+        np.testing.assert_array_equal(a, b)
+    shifted_g, shifted_x = ocp3.carry_multipliers(ocp3, lam_g, lam_x, first_phase=1)
+    rows = ocp3._phase_rows(lam_g)
+    out_rows = ocp3._phase_rows(shifted_g)
+    np.testing.assert_array_equal(out_rows[0], rows[1])
+    np.testing.assert_array_equal(out_rows[1], rows[2])
+    np.testing.assert_array_equal(out_rows[2], np.zeros_like(rows[2]))  # past the source's last phase
+    t, _, us = ocp3._phase_vars(shifted_x)
+    np.testing.assert_array_equal(t, [t0[1], t0[2], 0.0])
+    np.testing.assert_array_equal(us[0], us0[1])
+
+
+def test_resampled_multipliers_keep_the_ends_and_the_density() -> None:
+    n_from, n_to = 6, 3
+    density = np.stack([1.0 + lgl_nodes(n_from), np.full(n_from + 1, 2.0)], axis=1)  # linear, constant
+    values = density * lgl_weights(n_from)[:, None]
+    values[0], values[-1] = [9.0, 9.0], [-9.0, -9.0]  # knot rows are carried as they are
+    out = _resample_density(values, n_from, n_to)
+    np.testing.assert_array_equal(out[0], [9.0, 9.0])
+    np.testing.assert_array_equal(out[-1], [-9.0, -9.0])
+    assert _resample_density(values, 4, 4) is values
+    # a density that is a polynomial (linear, constant) at every node is carried exactly
+    smooth = density * lgl_weights(n_from)[:, None]
+    out = _resample_density(smooth, n_from, n_to)
+    np.testing.assert_allclose(out[1:-1, 0], (1.0 + lgl_nodes(n_to)[1:-1]) * lgl_weights(n_to)[1:-1])
+    np.testing.assert_allclose(out[1:-1, 1], 2.0 * lgl_weights(n_to)[1:-1])
+
+
+def test_one_small_solve_reports_its_outcome_and_stays_in_the_box() -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=8))
+    final = np.zeros(12)
+    final[0:3] = [1.0, 0.0, 0.0]
+    sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4, t0_s=4.0)
+    assert sol.status.usable and sol.solver_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert sol.trajectory.t0_s == 4.0 and sol.iterations > 0 and sol.constraint_violation < 1e-6
+    np.testing.assert_allclose(sol.trajectory.states[-1, -1], final, atol=1e-8)
+    lower, upper = LIM.input_bounds()
+    assert np.all(sol.trajectory.controls >= lower - 1e-8) and np.all(sol.trajectory.controls <= upper + 1e-8)
+    assert np.all(np.abs(sol.trajectory.states[0, 1:, 6:8]) <= TILT + 1e-8)
+    assert sol.cost == pytest.approx(np.sum(sol.trajectory.durations_s) * (1 + 1e-4 * 4.6), rel=0.05)
+    assert sol.primal.shape == (ocp.n_vars,) and sol.lam_x.shape == (ocp.n_vars,)
+    assert math.isfinite(sol.solve_time_s)
