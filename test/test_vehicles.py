@@ -67,6 +67,11 @@ def test_two_vehicles_fly_their_own_missions_in_one_domain(procs: ProcessGroup, 
             for rec in [*summary["waypoints"], summary["final"]]
         )
         assert summary["final_error_m"] <= rho
+        # Every cycle's status counted, to the end of the flight: the planner's own count of its
+        # solves equals the summary's (a watcher behind on a loaded machine once lost the tail).
+        assert summary["statuses_complete"] and summary["diagnostics_missed"] == 0
+        assert summary["cycles"] == summary["planner_cycles"] > 0
+        assert sum(summary["solve_status_counts"].values()) == summary["cycles"]
     # One record of the whole domain: each vehicle's topics, frames and clock apart, one /diagnostics.
     msgs = {t: [] for t in ("/uav1/odom", "/uav2/odom", "/uav1/clock", "/uav2/clock", "/diagnostics")}
     for rec in read_messages(out / "flight.mcap", set(msgs)):

@@ -274,6 +274,7 @@ class FlightLog:
 # ---- the watcher node
 
 WATCH_DEPTH = 1000  # samples a watcher subscription queues (10 s of odometry)
+DRAIN_TIMEOUT_S = 30.0  # wall time a finished flight waits for the planner's statuses still queued
 
 
 def _deeper(profile: Any) -> Any:
@@ -366,6 +367,24 @@ class Watcher:
     def mission_report(self, mission_id: int = 1) -> dict[str, str] | None:
         """Return the planner's latest status of the given mission."""
         return self.log.mission_report(mission_id)
+
+    def drain_statuses(self, t_s: float, timeout_s: float = DRAIN_TIMEOUT_S) -> bool:
+        """Spin until the planner's status of ROS time t_s [s] or later was taken; return whether it was.
+
+        A flight is judged finished on its odometry, while the planner's statuses of
+        its last seconds may still wait in this node's queue: a watcher that shares
+        a loaded machine with several planners takes them seconds late (three vehicles
+        on one core: the last 0.6 s of uav1's statuses were still queued). They come
+        from one reliable writer, in order, so once one of t_s is taken all before it were.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            report = self.mission_report()
+            if report is not None and _number(report, "time_s") >= t_s - 1e-9:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            self.spin_for(SPIN_PERIOD_S * 5)
 
     def close(self) -> None:
         """Destroy the node and its context."""
@@ -528,6 +547,8 @@ def run_demo(
                 timed_out = True
                 break
         say(flight.progress_line(watcher.odom, watcher.mission_report()))
+        if watcher.odom and not watcher.drain_statuses(watcher.odom[-1][0]):
+            say(f"the planner's statuses to the end of the flight did not arrive in {DRAIN_TIMEOUT_S:g} s")
         watcher.spin_for(0.2)  # the plant's latest diagnostics
     finally:
         for node in nodes:
@@ -594,6 +615,9 @@ def flight_result(
     judge = flight.judge
     x_end = states[-1]
     cycles_seen = [int(_number(v, "cycle")) for v in mission_diags if v.get("status", "none") != "none"]
+    # The planner publishes a status every cycle: the last one heard lies within a cycle of the end.
+    t_last = _number(last, "time_s") if last else -math.inf
+    complete = math.isfinite(t_end) and t_last >= t_end - 1.5 * cfg.mpc.cycle_period_s
     result = SimResult(
         mission=mission,
         cycle_period_s=cfg.mpc.cycle_period_s,
@@ -617,6 +641,8 @@ def flight_result(
         "odom_samples": len(odom),
         "solve_status_counts": dict(collections.Counter(r.status.value for r in reports)),
         "diagnostics_missed": _missing(cycles_seen),
+        "planner_cycles": int(_number(last, "cycle")) if last else 0,  # the planner's own count of solves
+        "statuses_complete": bool(complete),  # statuses heard to the end of the flight
         "odom_fallbacks": int(_number(last, "odom_fallbacks")) if last else 0,
         "setpoint_gap_max_ms": max((_number(v, "setpoint_gap_max_ms") for v in mission_diags), default=0.0),
         "plant_failsafe_engagements": _plant_count(log, "failsafe_engagements"),

@@ -175,6 +175,9 @@ def run_fleet(
                 say(f"timed out after {options.timeout_s:g} s of wall time")
                 timed_out = True
                 break
+        for ns, w in watchers.items():  # each planner's statuses to the end of its flight
+            if w.odom and not w.drain_statuses(w.odom[-1][0]):
+                say(f"/{ns}: the planner's statuses to the end of the flight did not arrive in time")
         for w in watchers.values():
             w.spin_for(0.1)  # the plants' latest diagnostics
     finally:
