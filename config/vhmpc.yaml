@@ -65,6 +65,7 @@ planner:
     target_topic: vhmpc/active_target
     odom_frame: odom               # REP 105 world frame; under a namespace e.g. uav1/odom
     base_frame: base_link          # REP 105 body frame; under a namespace e.g. uav1/base_link
+    autostart: true                # false: a lifecycle node, unconfigured until `configure` (docs/ros_interface.md)
 
 plant:
   ros__parameters:

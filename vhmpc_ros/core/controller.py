@@ -268,7 +268,10 @@ class VhMpc:
 
     # ---- solvers
     def _window(self) -> tuple[int, str]:
-        remaining = self.n_targets - self.active
+        return self._window_for(self.n_targets - self.active)
+
+    def _window_for(self, remaining: int) -> tuple[int, str]:
+        """Return the (phase count, terminal) window solved with this many targets left."""
         if self.mpc.horizon_mode == "fixed":
             # The conventional scheme: reach the active target at rest, x(t + T_p) = x_f.
             return 1, "rest"
@@ -348,6 +351,23 @@ class VhMpc:
         finally:
             self.active = saved
         return out
+
+    def any_windows(self) -> list[tuple[int, str]]:
+        """Return every (phase count, terminal) window a mission of any length can solve."""
+        limit = self.mpc.lookahead_phases if self.mpc.lookahead_phases > 0 else self.window_phases
+        return list(dict.fromkeys(self._window_for(remaining) for remaining in range(1, limit + 2)))
+
+    def prepare_any(self) -> int:
+        """Build, warm and cold, every NLP a mission of any length can need; return how many were new.
+
+        Missions then build nothing (``reuse_solvers``), nor does a cold restart in
+        flight (after a hold or an odometry gap), whatever window it happens in.
+        """
+        before = len(self._solvers)
+        for k, terminal in self.any_windows():
+            for warm in (True, False):
+                self.solver(k, terminal, warm=warm)
+        return len(self._solvers) - before
 
     def prepare(self) -> None:
         """Build every NLP this mission can need, so no build happens in flight.

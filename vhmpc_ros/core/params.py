@@ -325,6 +325,11 @@ class PlannerSettings:
         "odom", "world frame (REP 105): odometry and waypoints in it accepted; path, target, markers in it"
     )
     base_frame: str = param("base_link", "body frame (REP 105): odometry child accepted; cmd_wrench in it")
+    autostart: bool = param(
+        True,
+        "configure and activate at start, building NLPs per mission (false: a lifecycle node "
+        "waiting unconfigured; configure builds every NLP)",
+    )
 
 
 @dataclasses.dataclass(frozen=True)

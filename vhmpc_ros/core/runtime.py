@@ -183,6 +183,7 @@ class _Ready:
     controller: VhMpc
     mission_id: int
     build_s: float
+    nlps_built: int = 0  # NLPs the mission had to build (0 once all are prepared)
 
 
 class _Throttle:
@@ -310,6 +311,8 @@ class PlannerRuntime:
         self._held: np.ndarray | None = None  # hold(): the point hovered at, the mission kept
         self._restart_requested = False  # resume(): the next cycle plans cold from where it is
         self._cancel_requested = False  # cancel(): the next cycle drops the controller's mission
+        self._suspended = False  # suspend(): no cycle, no setpoint, no lockstep answer until wake()
+        self._door_closed: str | None = None  # close_door(): why every mission is refused
         self._tick_wall_s: float | None = None
         self._tick_gap_max_s = 0.0
         self._blind_since_s: float | None = None
@@ -325,6 +328,7 @@ class PlannerRuntime:
         self._law: CommandLaw = self._controller.command_law()
         self._mission_id = 0
         self._mission_start_s = math.nan
+        self._mission_build = (math.nan, 0)  # the flying mission's build: seconds, NLPs built
         self._announced_capture = False
         self._solve_times: collections.deque[float] = collections.deque(maxlen=settings.latency_window)
         self._first_solve_times: collections.deque[float] = collections.deque(maxlen=settings.latency_window)
@@ -557,6 +561,10 @@ class PlannerRuntime:
     def _door_problem(
         self, mission: Mission, n_poses: int, settings: RuntimeSettings, latest: Measurement | None
     ) -> str | None:
+        with self._lock:
+            closed = self._door_closed
+        if closed is not None:
+            return closed
         if n_poses > settings.max_waypoints:
             return f"{n_poses} poses, more than max_waypoints = {settings.max_waypoints}"
         targets = mission.targets()
@@ -776,6 +784,8 @@ class PlannerRuntime:
         self._watch_threads()
         wall = self._wall()
         with self._lock:
+            if self._suspended:
+                return now_s, None
             if self._tick_wall_s is not None and not self._settings.lockstep:
                 gap = wall - self._tick_wall_s
                 self._tick_gap_max_s = max(self._tick_gap_max_s, gap)
@@ -855,7 +865,7 @@ class PlannerRuntime:
         first, from the measured state (no simulated time passes during the solve).
         """
         with self._lock:
-            started = self._last_id > 0
+            started = self._last_id > 0 and not self._suspended
             pending = self._requested is not None
             waiting = self._needs_replan
         self._log_gaps()
@@ -882,7 +892,7 @@ class PlannerRuntime:
         Never raises: an exception is logged with its traceback, counted, and the
         vehicle brakes in place until a later cycle plans again.
         """
-        if self._closing or not self._cycle_token.acquire(blocking=False):
+        if self._closing or self.suspended or not self._cycle_token.acquire(blocking=False):
             return None
         try:
             return self._cycle(now_s)
@@ -1009,14 +1019,16 @@ class PlannerRuntime:
         try:
             new = VhMpc(self.cfg, request.mission)
             new.reuse_solvers(self._controller)  # the NLPs of as many phases are built already
+            built = len(new.problems)
             new.prepare()
+            built = len(new.problems) - built
         except Exception as exc:  # noqa: BLE001 - a mission the controller cannot fly is refused
             answer = self._reject(f"cannot be prepared: {exc}", request.mission_id)
             self._forget(request)
             with self._lock:
                 self._rejections.append(answer.status)
             return None
-        return _Ready(new, request.mission_id, time.perf_counter() - start)
+        return _Ready(new, request.mission_id, time.perf_counter() - start, built)
 
     def _forget(self, request: _Request) -> None:
         """After a refusal, compare re-published missions with the one flying again."""
@@ -1049,6 +1061,7 @@ class PlannerRuntime:
         self._controller = new
         self._mission_id = ready.mission_id
         self._mission_start_s = t0 + self._epoch_s
+        self._mission_build = (ready.build_s, ready.nlps_built)
         self._announced_capture = False
         with self._lock:
             self.counters["cycles"] = 1
@@ -1069,6 +1082,96 @@ class PlannerRuntime:
         if not first:
             self._count("cycles")
             self._count("deadline_misses", int(report.solve_time_s > self.cfg.mpc.cycle_period_s))
+
+    # ---- suspension and release (the managed planner's transitions)
+    @property
+    def suspended(self) -> bool:
+        """Return True while suspended (no cycle, no setpoint, no lockstep answer)."""
+        with self._lock:
+            return self._suspended
+
+    def prepare_all(self) -> tuple[int, float]:
+        """Build every NLP a mission of any length can need; return (NLPs built, seconds).
+
+        Call while no cycle runs (suspended, or before ``start``): later missions
+        then start without building (``mission_nlps_built`` 0 in the diagnostics).
+        """
+        start = time.perf_counter()
+        with self._cycle_token:
+            built = self._controller.prepare_any()
+        return built, time.perf_counter() - start
+
+    def close_door(self, reason: str | None) -> None:
+        """Refuse every mission with this reason from now on (None: accept them again)."""
+        with self._lock:
+            self._door_closed = reason
+
+    def suspend(self) -> VerbAnswer:
+        """Stop planning and commanding at once, keeping the mission (``wake`` goes on with it).
+
+        Nothing is commanded while suspended, so the vehicle's own failsafe holds it;
+        odometry and missions are still taken (a mission accepted now starts at ``wake``).
+        """
+        with self._lock:
+            if self._suspended:
+                return VerbAnswer(False, "already suspended")
+            self._suspended = True
+            mission, flying = self._mission_id, self._law.phase is Phase.FLYING
+        kept = f"mission {mission} kept" if flying and mission else "no mission flying"
+        return VerbAnswer(True, f"not commanding: {kept}")
+
+    def wake(self) -> VerbAnswer:
+        """End a suspension: brake where the vehicle is now, and replan the mission from there."""
+        with self._lock:
+            if not self._suspended:
+                return VerbAnswer(False, "not suspended")
+            self._suspended = False
+            self._tick_wall_s = None  # a suspension is no stall of the setpoint stream
+            latest, law = self._latest, self._law
+            replan = law.phase is Phase.FLYING and self._held is None
+            if replan:  # the failsafe, not this law, flew the vehicle meanwhile
+                self._restart_requested = True
+                self._needs_replan = True
+                self._law = self._brake_law()
+            elif law.phase is Phase.IDLE and latest is not None and self._held is None:
+                self._idle_hold = brake_state(latest.x)  # hold where the vehicle is now
+                self._law = self._hold_law(self._idle_hold)
+            mission = self._mission_id
+        self.request_cycle()
+        at = np.round(latest.x[0:3], 2).tolist() if latest is not None else "?"
+        if replan:
+            return VerbAnswer(True, f"commanding: mission {mission} replanned from {at} m")
+        return VerbAnswer(True, f"commanding: holding at {at} m" if latest is not None else "commanding")
+
+    def release(self, timeout_s: float = 5.0) -> VerbAnswer:
+        """Drop every mission (flying or waiting) and every built NLP; the planner holds nothing.
+
+        Call while suspended. The next mission builds its NLPs again (or ``prepare_all``).
+        """
+        with self._lock:
+            pending = [r.mission_id for r in (self._requested, self._building, self._ready) if r is not None]
+            self._requested = self._building = self._ready = None  # a build under way is dropped
+            self._last_accepted = None
+            self._held = None
+            self._cancel_requested = self._restart_requested = False
+            flying = self._mission_id if self._law.phase is not Phase.IDLE else 0
+        if not self._cycle_token.acquire(timeout=timeout_s):
+            return VerbAnswer(False, f"a cycle still ran after {timeout_s:g} s: nothing released")
+        try:
+            released = len(self._controller.problems)
+            self._controller = VhMpc(self.cfg)
+            with self._lock:
+                self._law = self._controller.command_law()
+                if self._latest is not None:
+                    self._idle_hold = brake_state(self._latest.x)
+                    self._law = self._hold_law(self._idle_hold)
+                self._needs_replan = False
+        finally:
+            self._cycle_token.release()
+        dropped = [f"mission {flying}"] if flying else []
+        dropped += [f"mission {m} (waiting)" for m in pending]
+        what = ", ".join(dropped) if dropped else "no mission"
+        return VerbAnswer(True, f"released {released} NLPs and {what}")
 
     # ---- reporting
     def _output(
@@ -1120,6 +1223,9 @@ class PlannerRuntime:
             "odom_age_ms": self.link_delay_s() * 1e3,  # median on arrival: the link's one-way delay
             "setpoint_lead_ms": self.lead_s() * 1e3,
             "mission_start_s": seconds_text(self._mission_start_s),
+            "mission_build_s": self._mission_build[0],  # what the flying mission's NLPs took to build
+            "mission_nlps_built": self._mission_build[1],  # 0: all were built before (e.g. configure)
+            "nlps": len(ctrl.problems),
             "capture_time_s": seconds_text(self._epoch_s + ctrl.capture_time_s if ctrl.done else math.nan),
             "missions_rejected": counters.get("missions_rejected", 0),
             "missions_duplicate": counters.get("missions_duplicate", 0),

@@ -29,6 +29,11 @@ reproducible.
 With no usable odometry (none yet, stale, invalid) the planner publishes no
 setpoint, so the vehicle's autopilot failsafe takes over; docs/runtime.md lists
 what every fault does.
+
+The node is a lifecycle node (:mod:`vhmpc_ros.ros.lifecycle`): with ``autostart``
+(the default) it configures and activates itself at start; with
+``autostart:=false`` it waits unconfigured for ``configure`` and ``activate``.
+The ``cmd_wrench`` publisher exists only while it is active.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from geometry_msgs.msg import PointStamped, PoseArray, WrenchStamped
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -63,6 +68,7 @@ from vhmpc_ros.core.controller import Phase
 from vhmpc_ros.core.params import Config, load_config
 from vhmpc_ros.core.runtime import CycleOutput, PlannerRuntime, RuntimeSettings, Status, Verdict
 from vhmpc_ros.ros import qos
+from vhmpc_ros.ros.lifecycle import PlannerLifecycle, start_automatically
 from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_name
 from vhmpc_ros.ros.node_common import ClockMode, declare_settings, publish_if_up, run_node
 
@@ -79,7 +85,7 @@ QUATERNION_NORM_TOLERANCE = 1e-3  # a final orientation further from unit norm i
 RUNTIME_PARAMETERS = ("odom_timeout_s", "latency_compensation")  # settable while running
 
 
-class PlannerNode(Node):
+class PlannerNode(LifecycleNode):
     """Guidance node: odometry and waypoints in, thrust and torque setpoints out."""
 
     def __init__(self) -> None:
@@ -109,8 +115,10 @@ class PlannerNode(Node):
             log=self.get_logger(),
             epoch_s=self._epoch_s,
         )
+        self.lifecycle = PlannerLifecycle(self, prepare_all=not section.autostart)
+        self.add_managed_entity(self.lifecycle)
 
-        self.cmd_pub = self.create_publisher(WrenchStamped, section.cmd_topic, qos.CMD_WRENCH)
+        self.cmd_pub: Any = None  # created by activate, destroyed by deactivate (open_command_stream)
         self.path_pub = self.create_publisher(Path, section.path_topic, qos.PREDICTED_PATH)
         self.target_pub = self.create_publisher(PointStamped, section.target_topic, qos.PREDICTED_PATH)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, qos.DIAGNOSTICS)
@@ -140,6 +148,10 @@ class PlannerNode(Node):
             f"dt={mpc.cycle_period_s:g} s, rho={mpc.waypoint_tolerance_m:g} m, gamma={mpc.gamma:g}; "
             f"waiting for waypoints on '{section.waypoints_topic}'"
         )
+        if section.autostart:
+            start_automatically(self)
+        else:
+            self.get_logger().info("autostart false: unconfigured, waiting for configure and activate")
 
     # ---- time and parameters
     def _now_s(self) -> float:
@@ -198,8 +210,8 @@ class PlannerNode(Node):
 
     def _check_conflict(self) -> None:
         """Look for another publisher on the command topic or another node of this name."""
-        topic = self.cmd_pub.topic_name
-        others = self.count_publishers(topic) - 1
+        topic = self.resolve_topic_name(self.section.cmd_topic)
+        others = self.count_publishers(topic) - (self.cmd_pub is not None)
         name, namespace = self.get_name(), self.get_namespace()
         twins = sum(1 for n, ns in self.get_node_names_and_namespaces() if (n, ns) == (name, namespace)) - 1
         reason = None
@@ -224,7 +236,33 @@ class PlannerNode(Node):
         except AdapterError as exc:
             self.get_logger().error(f"setpoint not published: {exc}", throttle_duration_sec=1.0)
             return
-        self._publish(self.cmd_pub, msg)
+        if self.cmd_pub is not None:
+            self._publish(self.cmd_pub, msg)
+
+    # ---- lifecycle (vhmpc_ros.ros.lifecycle calls these)
+    def open_command_stream(self) -> None:
+        """Create the cmd_wrench publisher (activate)."""
+        if self.cmd_pub is None:
+            self.cmd_pub = self.create_publisher(WrenchStamped, self.section.cmd_topic, qos.CMD_WRENCH)
+
+    def close_command_stream(self) -> None:
+        """Destroy the cmd_wrench publisher (deactivate, shutdown): no commander left on the graph."""
+        if self.cmd_pub is not None:
+            self.destroy_publisher(self.cmd_pub)
+            self.cmd_pub = None
+
+    def publish_status(self, name: str, status: Status) -> None:
+        """Publish one status on /diagnostics now."""
+        self._publish_status(name, status)
+
+    def exit_soon(self, delay_s: float) -> None:
+        """Shut the node's context down after delay_s (wall time): the process then exits with 0."""
+
+        def stop() -> None:
+            timer.cancel()
+            self.context.try_shutdown()
+
+        timer = self.create_timer(delay_s, stop, clock=self._wall)
 
     def _publish_output(self, output: CycleOutput) -> None:
         """Publish one cycle's predicted path, active target and diagnostics."""
