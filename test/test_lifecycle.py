@@ -7,10 +7,13 @@ planner run in lockstep, so the flights do not depend on the machine's load.
 
 from __future__ import annotations
 
+import subprocess
+
 import numpy as np
 import pytest
 
 from nodes_support import THESIS, Recorder, assert_flown, start_nodes
+from ros_harness import BOOTSTRAP_GUARD, executable
 from sim_plant.failsafe import FailsafeGains, tilt_rad
 from test_runtime import CFG, DET, SHORT, flight, lockstep_runtime
 from vhmpc_ros.core.controller import VhMpc
@@ -103,6 +106,28 @@ def test_release_drops_the_mission_and_every_nlp_and_the_closed_door_says_why(
     assert f.last().values["mission_nlps_built"] > 0  # built again after the release
 
 
+@pytest.mark.parametrize(
+    "argv, reason",
+    [
+        (["set", "/planner"], "set takes a transition"),
+        (["get", "/planner", "configure"], "set takes a transition (get takes none)"),
+        (["set", "/planner", "launch"], "invalid choice: 'launch'"),
+    ],
+)
+def test_the_lifecycle_command_refuses_bad_arguments_with_the_reason(argv, reason, capsys) -> None:
+    from vhmpc_ros.tools.commands import lifecycle
+
+    assert lifecycle.main(argv) == 2
+    assert reason in capsys.readouterr().err
+
+
+def test_the_lifecycle_command_says_when_no_node_answers(capsys) -> None:
+    from vhmpc_ros.tools.commands import lifecycle
+
+    assert lifecycle.main(["get", "/nobody_here", "--timeout-s", "0.5"]) == 2
+    assert "no service /nobody_here/get_state within 0.5 s" in capsys.readouterr().err
+
+
 # ---- over DDS
 
 
@@ -185,7 +210,13 @@ def test_managed_planner_configure_activate_deactivate_cleanup_shutdown_over_dds
     procs.wait_for(lambda: statuses.waypoints, 30.0, what="the refusal", spin=ros_node)
     assert "unconfigured: configure it first" in statuses.waypoints[-1]
 
-    assert life.set("configure") and life.state() == "inactive"
+    # Configure with the package's own stand-in for `ros2 lifecycle set` (no ros2cli wheels exist).
+    env = {k: v for k, v in procs.env.items() if k != BOOTSTRAP_GUARD}
+    argv = [executable("vhmpc"), "lifecycle", "set", "/planner", "configure"]
+    cli = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=2 * SERVICE_TIMEOUT_S)
+    assert cli.returncode == 0, (cli.stdout, cli.stderr, procs.report())
+    assert cli.stdout.splitlines() == ["Transitioning successful", "inactive [2]"]
+    assert life.state() == "inactive"
     procs.wait_for(lambda: statuses.lifecycle, 30.0, what="the lifecycle status", spin=ros_node)
     message, values = statuses.lifecycle[-1]
     nlps, prepare_s = int(values["nlps_prepared"]), float(values["prepare_s"])

@@ -1,4 +1,7 @@
-"""The ``vhmpc`` command line: plan, sim, demo, bench, bounds, experiments, montecarlo, record, plot."""
+"""The ``vhmpc`` command line: plan, sim, demo, bench, bounds, experiments, montecarlo, record, plot, ...
+
+Each sub-command lives in ``vhmpc_ros.tools.commands.<name>`` (``COMMANDS`` lists them).
+"""
 
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ COMMANDS = {
     "montecarlo": "a seeded campaign of closed-loop flights: random missions, mismatch, disturbances",
     "record": "record every topic of a ROS flight to an MCAP file",
     "plot": "the flight figures of an MCAP record",
+    "lifecycle": "get or set a managed node's lifecycle state (ros2 lifecycle without ros2cli)",
 }
 
 
