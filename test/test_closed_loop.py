@@ -113,8 +113,9 @@ def test_thesis_mission_succeeds_under_admissible_random_disturbance(disturbed_f
     assert verdict.success, verdict
     # Measured closest approaches 1.5 / 7.4 / 13.2 / 2.0 cm.
     assert max(verdict.closest_m) < 0.3, verdict.closest_m
-    # Measured 11.415 s, 1.5 s longer than without the disturbance.
-    assert 10.5 < s["flight_time_s"] < 12.5
+    # Measured 10.015 s, 0.12 s longer than without the disturbance (11.415 s before a plan
+    # leaving the tilt box between its nodes was re-solved with a tighter node bound); 3 %.
+    assert 9.7 < s["flight_time_s"] < 10.35
     assert 0.5 * ADMISSIBLE_W < s["max_disturbance_norm"] <= ADMISSIBLE_W * (1 + 1e-12)
     assert audit.checked >= 100  # measured 115
     assert_commands_within_bounds(result.commands, CFG.limits)
@@ -123,8 +124,8 @@ def test_thesis_mission_succeeds_under_admissible_random_disturbance(disturbed_f
 @pytest.mark.xfail(
     strict=True,
     reason="measured: the admissible disturbance (W = 1 on all 12 components, seed 1) rolls the "
-    "vehicle to 2.26 rad (129 deg) at t = 7.6 s and keeps it past the 1.2 rad bound for 1.6 s; "
-    "the mission still completes",
+    "vehicle to 1.306 rad at t = 7.3 s (2.26 rad before plans leaving the tilt box between nodes "
+    "were re-solved) and keeps it past 1.25 rad for 0.51 s; the mission completes",
 )
 def test_the_flown_tilt_stays_near_its_bound_under_the_admissible_disturbance(disturbed_flight):
     result, _, _ = disturbed_flight

@@ -12,8 +12,7 @@ import pytest
 from geometry_msgs.msg import Pose, PoseArray
 
 from nodes_support import (
-    CFG,
-    FLOWN_TILT_MARGIN_RAD,
+    RHO_M,
     SHORT,
     THESIS,
     Recorder,
@@ -21,7 +20,6 @@ from nodes_support import (
     judge_flight,
     start_nodes,
 )
-from oracle import max_tilt_rad
 from ros_harness import ProbeNode, ProcessGroup
 from vhmpc_ros.core.params import Mission
 
@@ -96,16 +94,20 @@ def test_a_mission_replaced_mid_flight_is_replanned_from_the_current_state(
     assert np.linalg.norm(first_plan.positions_m[0] - measured[0:3]) < 1e-3  # from the measured state
     assert np.linalg.norm(measured[0:3]) > 2.0  # ... which was mid-flight, not the start
     assert np.linalg.norm(measured[3:6]) > 1.0  # ... and moving
-    assert_flown(rec, second, mission_id=2, tilt_margin_rad=None)
+    # The replanned flight stays upright (before the node tilt bound was tightened on plans that
+    # leave the box between nodes: pitch -1.47 rad, then rolled through +-pi), within the tilt
+    # bound plus the nominal flight's margin (measured 1.233 rad).
+    assert_flown(rec, second, mission_id=2)
     t_first, x_first = rec.samples_since(rec.mission_start_s(1))
     assert judge_flight(t_first, x_first, first).capture_time_s is None  # the first was never finished
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
     _, flown = rec.samples_since(start)
-    tilt = max_tilt_rad(flown)
-    if tilt > CFG.limits.tilt_max_rad + FLOWN_TILT_MARGIN_RAD:
-        # Measured: pitch to -1.47 rad and roll through +-pi about 0.3 s after the
-        # replacement (from 7 m/s); flown in process from the same state, 1.22 rad at most.
-        pytest.xfail(f"known: the replanned flight tilts to {tilt:.2f} rad (bound {CFG.limits.tilt_max_rad})")
+    speed_mps = np.linalg.norm(flown[:, 3:6], axis=1)
+    # Measured: 8.39 m/s at the replacement, 9.38 at most after it (the plan turns it round).
+    assert np.max(speed_mps) < speed_mps[0] + 2.0, (speed_mps[0], np.max(speed_mps))
+    # Never below the new final point's altitude by more than rho (measured 1 mm below 1 m).
+    assert np.min(flown[:, 2]) > second.final_position_m[2] - RHO_M, np.min(flown[:, 2])
+    assert np.max(np.abs(flown[:, 9:12])) < 12.0  # body rates [rad/s]; measured 8.2 (14-20 when it rolled)
 
 
 def test_an_invalid_waypoint_list_is_rejected_and_the_mission_continues(

@@ -15,7 +15,14 @@ import numpy as np
 import pytest
 
 from sim_plant.plant import Plant
-from vhmpc_ros.core.controller import CommandSource, Phase, VhMpc
+from vhmpc_ros.core.controller import (
+    TILT_EXCESS_TOL_RAD,
+    TILT_JUDGED_CYCLES,
+    CommandSource,
+    Phase,
+    VhMpc,
+    plan_tilt_excess_rad,
+)
 from vhmpc_ros.core.delay import predict_state
 from vhmpc_ros.core.params import Mission, load_config
 from vhmpc_ros.core.runtime import (
@@ -589,3 +596,60 @@ def test_nothing_is_commanded_before_the_graph_was_watched() -> None:
     assert rt.setpoint(0.01) is None
     rt.set_conflict(None, settled=True)
     assert rt.setpoint(0.02) == pytest.approx([HOVER_N, 0, 0, 0])
+
+
+# ---- a mission replaced mid-manoeuvre
+AWAY = Mission(np.array([[6.0, 0.0, 4.0]]), np.array([6.0, 6.0, 4.0]), 0.0)
+BACK = Mission(np.array([[0.0, 3.0, 3.0]]), np.array([-1.0, 3.0, 1.0]), 0.0)
+# The state in which the planner over DDS received BACK (test_nodes_flight): 8.4 m/s, pitched
+# 0.79 rad and pitching at -3.5 rad/s. From it, the plan of BACK pitched to 1.38 rad between its
+# nodes 0.3 s ahead; flown, it reached 1.47 rad and rolled over (3.29 rad here, in process;
+# the outcome without the fix is sensitive to the last digits of this state).
+REPLACED_AT = np.array([1.29126315, -0.75142121, 1.44845494, 6.35197487, -3.57352971, 4.14919733,
+                        -0.4572174, 0.7915115, -0.86351212,
+                        -3.28937026, -3.49073802, -2.30833946])  # fmt: skip
+
+
+def _assert_upright_to_capture(f: Flight, mission: Mission, from_step: int, speed0_mps: float) -> None:
+    rt = f.rt
+    assert rt.controller.done and rt.controller.mission is mission
+    flown = np.array(f.states[from_step:])
+    tilt, speed = float(np.max(np.abs(flown[:, 6:8]))), float(np.max(np.linalg.norm(flown[:, 3:6], axis=1)))
+    assert tilt <= CFG.limits.tilt_max_rad + 0.05, tilt  # the nominal flights' margin
+    assert speed < speed0_mps + 2.0, (speed0_mps, speed)
+    low = float(np.min(flown[:, 2]))
+    assert low > mission.final_position_m[2] - CFG.mpc.waypoint_tolerance_m, low
+    rates = float(np.max(np.abs(flown[:, 9:12])))
+    assert rates < 12.0, rates  # body rates [rad/s]
+
+
+def test_a_mission_replaced_mid_manoeuvre_is_flown_upright() -> None:
+    rt, log = lockstep_runtime()
+    f = flight(rt)
+    rt.on_odometry(0.0, f.plant.state)
+    rt.submit_mission(AWAY)
+    f.fly_until(lambda: np.linalg.norm(f.plant.state[0:3]) > 2.0, 10.0)
+    switch, speed0 = len(f.states), float(np.linalg.norm(f.plant.state[3:6]))
+    assert speed0 > 5.0  # mid-manoeuvre
+
+    assert rt.submit_mission(BACK).mission_id == 2
+    f.fly_until(lambda: rt.controller.done, 10.0)
+
+    # Before the node tilt bound was tightened on such plans: 1.41 rad.
+    _assert_upright_to_capture(f, BACK, switch, speed0)
+    assert log.count("info", "mission 2 complete") == 1
+
+
+def test_a_mission_received_in_a_fast_pitching_state_is_flown_upright() -> None:
+    rt, _ = lockstep_runtime()
+    f = flight(rt)
+    f.plant.reset(REPLACED_AT, 0.0)
+    rt.on_odometry(0.0, REPLACED_AT)
+    rt.submit_mission(BACK)
+    f.fly_until(lambda: rt.controller.done, 10.0)
+
+    _assert_upright_to_capture(f, BACK, 0, float(np.linalg.norm(REPLACED_AT[3:6])))
+    assert rt.controller.tilt_resolves >= 1  # the first plan left the box between its nodes
+    first = next(o.plan for o in f.outputs if o.plan is not None)
+    judged_s = TILT_JUDGED_CYCLES * CFG.mpc.cycle_period_s
+    assert plan_tilt_excess_rad(first, REPLACED_AT, CFG.limits.tilt_max_rad, judged_s) <= TILT_EXCESS_TOL_RAD

@@ -50,8 +50,9 @@ class OcpProblem(Protocol):
         guess: Trajectory | None = None,
         multipliers: tuple[np.ndarray, np.ndarray] | None = None,
         t0_s: float = 0.0,
+        tilt_max_rad: float | None = None,
     ) -> OcpSolution:
-        """Solve from x0 through the targets; never raise on a solver failure."""
+        """Solve from x0 through the targets (tilt bound at the nodes: the limit's, or tilt_max_rad)."""
 
     def initial_guess(
         self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
@@ -70,6 +71,9 @@ class SolverBackend(abc.ABC):
     name: str = ""
     # False: the problems ignore guesses and multipliers, so the controller builds none.
     uses_warm_start: bool = True
+    # True: the problems' solve takes ``tilt_max_rad`` (the controller tightens the node bound
+    # when a plan leaves the tilt box between its nodes).
+    takes_tilt_bound: bool = False
 
     @abc.abstractmethod
     def build(self, cfg: Config, settings: OcpSettings) -> OcpProblem:
@@ -80,6 +84,7 @@ class IpoptBackend(SolverBackend):
     """The LGL multi-phase NLP (``WaypointOcp``) in CasADi SX, solved by IPOPT with MUMPS."""
 
     name = "ipopt"
+    takes_tilt_bound = True
 
     def build(self, cfg: Config, settings: OcpSettings) -> WaypointOcp:
         """Return the WaypointOcp of these settings with the tuned MUMPS options first."""
@@ -91,6 +96,7 @@ class FatropBackend(SolverBackend):
     """The same NLP in FATROP's stage-wise layout (``backends_fatrop.FatropOcp``)."""
 
     name = "fatrop"
+    takes_tilt_bound = True
 
     def build(self, cfg: Config, settings: OcpSettings) -> WaypointOcp:
         """Return the FatropOcp of these settings."""

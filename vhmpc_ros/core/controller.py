@@ -37,6 +37,19 @@ from vhmpc_ros.core.trajectory import Trajectory
 WINDOW_PHASES = 6
 WINDOW_TERMINAL = "position"
 
+# The tilt bound holds at the LGL nodes only. A plan whose polynomial leaves it by more
+# than this between the nodes, within the time it may be flown (mpc.plan_max_age_s), is
+# re-solved with the node bound tightened by the excess, at most TILT_RESOLVES times a
+# cycle. Measured (docs/faults.md): a mission replaced at 7 m/s mid-manoeuvre planned a
+# pitch of 1.38 rad 0.3 s ahead between nodes at the 1.2 rad bound; re-gridded, that plan
+# was no warm start (five re-solves failed), the vehicle flew it to 1.47 rad, and the
+# tracking feedback near the Euler singularity rolled it over. The thesis mission's plans
+# leave the box by at most 0.046 rad within 0.3 s.
+TILT_EXCESS_TOL_RAD = 0.05
+TILT_RESOLVES = 2
+TILT_JUDGED_CYCLES = 3  # the part of a plan judged: this many cycle periods from its start
+TILT_NODE_BOUND_MIN = 0.5  # the node bound is never tightened below this fraction of the limit
+
 # What a solve takes beyond IPOPT's own wall-time limit: the iteration running when
 # the limit passes, building the guess and unpacking the plan (docs/performance.md).
 BUDGET_MARGIN_S = 0.004
@@ -220,6 +233,7 @@ class VhMpc:
         self._hover_cycles = 0  # cycles in a row with no plan to fly
         self.fallbacks = 0
         self.solver_failures = 0
+        self.tilt_resolves = 0  # re-solves with a tighter node tilt bound (TILT_EXCESS_TOL_RAD)
         self.capture_time_s: float | None = None
         if mission is not None:
             self.set_mission(mission)
@@ -479,6 +493,7 @@ class VhMpc:
         guess = self._guess(t_s, ocp, x) if warm and self.backend.uses_warm_start else None
         mult = self._warm_multipliers(ocp) if guess is not None else None
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
+        sol = self._within_tilt(t_s, x, ocp, interior, final, sol)
         elapsed = time.perf_counter() - start
         # With no plan left to fly, a rougher iterate beats a hover and a cold restart.
         usable = self._usable(sol) or (not self._plan_young(t_s) and self._rescuable(sol))
@@ -517,6 +532,38 @@ class VhMpc:
             False,
             cold=not warm,
         )
+
+    def _within_tilt(
+        self,
+        t_s: float,
+        x: np.ndarray,
+        ocp: OcpProblem,
+        interior: np.ndarray,
+        final: np.ndarray,
+        sol: OcpSolution,
+    ) -> OcpSolution:
+        """Return sol, or a re-solve with a tighter node tilt bound if sol leaves the box between nodes."""
+        if not self.backend.takes_tilt_bound or not self._usable(sol):
+            return sol
+        limits, horizon_s = self.cfg.limits, TILT_JUDGED_CYCLES * self.mpc.cycle_period_s
+        excess = plan_tilt_excess_rad(sol.trajectory, x, limits.tilt_max_rad, horizon_s)
+        bound = limits.tilt_max_rad
+        for _ in range(TILT_RESOLVES):
+            if excess <= TILT_EXCESS_TOL_RAD:
+                break
+            bound = max(bound - excess, TILT_NODE_BOUND_MIN * limits.tilt_max_rad)
+            self.tilt_resolves += 1
+            retry = ocp.solve(
+                x, interior, final, self.mpc.gamma, guess=sol.trajectory,
+                multipliers=(sol.lam_g, sol.lam_x), t0_s=t_s, tilt_max_rad=bound,
+            )  # fmt: skip
+            if not self._usable(retry):
+                break
+            retry_excess = plan_tilt_excess_rad(retry.trajectory, x, limits.tilt_max_rad, horizon_s)
+            if retry_excess >= excess:
+                break
+            sol, excess = retry, retry_excess
+        return sol
 
     def _usable(self, sol: OcpSolution) -> bool:
         """Return True when a solution may become the plan.
@@ -693,6 +740,29 @@ class CommandLaw:
                 return self.feedback.command(u_ff, self.plan.state_at(t_s), x)
             return self.limits.clip_input(u_ff)
         return self.hover_feedback.command(self.hover_u, self.reference(x), x)
+
+
+def plan_tilt_excess_rad(
+    plan: Trajectory, x0: np.ndarray, tilt_max_rad: float, horizon_s: float, step_s: float = 0.01
+) -> float:
+    """Return how far a plan's |phi|, |theta| leave the tilt box within horizon_s of its start [rad].
+
+    Parameters
+    ----------
+    plan : the plan, evaluated between its nodes every ``step_s`` [s] and at the horizon's end.
+    x0 : (12,) the state it starts from; a start tilted past the bound widens the box to it.
+    tilt_max_rad : the tilt bound [rad].
+    horizon_s : how much of the plan is judged [s].
+
+    Returns
+    -------
+    float
+        max |phi|, |theta| over the judged part minus the box (<= 0: inside).
+    """
+    t_end = plan.t0_s + min(horizon_s, plan.end_time_s - plan.t0_s)
+    times = np.append(np.arange(plan.t0_s, t_end, step_s), t_end)
+    tilt = max(float(np.max(np.abs(plan.state_at(float(t))[6:8]))) for t in times)
+    return tilt - max(tilt_max_rad, float(np.max(np.abs(x0[6:8]))))
 
 
 def brake_state(x: np.ndarray) -> np.ndarray:

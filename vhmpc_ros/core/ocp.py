@@ -329,10 +329,18 @@ class WaypointOcp:
 
     # ---- bounds
     def bounds(
-        self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
+        self,
+        x0: np.ndarray,
+        interior_targets: np.ndarray,
+        final_state: np.ndarray,
+        tilt_max_rad: float | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Return (lbx, ubx) pinning x0, the knot positions and the final state."""
+        """Return (lbx, ubx) pinning x0, the knot positions and the final state.
+
+        ``tilt_max_rad``: the bound on |phi|, |theta| at the nodes (None: the limit's).
+        """
         s, lim = self.settings, self.limits
+        tilt_max = lim.tilt_max_rad if tilt_max_rad is None else float(tilt_max_rad)
         k_ph = s.n_phases
         inf = np.inf
         if s.fixed_duration_s is not None:
@@ -341,12 +349,12 @@ class WaypointOcp:
             t_lo, t_hi = np.full(k_ph, s.duration_min_s), np.full(k_ph, s.duration_max_s)
         x_lo = np.full((NX, self.n_state_cols), -inf)
         x_hi = np.full((NX, self.n_state_cols), inf)
-        x_lo[6:8, :], x_hi[6:8, :] = -lim.tilt_max_rad, lim.tilt_max_rad
+        x_lo[6:8, :], x_hi[6:8, :] = -tilt_max, tilt_max
         # The bound holds at the nodes only, so a measured state may be tilted past it.
         # The node after x0 (a few percent into the phase) may stay as tilted as x0 is:
         # forcing it back within the bound made such re-solves slow or infeasible.
         if self.n_state_cols > 2:
-            tilt0 = np.maximum(np.abs(np.asarray(x0[6:8], float)), lim.tilt_max_rad)
+            tilt0 = np.maximum(np.abs(np.asarray(x0[6:8], float)), tilt_max)
             x_lo[6:8, 1], x_hi[6:8, 1] = -tilt0, tilt0
         x_lo[:, 0] = x_hi[:, 0] = x0
         for k in range(1, k_ph):
@@ -435,6 +443,7 @@ class WaypointOcp:
         guess: Trajectory | None = None,
         multipliers: tuple[np.ndarray, np.ndarray] | None = None,
         t0_s: float = 0.0,
+        tilt_max_rad: float | None = None,
     ) -> OcpSolution:
         """Solve from x0 through the targets; never raises on a solver failure.
 
@@ -448,9 +457,11 @@ class WaypointOcp:
         guess : a trajectory with this NLP's shape to start from (warm start).
         multipliers : (lam_g, lam_x) from a previous solve of the same shape.
         t0_s : absolute time stamp given to the returned trajectory.
+        tilt_max_rad : bound on |phi|, |theta| at the nodes [rad] (None: the limit's);
+            a tighter one keeps the polynomial between the nodes inside the limit.
         """
         interior_targets = np.asarray(interior_targets, float).reshape(-1, 3)
-        lbx, ubx = self.bounds(x0, interior_targets, final_state)
+        lbx, ubx = self.bounds(x0, interior_targets, final_state, tilt_max_rad)
         if guess is None:
             guess = self.initial_guess(x0, interior_targets, final_state)
         w0 = np.clip(self.pack(guess), lbx, ubx)
