@@ -113,3 +113,14 @@ def test_smoothing_keeps_the_ends_and_a_linear_costate() -> None:
     np.testing.assert_allclose(out[[0, -1]], values[[0, -1]])
     np.testing.assert_allclose(out[:, 0], values[:, 0])  # linear: unchanged
     np.testing.assert_allclose(out[1:-1, 1], values[1:-1, 1] + 0.5)  # quadratic: + h^2/2
+
+
+def test_bang_arcs_split_at_the_switching_nodes_and_give_the_level_of_each() -> None:
+    thrust = np.array([10.0, 10.0, 4.0, 0.0, 0.0, 0.0, 7.0, 9.9999])
+    ham = np.array([0.05, 0.04, 0.0, -0.06, -0.05, -0.04, 0.01, 0.02])
+    arcs = cst.bang_arcs(thrust, 0.0, 10.0, ham)
+    assert [(a.first, a.last, a.at_upper) for a in arcs] == [(0, 1, True), (3, 5, False), (7, 7, True)]
+    assert arcs[0].mean == pytest.approx(0.045) and arcs[0].max_deviation == pytest.approx(0.005)
+    assert arcs[1].mean == pytest.approx(-0.05) and arcs[1].max_deviation == pytest.approx(0.01)
+    assert arcs[2].max_deviation == 0.0
+    assert cst.bang_arcs(np.full(5, 5.0), 0.0, 10.0, np.zeros(5)) == []  # never at a bound: no arc

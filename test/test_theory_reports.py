@@ -6,9 +6,11 @@ Two checks keep them from going stale:
   block of docs/theory.md appears verbatim in that committed report (the default-settings
   reports take minutes, so they are quoted, not re-run here);
 - the reduced-settings reports (``*_reduced.md``, written by the commands stated at their
-  top) are re-run and must match the committed ones: the same text, every number within
-  ``REL_TOL`` (printed to 4 significant digits; the solves are deterministic, IPOPT
-  without a wall-time budget, seeded samples). Only the wall-time line is skipped.
+  top) and the offline plan's Hamiltonian report (``plan_hamiltonian.md``, ten seconds at
+  its default settings) are re-run and must match the committed ones: the same text, every
+  number within ``REL_TOL`` (printed to 3-4 significant digits; the solves are
+  deterministic, IPOPT without a wall-time budget, seeded samples). Only the wall-time
+  line is skipped.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import pytest
 
 from vhmpc_ros.tools.commands import bounds as bounds_cmd
 from vhmpc_ros.tools.commands import experiments as experiments_cmd
+from vhmpc_ros.tools.commands import plan as plan_cmd
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "theory.md"
@@ -70,13 +73,19 @@ def test_docs_quote_the_committed_reports_verbatim() -> None:
 
 
 @pytest.mark.parametrize(
-    ("name", "main"),
-    [("bounds_reduced.md", bounds_cmd.main), ("experiments_reduced.md", experiments_cmd.main)],
+    ("name", "main", "extra"),
+    [
+        ("bounds_reduced.md", bounds_cmd.main, []),
+        ("experiments_reduced.md", experiments_cmd.main, []),
+        ("plan_hamiltonian.md", plan_cmd.main, ["--no-figures"]),
+    ],
 )
-def test_reduced_report_matches_a_fresh_run(name: str, main: object, tmp_path: Path) -> None:
+def test_reduced_report_matches_a_fresh_run(
+    name: str, main: object, extra: list[str], tmp_path: Path
+) -> None:
     committed = (REPORTS / name).read_text()
     argv = _command(committed)
-    assert main([*argv, "--out", str(tmp_path), "--quiet"]) == 0  # type: ignore[operator]
+    assert main([*argv, *extra, "--out", str(tmp_path), "--quiet"]) == 0  # type: ignore[operator]
     fresh = (tmp_path / "report.md").read_text()
     bad = _numbers_match(fresh, committed)
     hint = f"docs/theory_reports/{name} is stale: re-run the command at its top and update docs/theory.md"

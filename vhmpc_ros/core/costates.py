@@ -107,6 +107,8 @@ def fitted_costates(
     phases: Sequence[PhaseKkt],
     continuous: Sequence[int] = (),
     free_duration: bool = True,
+    end_weight: float = END_EQUATION_WEIGHT,
+    stationarity_weight: float = STATIONARITY_WEIGHT,
 ) -> list[np.ndarray]:
     """Return the costates of the interior-equation family that best close the system.
 
@@ -116,6 +118,8 @@ def fitted_costates(
     continuous : state indices whose costate is continuous across the knots between
         phases (the states not pinned there), enforced in the least-squares sense.
     free_duration : the phase durations are free, so sum_i w_i H_i = 0 is a condition.
+    end_weight, stationarity_weight : least-squares weights of the end-node costate
+        equations and of dH/du + mu_u = 0 (only their ratio matters much).
 
     Returns
     -------
@@ -138,9 +142,9 @@ def fitted_costates(
 
     for k, p in enumerate(phases):
         end_m, end_b = _costate_rows(p, (0, p.degree))
-        add(k, end_m, end_b, END_EQUATION_WEIGHT)
+        add(k, end_m, end_b, end_weight)
         stat_m, stat_b = _stationarity_rows(p)
-        add(k, stat_m, stat_b, STATIONARITY_WEIGHT)
+        add(k, stat_m, stat_b, stationarity_weight)
         if free_duration:
             w = p.weights
             add(k, (w[:, None] * p.rhs).reshape(1, -1), np.array([-w @ p.running]), WEIGHTED_SUM_WEIGHT)
@@ -212,3 +216,51 @@ def _interior_null_space(phase: PhaseKkt) -> np.ndarray:
     _, sv, vt = np.linalg.svd(matrix)
     rank = int(np.sum(sv > NULL_SPACE_RTOL * sv[0]))
     return vt[rank:].T
+
+
+@dataclasses.dataclass(frozen=True)
+class BangArc:
+    """A run of consecutive nodes where one input sits at a bound, and H's level on it."""
+
+    first: int  # node indices, inclusive
+    last: int
+    at_upper: bool
+    mean: float  # mean of H over the run
+    max_deviation: float  # max |H_i - mean| over the run
+
+
+def bang_arcs(
+    values: np.ndarray,
+    lower: float,
+    upper: float,
+    hamiltonian_values: np.ndarray,
+    rtol: float = 1e-3,
+) -> list[BangArc]:
+    """Return the runs of nodes where ``values`` is at ``lower`` or ``upper``, with H's level on each.
+
+    Parameters
+    ----------
+    values : (N+1,) one input at the nodes of a phase (e.g. the thrust).
+    lower, upper : its bounds.
+    hamiltonian_values : (N+1,) H at the same nodes.
+    rtol : a node is at a bound within rtol (upper - lower).
+
+    Returns
+    -------
+    list of BangArc
+        In node order; nodes strictly between the bounds (where the input switches,
+        if it is bang-bang) belong to no arc.
+    """
+    tol = rtol * (upper - lower)
+    side = np.where(values >= upper - tol, 1, np.where(values <= lower + tol, -1, 0))
+    arcs: list[BangArc] = []
+    start = 0
+    for i in range(1, len(values) + 1):
+        if i < len(values) and side[i] == side[start]:
+            continue
+        if side[start] != 0:
+            run = np.asarray(hamiltonian_values[start:i], float)
+            mean = float(np.mean(run))
+            arcs.append(BangArc(start, i - 1, bool(side[start] > 0), mean, float(np.max(np.abs(run - mean)))))
+        start = i
+    return arcs

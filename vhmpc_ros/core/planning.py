@@ -84,6 +84,7 @@ class PlanResult:
     hamiltonian_raw: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))  # -nu/w
     hamiltonian_weighted_mean: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     hamiltonian_comparison: dict[str, dict[str, list[float | None]]] = dataclasses.field(default_factory=dict)
+    thrust_bounds_n: tuple[float, float] = (0.0, 0.0)
 
     @property
     def trajectory(self) -> Trajectory | None:
@@ -95,6 +96,20 @@ class PlanResult:
         """Return the mission time, the sum of the phase durations [s]."""
         traj = self.trajectory
         return float(np.sum(traj.durations_s)) if traj is not None else float("nan")
+
+    def thrust_arcs(self) -> list[list[dict[str, Any]]]:
+        """Return, per phase, H's level on each run of nodes with the thrust at a bound (docs/theory.md)."""
+        traj = self.trajectory
+        if traj is None or not self.hamiltonian.size:
+            return []
+        lo, hi = self.thrust_bounds_n
+        return [
+            [
+                dataclasses.asdict(a)
+                for a in cst.bang_arcs(traj.controls[k][:, 0], lo, hi, self.hamiltonian[k])
+            ]
+            for k in range(self.hamiltonian.shape[0])
+        ]
 
     def summary(self) -> dict[str, Any]:
         """Return the JSON-ready summary (the ``plan.json`` contract plus extras)."""
@@ -131,6 +146,7 @@ class PlanResult:
             if self.hamiltonian.shape[-1] > 2
             else [],
             "hamiltonian_estimator": HAMILTONIAN_ESTIMATOR,
+            "hamiltonian_thrust_arcs": self.thrust_arcs(),
             "hamiltonian_estimator_comparison": self.hamiltonian_comparison,
             "hamiltonian": [_floats(row) for row in self.hamiltonian],
             "hamiltonian_raw_rel_spread": _floats(relative_spread(self.hamiltonian_raw))
@@ -404,6 +420,7 @@ def _verify(
         hamiltonian_raw=ham_raw,
         hamiltonian_weighted_mean=ham_wmean,
         hamiltonian_comparison=comparison,
+        thrust_bounds_n=(cfg.limits.thrust_min_n, cfg.limits.thrust_max_n),
     )
 
 
@@ -413,7 +430,9 @@ def hamiltonian_comparison(
     """Return, per costate estimator, H's spread over the interior nodes, over all nodes and max |H| inside.
 
     Estimators: ``raw`` (-nu/w), ``raw_smoothed`` (PSOPT's 1/4-1/2-1/4 average of it),
-    ``fitted`` (the one reported) and ``fitted_smoothed``.
+    ``fitted`` (the one reported), ``fitted_smoothed``, and the fit with the end-node
+    equations weighted 10 times less or more against the stationarity rows
+    (``fitted_end_weight_0.1``, ``fitted_end_weight_10``).
     """
     raw = [cst.raw_costates(p) for p in phases]
     families = {
@@ -422,6 +441,10 @@ def hamiltonian_comparison(
         "fitted": list(fitted),
         "fitted_smoothed": [cst.smoothed_costates(lam) for lam in fitted],
     }
+    for factor in (0.1, 10.0):
+        families[f"fitted_end_weight_{factor:g}"] = cst.fitted_costates(
+            phases, KNOT_CONTINUOUS_STATES, end_weight=factor * cst.END_EQUATION_WEIGHT
+        )
     out: dict[str, dict[str, list[float | None]]] = {}
     for name, lams in families.items():
         ham = np.stack([cst.hamiltonian(p, lam) for p, lam in zip(phases, lams)])

@@ -91,6 +91,12 @@ def i_sqrt(a: Interval) -> Interval:
     return _outward(np.sqrt(np.maximum(a.lo, 0.0)), np.sqrt(np.maximum(a.hi, 0.0)))
 
 
+def i_fabs(a: Interval) -> Interval:
+    """Return |a| (exact: no rounding)."""
+    lo = np.where((a.lo <= 0) & (a.hi >= 0), 0.0, np.minimum(np.abs(a.lo), np.abs(a.hi)))
+    return Interval(lo, a.mag)
+
+
 def i_cos(a: Interval) -> Interval:
     """Return cos(a): the endpoint values, 1 where a contains 2k pi, -1 where it contains (2k+1) pi."""
     lo_c, hi_c = np.cos(a.lo), np.cos(a.hi)
@@ -143,7 +149,7 @@ def interval_eval(fn: ca.Function, inputs: Sequence[Interval]) -> list[list[Inte
     work: dict[int, Interval] = {}
     outs: list[list[Interval | None]] = [[None] * fn.nnz_out(i) for i in range(fn.n_out())]
     unary = {ca.OP_SIN: i_sin, ca.OP_COS: i_cos, ca.OP_TAN: i_tan, ca.OP_SQ: i_sq, ca.OP_SQRT: i_sqrt,
-             ca.OP_INV: i_inv}  # fmt: skip
+             ca.OP_INV: i_inv, ca.OP_FABS: i_fabs}  # fmt: skip
     binary = {ca.OP_ADD: i_add, ca.OP_SUB: i_sub, ca.OP_MUL: i_mul, ca.OP_DIV: i_div}
     for k in range(fn.n_instructions()):
         op = fn.instruction_id(k)

@@ -29,6 +29,8 @@ The thesis gives neither the constants nor how to obtain them. Here:
   at the same states (one-sided at the tilt bound).
 - ``sup_u``: the largest ||u|| over the input box (a vertex: the norm is convex).
 - ``t_max_s``: the largest optimal time-to-go met in all those solves.
+  ``t_max_certified_s``: J of a certified feasible trajectory (``vhmpc_ros.tools.feasible``),
+  which bounds J*(x_0) and so t_f* along the optimal undisturbed flight.
 - ``cost_change_bound``, ``cost_decrease_disturbance_bound``: Theorem 2 restated on
   the cost actually minimised, J*(x_k+1) <= J*(x_k) - dt + L_J dev (docs/theory.md);
   the thesis' gamma bound (``gamma_bound``) is necessary for its own sufficient condition.
@@ -57,6 +59,7 @@ from vhmpc_ros.core.json_values import finite_or_none, json_safe
 from vhmpc_ros.core.model import dynamics_casadi
 from vhmpc_ros.core.params import NX, Config, Limits, Mission
 from vhmpc_ros.core.planning import PlanProgress as Progress  # stage(name), step(count)
+from vhmpc_ros.tools.feasible import TIME_PIECES, certified_feasible_trajectory
 from vhmpc_ros.tools.intervals import certified_sup
 
 DEFAULT_SAMPLES = 100_000  # dense sample of the admissible box
@@ -1010,6 +1013,9 @@ def compute_bounds(
 
     l_t, t_max, l_h_replan, l_j = _final_time_estimates(planner, samples, st.fd_step, tick)
 
+    _stage(progress, "certified t*_max: a feasible flat trajectory")
+    t_max_cert = certified_time_to_go_bound(cfg, scenario)
+
     w_max = disturbance_bound(l_f.value, l_h.value, rho, dt)
     gamma_max = gamma_bound(l_t.value, l_h.value, m_f.value, sup_u.value, t_max.value, rho, dt)
     gamma = cfg.mpc.gamma
@@ -1034,6 +1040,7 @@ def compute_bounds(
         "L_J": l_j,
         "sup_u": sup_u,
         "t_max_s": t_max,
+        "t_max_certified_s": t_max_cert,
         "w_max": Estimate(
             w_max,
             f"Theorem 1 (eq. 4.9): (L_f / L_H) (exp(L_f dt) - 1)^-1 rho with rho = {rho:g} m, dt = {dt:g} s, "
@@ -1101,6 +1108,28 @@ def compute_bounds(
         "cost_change_bound_at_w_0": cost_change_bound(l_j.value, 0.0, dt),
     }
     return BoundsResult(estimates, scenario, rho, dt, extras)
+
+
+def certified_time_to_go_bound(cfg: Config, scenario: Scenario) -> Estimate:
+    """Return t*_max <= J*(x_0) <= J(a certified feasible trajectory) (``vhmpc_ros.tools.feasible``).
+
+    Certified for every state of the optimal undisturbed flight from the scenario's start:
+    there t_f*(x) <= J*(x) (running cost >= 1) <= J*(x_0) (principle of optimality).
+    Not certified (an ``estimate`` with value nan) when the construction does not apply.
+    """
+    try:
+        feasible = certified_feasible_trajectory(cfg, scenario.mission, scenario.initial_state)
+    except ValueError as exc:
+        return Estimate(math.nan, f"no certified bound: {exc}")
+    return Estimate(
+        feasible.cost_upper,
+        "J(feasible) >= J*(x_0) >= J*(x(t)) >= t_f*(x(t)) along the optimal undisturbed flight from x_0: "
+        "a rest-to-rest flat trajectory through every target (degree-9 smoothstep per segment, yaw 0) whose "
+        "thrust, torque and tilt bounds and cost integral are certified by interval arithmetic over "
+        f"{TIME_PIECES} time pieces per segment",
+        feasible.describe(),
+        certified=True,
+    )
 
 
 def _final_time_estimates(

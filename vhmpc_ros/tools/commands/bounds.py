@@ -36,9 +36,12 @@ from vhmpc_ros.tools.plotting import new_figure, save_figure
 
 COMMAND = "bounds"
 CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")
-CERTIFIED = ("L_f_certified", "M_certified", "L_H_certified", "w_max_certified")
+CERTIFIED = ("L_f_certified", "M_certified", "L_H_certified", "t_max_certified_s", "w_max_certified")
 THEOREM_2 = ("L_J", "w_max_decrease")
-REPORTED = CONTRACT[:4] + CERTIFIED[:3] + ("L_J",) + CONTRACT[4:] + CERTIFIED[3:] + THEOREM_2[1:]
+REPORTED = (
+    CONTRACT[:4] + CERTIFIED[:3] + ("L_J",) + CONTRACT[4:6] + CERTIFIED[3:4] + CONTRACT[6:] + CERTIFIED[4:]
+    + THEOREM_2[1:]
+)  # fmt: skip
 
 
 def positive_float(text: str) -> float:
@@ -178,7 +181,7 @@ def format_summary(doc: dict[str, Any], path: Path) -> str:
     lines = [f"{head}, rho = {doc['rho_m']:g} m, dt = {doc['dt_s']:g} s"]
     for name in REPORTED:
         entry = doc[name]
-        lines.append(f"  {name:15s} = {_value_text(entry):>10s}  {entry['status']:9s}  {entry['method']}")
+        lines.append(f"  {name:17s} = {_value_text(entry):>10s}  {entry['status']:9s}  {entry['method']}")
     flight = ex["nominal_flight"]
     lines += [
         f"  nominal flight {flight['flight_time_s']:.2f} s; path extent "
@@ -249,6 +252,7 @@ def report_markdown(doc: dict[str, Any], command: str) -> str:
     )
     lines += [f"| {name} | {_fmt(value)} | {status} |" for name, value, status in rows]
     tilt = max(visited["abs_max"][6:8])
+    lines += ["", feasible_text(doc)]
     lines += [
         "",
         f"Visited states ({visited['count']}: {visited['source']}): largest |tilt| {tilt:.4g} rad, "
@@ -265,6 +269,25 @@ def report_markdown(doc: dict[str, Any], command: str) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def feasible_text(doc: dict[str, Any]) -> str:
+    """Return the report's paragraph on the certified feasible trajectory behind t_max_certified_s."""
+    entry = doc["t_max_certified_s"]
+    details = entry.get("details") or {}
+    segments = details.get("segments")
+    if not segments:
+        return f"t*_max is not certified here: {entry['method']}."
+    durations = " ".join(f"{s['duration_s']:.3g}" for s in segments)
+    t_max = doc["t_max_s"]["value"]
+    below = t_max is not None and entry["value"] is not None and t_max <= entry["value"]
+    return (
+        f"Certified feasible trajectory (rest to rest at every target, {len(segments)} segment(s) of "
+        f"{durations} s, {details['time_pieces_per_segment']} interval pieces each): J <= "
+        f"{_fmt(entry['value'])}, so t*_max <= {_fmt(entry['value'])} s along the optimal undisturbed "
+        "flight; "
+        f"the sampled t*_max {_fmt(t_max)} s lies below it: {below}."
+    )
 
 
 def contract_values(doc: dict[str, Any]) -> dict[str, float]:

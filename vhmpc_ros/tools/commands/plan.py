@@ -1,7 +1,8 @@
 """``vhmpc plan``: the offline optimal trajectory through the waypoints (thesis Chapter 3).
 
 Solves the multi-phase LGL problem once from rest at the origin, verifies it,
-prints a summary and writes ``plan.json`` and the figures of thesis Fig. 3.1-3.6
+prints a summary and writes ``plan.json``, ``report.md`` (the Hamiltonian checks
+docs/theory.md quotes) and the figures of thesis Fig. 3.1-3.6 (with the costates)
 to ``--out``. Exit status: 0 when the solve is optimal, 1 when the solver
 returned anything else (plan.json says what), 2 on bad input.
 """
@@ -28,6 +29,7 @@ from vhmpc_ros.tools.cli_common import (
     run_command,
     write_json,
 )
+from vhmpc_ros.tools.commands.bounds import argv_for_report
 from vhmpc_ros.tools.plotting import write_plan_figures
 
 COMMAND = "plan"
@@ -96,6 +98,8 @@ def _run(argv: list[str]) -> int:
     summary = result.summary()
     summary["figures"] = sorted(p.name for p in figures.values())
     path = write_json(out / "plan.json", summary)
+    command = " ".join(["vhmpc", COMMAND, *(a for a in argv_for_report(argv) if a != "--no-figures")])
+    (out / "report.md").write_text(report_markdown(summary, command))
     print(format_summary(result, summary, path))
     return 0 if result.status is SolveStatus.OPTIMAL else 1
 
@@ -131,4 +135,69 @@ def format_summary(result: PlanResult, summary: dict[str, Any], path: Path) -> s
         ]
     figures = f" and {len(summary['figures'])} figures" if summary["figures"] else ""
     lines.append(f"  wrote {path}{figures}")
+    return "\n".join(lines)
+
+
+ESTIMATORS = (
+    ("raw", "raw -nu/w"),
+    ("raw_smoothed", "raw, PSOPT's 1/4-1/2-1/4 average"),
+    ("fitted", "fitted (reported)"),
+    ("fitted_smoothed", "fitted, then averaged"),
+    ("fitted_end_weight_0.1", "fitted, end equations weighted x0.1"),
+    ("fitted_end_weight_10", "fitted, end equations weighted x10"),
+)
+WEIGHTED_MEAN_CHECK = 1e-8  # |sum w H / sum w| below this: the duration stationarity holds
+
+
+def report_markdown(summary: dict[str, Any], command: str) -> str:
+    """Return report.md: the Hamiltonian per phase for each costate estimator and its level per thrust arc."""
+
+    def nums(values: list[float | None], fmt: str = ".3g") -> str:
+        return " ".join("nan" if v is None else format(v, fmt) for v in values)
+
+    lines = [
+        "# vhmpc plan: the Hamiltonian of the offline plan",
+        "",
+        f"Command: `{command}`; {len(summary['phase_durations_s'])} phases x N = "
+        f"{summary['nodes_per_phase']}, "
+        f"gamma = {summary['gamma']:g}, torque regularization = {summary['torque_regularization']:g}; "
+        f"status {summary['status']}.",
+        "",
+    ]
+    means = summary["hamiltonian_weighted_mean"]
+    if not means or any(v is None for v in means):
+        return "\n".join([*lines, "No Hamiltonian: the solve returned no multipliers.", ""])
+    worst = max(abs(v) for v in means)
+    lines += [
+        f"Primary check, sum w H / sum w per phase (raw multipliers): |value| < {WEIGHTED_MEAN_CHECK:g} in "
+        f"every phase: {worst < WEIGHTED_MEAN_CHECK}.",
+        "",
+        f"Spread = (max - min) / max(|mean|, 1); {summary['hamiltonian_spread_nodes']}.",
+        "",
+        "| estimator | spread, interior nodes | spread, all nodes | max abs H, interior |",
+        "|---|---|---|---|",
+    ]
+    comparison = summary["hamiltonian_estimator_comparison"]
+    for key, name in ESTIMATORS:
+        row = comparison[key]
+        lines.append(
+            f"| {name} | {nums(row['interior_rel_spread'])} | {nums(row['all_nodes_rel_spread'])} | "
+            f"{nums(row['interior_max_abs'])} |"
+        )
+    lines += [
+        "",
+        "H of the fitted costates on each run of nodes with the thrust at a bound (nodes between the "
+        "bounds are where the thrust switches):",
+        "",
+        "| phase | nodes | thrust | mean H | max abs deviation from the mean |",
+        "|---|---|---|---|---|",
+    ]
+    for k, arcs in enumerate(summary["hamiltonian_thrust_arcs"]):
+        for a in arcs:
+            side = "max" if a["at_upper"] else "min"
+            mean, dev = a["mean"], a["max_deviation"]
+            lines.append(f"| {k + 1} | {a['first']}-{a['last']} | {side} | {mean:.3g} | {dev:.3g} |")
+    levels = [[a["mean"] for a in arcs] for arcs in summary["hamiltonian_thrust_arcs"]]
+    steps = [max(m) - min(m) if len(m) > 1 else 0.0 for m in levels]
+    lines += ["", f"Largest difference between two arcs' mean H, per phase: {nums(steps)}.", ""]
     return "\n".join(lines)
