@@ -402,34 +402,87 @@ def test_the_planner_stamps_setpoints_ahead_by_the_odometry_age_and_predicts_to_
     assert off.lead_s() == 0.0 and off.setpoint_at(1.0)[0] == 1.0
 
 
-DEMO_TIMEOUT_S = 400.0  # lockstep: every 10 ms step costs a round trip of the link (and its losses)
+STOP_MARGIN_S = 100.0  # beyond the demo's own flight timeout: setup, teardown, the figures
+
+
+def _fly_over_the_link(
+    procs, out, delay_ms: float, loss: float, mission: list[str], timeout_s: float
+) -> dict:
+    """Fly ``vhmpc demo --lockstep --two-hosts`` over the link; return sim.json after the common checks.
+
+    In lockstep every 10 ms step costs a round trip of the link and the resends of its losses.
+    """
+    import json
+
+    from ros_harness import executable
+
+    argv = [executable("vhmpc"), "demo", "--lockstep", "--two-hosts", "--link-delay-ms", str(delay_ms),
+            "--link-loss", str(loss), "--link-seed", "1", "--timeout-s", str(timeout_s),
+            *mission, "--out", str(out)]  # fmt: skip
+    proc = procs.start("demo", argv)
+    assert proc.wait(timeout=timeout_s + STOP_MARGIN_S) == 0, procs.report()
+    summary = json.loads((out / "sim.json").read_text())
+    assert summary["success"] is True
+    for rec in [*summary["waypoints"], summary["final"]]:
+        assert rec["passed"] and rec["min_distance_m"] <= 0.5
+    assert summary["exit_codes"] == {"plant": 0, "planner": 0}
+    assert summary["max_tilt_rad"] < np.pi / 2 and summary["final_tilt_rad"] < 0.1  # never overturned
+    link = summary["link"]
+    assert link["delay_ms"] == delay_ms and link["loss"] == loss
+    for counts in link["directions"].values():  # both ways carried the flight and lost about P of it
+        assert 0.5 * loss <= counts["dropped"] / counts["received"] <= 1.5 * loss
+    assert "frames forwarded" in proc.output()
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert f"vhmpc_{proc.pid}_" not in listed  # torn down
+    return summary
 
 
 @pytest.mark.ros
 @needs_namespaces
 def test_demo_flies_the_thesis_mission_over_a_slow_lossy_link_between_two_hosts(procs, tmp_path):
-    import json
-
-    from ros_harness import executable
-
-    delay_ms, loss = 20.0, 0.05
-    out = tmp_path / "demo"
-    argv = [executable("vhmpc"), "demo", "--lockstep", "--two-hosts", "--link-delay-ms", str(delay_ms),
-            "--link-loss", str(loss), "--link-seed", "1", "--timeout-s", "300",
-            "--out", str(out)]  # fmt: skip
-    proc = procs.start("demo", argv)
-    assert proc.wait(timeout=DEMO_TIMEOUT_S) == 0, procs.report()
-    summary = json.loads((out / "sim.json").read_text())
-    assert summary["success"] is True
-    for rec in [*summary["waypoints"], summary["final"]]:
-        assert rec["passed"] and rec["min_distance_m"] <= 0.5
+    summary = _fly_over_the_link(procs, tmp_path / "demo", 20.0, 0.05, [], 300.0)
     assert len(summary["waypoints"]) == 4 and 8.0 < summary["flight_time_s"] < 14.0
-    assert summary["exit_codes"] == {"plant": 0, "planner": 0}
-    link = summary["link"]
-    assert link["delay_ms"] == delay_ms and link["loss"] == loss
-    for counts in link["directions"].values():  # both ways carried the flight and lost about P of it
+    for counts in summary["link"]["directions"].values():
         assert counts["forwarded"] > 1000
-        assert 0.5 * loss <= counts["dropped"] / counts["received"] <= 1.5 * loss
-    assert "frames forwarded" in proc.output()
-    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-    assert f"vhmpc_{proc.pid}_" not in listed  # torn down
+
+
+@pytest.mark.ros
+@needs_namespaces
+def test_demo_completes_over_fifty_milliseconds_and_ten_percent_loss_between_two_hosts(procs, tmp_path):
+    # A short mission: in lockstep each 10 ms step costs a 100 ms round trip plus resends of lost
+    # steps, so the thesis mission takes about 3 minutes here (docs/two_hosts.md); the DDS path
+    # (discovery, the mission, every step's odometry and answer) is the same.
+    mission = ["--waypoints=0,0,3", "--final=2,0,3"]
+    summary = _fly_over_the_link(procs, tmp_path / "demo", 50.0, 0.1, mission, 200.0)
+    assert len(summary["waypoints"]) == 1 and 1.0 < summary["flight_time_s"] < 4.0
+    for counts in summary["link"]["directions"].values():
+        assert counts["forwarded"] > 300
+
+
+def test_the_demo_knows_when_the_planner_has_the_mission_and_keeps_what_the_nodes_said_was_wrong():
+    # The demo publishes the mission again until the planner's status shows it (a sample written
+    # just after the match can miss a reader that had not matched yet over a lossy link).
+    from msg_adapters import diagnostics_from_report
+    from vhmpc_ros.tools.demo import MAX_WARNINGS, FlightLog
+
+    log = FlightLog()
+
+    def hear(name, level, message, **values):
+        log.add_diagnostics(diagnostics_from_report(name, level, message, values, 1.0))
+
+    hear("planner: mpc", 0, "idle: holding hover, waiting for waypoints", mission_id=0, mission_pending=0)
+    hear("plant: sim", 2, "failsafe hold: no setpoint yet")
+    assert not log.mission_heard()
+    hear("planner: mpc", 0, "idle: holding hover, mission pending", mission_id=0, mission_pending=1)
+    assert log.mission_heard() and not log.mission_heard(2)
+    copy = FlightLog()
+    copy.add_diagnostics(diagnostics_from_report("planner: mpc", 0, "x", {"missions_duplicate": 1}, 1.0))
+    assert copy.mission_heard()  # the planner had it already
+    for k in range(2 * MAX_WARNINGS):
+        hear("planner: mpc", 2, "odometry stale (0.41 s old): not commanding", mission_id=1)
+        hear("planner: mpc", 1, f"solver: iteration limit {k}; using previous plan", mission_id=1)
+    assert log.warnings[:2] == [
+        ("plant", "failsafe hold: no setpoint yet"),
+        ("planner", "odometry stale (0.41 s old): not commanding"),
+    ]
+    assert len(log.warnings) == MAX_WARNINGS  # distinct messages, the first few

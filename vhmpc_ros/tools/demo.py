@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from sim_plant.failsafe import tilt_rad
 from vhmpc_ros.core.controller import CommandSource, CycleReport, VhMpc
 from vhmpc_ros.core.json_values import finite_or_none
 from vhmpc_ros.core.ocp import SolveStatus
@@ -47,6 +48,12 @@ SPIN_PERIOD_S = 0.01
 PROGRESS_PERIOD_S = 1.0
 RECORDER_NODE = "vhmpc_recorder"
 RECORDED_TOPICS = ("odom", "cmd_wrench", "waypoints", "diagnostics")  # recording before the mission
+# Until the planner's status shows the mission, it is published again this often: over a lossy link
+# a reliable sample written right after the match may never reach a reader that had not yet
+# matched the writer (the planner ignores a copy of the mission it has).
+MISSION_RESEND_S = 3.0
+WARN_LEVEL = 1  # diagnostic_msgs/DiagnosticStatus.WARN
+MAX_WARNINGS = 20
 
 
 class DemoError(RuntimeError):
@@ -231,6 +238,8 @@ class FlightLog:
     planner: list[dict[str, str]] = dataclasses.field(default_factory=list)  # every planner: mpc status
     plant: dict[str, str] = dataclasses.field(default_factory=dict)  # the latest plant status
     rejections: list[str] = dataclasses.field(default_factory=list)
+    # What the nodes said was wrong: each distinct (node, WARN/ERROR message), in order, the first few.
+    warnings: list[tuple[str, str]] = dataclasses.field(default_factory=list)
     status_prefix: str = ""  # the vehicle's namespace in its status names ('uav1/')
     frames: tuple[str, str] = ("odom", "base_link")  # the vehicle's odom_frame and base_frame
 
@@ -256,12 +265,27 @@ class FlightLog:
             if not status.name.startswith(self.status_prefix):
                 continue  # another vehicle's
             name = status.name[len(self.status_prefix) :]
+            self._note_warning(name, status)
             if name == "planner: mpc":
                 self.planner.append(diagnostic_values(status))
             elif name == "planner: waypoints":
                 self.rejections.append(status.message)
             elif name.startswith("plant:"):
                 self.plant = diagnostic_values(status)
+
+    def _note_warning(self, name: str, status: Any) -> None:
+        level = status.level if isinstance(status.level, int) else ord(status.level)
+        entry = (name.split(":")[0], status.message)
+        if level >= WARN_LEVEL and len(self.warnings) < MAX_WARNINGS and entry not in self.warnings:
+            self.warnings.append(entry)
+
+    def mission_heard(self, mission_id: int = 1) -> bool:
+        """Return True once the planner's status shows it has the mission (pending, flying or a copy)."""
+        mid = str(mission_id)
+        return any(
+            mid in (v.get("mission_id"), v.get("mission_pending")) or _number(v, "missions_duplicate") > 0
+            for v in self.planner
+        )
 
     def mission_report(self, mission_id: int = 1) -> dict[str, str] | None:
         """Return the planner's latest status of the given mission."""
@@ -527,10 +551,15 @@ def run_demo(
         flight = Flight(cfg, mission)
         deadline = time.monotonic() + options.timeout_s
         next_progress = time.monotonic()
+        next_resend = time.monotonic() + MISSION_RESEND_S
         timed_out = False
         while True:
             watcher.spin_for(SPIN_PERIOD_S * 5)
             _check_alive(watched)
+            if time.monotonic() >= next_resend and not watcher.log.mission_heard():
+                say(f"no word of the mission from the planner in {MISSION_RESEND_S:g} s: publishing it again")
+                watcher.publish_mission()
+                next_resend = time.monotonic() + MISSION_RESEND_S
             report = watcher.mission_report()
             if flight.t0_s is None and report is not None:
                 flight.t0_s = _number(report, "mission_start_s")
@@ -664,7 +693,11 @@ def _record(
 ) -> DemoRecord:
     result, log_fields = flight_result(watcher.log, cfg, mission, flight.t0_s, wall_s)
     bound, profile = disturbance_choice(options, cfg)
+    tilt = tilt_rad(result.states)
     extra = {
+        "max_tilt_rad": float(np.max(tilt)),
+        "final_tilt_rad": float(tilt[-1]),
+        "warnings": [{"node": node, "message": message} for node, message in watcher.log.warnings],
         "clock_mode": "lockstep" if options.lockstep else "realtime",
         "disturbance": {"bound": bound, "profile": profile, "seed": options.seed},
         "timed_out": timed_out,
