@@ -295,3 +295,35 @@ def test_one_small_solve_reports_its_outcome_and_stays_in_the_box() -> None:
     assert sol.cost == pytest.approx(np.sum(sol.trajectory.durations_s) * (1 + 1e-4 * 4.6), rel=0.05)
     assert sol.primal.shape == (ocp.n_vars,) and sol.lam_x.shape == (ocp.n_vars,)
     assert math.isfinite(sol.solve_time_s)
+
+
+class BrokenSolver:
+    """Stands in for the CasADi solver function: raises, or returns a non-finite iterate."""
+
+    def __init__(self, ocp: WaypointOcp, mode: str) -> None:
+        self.ocp, self.mode = ocp, mode
+
+    def __call__(self, **args):
+        if self.mode == "raise":
+            raise RuntimeError("Error in Function::call for 'solver' [IpoptInterface] at .../casadi.cpp")
+        x = np.array(args["x0"], dtype=float)
+        x[3] = math.nan
+        n_g = self.ocp._n_g
+        return {"x": x, "f": 1.0, "lam_g": np.zeros(n_g), "lam_x": np.zeros_like(x), "g": np.zeros(n_g)}
+
+    def stats(self) -> dict:
+        return {"return_status": "Solve_Succeeded", "iter_count": 3}
+
+
+def test_a_solver_that_raises_or_returns_nan_is_a_failure_not_a_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3))
+    final = np.zeros(12)
+    final[0] = 1.0
+    monkeypatch.setattr(ocp, "_solver", BrokenSolver(ocp, "raise"))
+    sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4)
+    assert sol.status is SolveStatus.FAILED and sol.trajectory is None and math.isnan(sol.cost)
+    assert "IpoptInterface" in sol.solver_status and sol.iterations == 0
+    monkeypatch.setattr(ocp, "_solver", BrokenSolver(ocp, "nan"))
+    sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4)
+    assert sol.status is SolveStatus.FAILED  # IPOPT said it succeeded; the iterate is not finite
+    assert sol.solver_status == "Solve_Succeeded" and sol.iterations == 3

@@ -542,43 +542,6 @@ class WaypointOcp:
         us = [u[a : a + n + 1] for a, n in zip(self._u_start, self.phase_nodes)]
         return v[:k_ph], xs, us
 
-    # ---- covector mapping
-    def costates(self, sol: OcpSolution, remove_null_mode: bool = True) -> np.ndarray:
-        """Return costate estimates lambda_ki = -nu_ki / w_i, shape (K, N+1, 12) (N = max N_k).
-
-        nu_ki are the KKT multipliers of the collocation constraints at node i of
-        phase k (CasADi's Lagrangian is f + lam_g' g). Stationarity in u_ki of
-        (T/2) w_i L + nu_ki' (D x - (T/2) f) matches dH/du = 0 with this scaling,
-        independent of the phase duration. With pinned end states, the interior
-        rows of D' leave a second, alternating mode undetermined besides w (the
-        known non-uniqueness of LGL costates); ``remove_null_mode`` projects it out.
-        """
-        out, row = [], 0
-        for n in self.phase_nodes:
-            nu = sol.lam_g[row : row + (n + 1) * NX].reshape(n + 1, NX)
-            row += (n + 1) * NX
-            if remove_null_mode:
-                mode = _lgl_costate_null_mode(n)
-                nu = nu - np.outer(mode, mode @ nu)
-            lam = -nu / lgl_weights(n)[:, None]
-            # Phases with fewer nodes: their costate polynomial on the trajectory grid.
-            out.append(lam if n == self.settings.trajectory_nodes else self._to_traj[n] @ lam)
-        return np.stack(out)
-
-    def hamiltonian(self, sol: OcpSolution, gamma: float) -> np.ndarray:
-        """Return H = L + lambda' f at every node, shape (K, N+1)."""
-        lam = self.costates(sol)
-        traj = sol.trajectory
-        k_ph, n1 = traj.states.shape[0], traj.states.shape[1]
-        xs = traj.states.reshape(-1, NX).T
-        us = traj.controls.reshape(-1, NU).T
-        fx = np.asarray(self._f(xs, us)).T.reshape(k_ph, n1, NX)
-        # L is the running cost the NLP minimised, torque term included.
-        us_cols = traj.controls.reshape(-1, NU).T
-        running = running_cost(us_cols, gamma, self.settings.torque_regularization, self.limits)
-        running = running.reshape(k_ph, n1)
-        return running + np.sum(lam * fx, axis=2)
-
 
 def _resample_density(values: np.ndarray, n_from: int, n_to: int) -> np.ndarray:
     """Return node multipliers (N_from+1, m) moved to an N_to grid per unit LGL weight.
@@ -599,15 +562,3 @@ def _resampling_matrix(nodes: np.ndarray, query: np.ndarray) -> np.ndarray:
     m = interpolate(nodes, np.eye(nodes.shape[0]), query)
     m[np.isclose(m, 0.0, atol=1e-15)] = 0.0
     return m
-
-
-def _lgl_costate_null_mode(n: int) -> np.ndarray:
-    """Return the unit vector spanning null(D'[1:-1]) orthogonal to the weights."""
-    d = lgl_diff_matrix(n)
-    _, _, vt = np.linalg.svd(d.T[1:-1, :])
-    basis = vt[-2:].T  # null space of the interior rows: span{w, mode}
-    w = lgl_weights(n)
-    w = w / np.linalg.norm(w)
-    residual = basis - np.outer(w, w @ basis)
-    mode = residual[:, int(np.argmax(np.linalg.norm(residual, axis=0)))]
-    return mode / np.linalg.norm(mode)
