@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import time
 
 import numpy as np
@@ -546,7 +547,11 @@ class VhMpc:
         if not self.backend.takes_tilt_bound or not self._usable(sol):
             return sol
         limits, horizon_s = self.cfg.limits, TILT_JUDGED_CYCLES * self.mpc.cycle_period_s
-        excess = plan_tilt_excess_rad(sol.trajectory, x, limits.tilt_max_rad, horizon_s)
+        judge = functools.partial(
+            plan_tilt_excess_rad, x0=x, tilt_max_rad=limits.tilt_max_rad, horizon_s=horizon_s,
+            recover_s=self.mpc.cycle_period_s,
+        )  # fmt: skip
+        excess = judge(sol.trajectory)
         bound = limits.tilt_max_rad
         for _ in range(TILT_RESOLVES):
             if excess <= TILT_EXCESS_TOL_RAD:
@@ -559,7 +564,7 @@ class VhMpc:
             )  # fmt: skip
             if not self._usable(retry):
                 break
-            retry_excess = plan_tilt_excess_rad(retry.trajectory, x, limits.tilt_max_rad, horizon_s)
+            retry_excess = judge(retry.trajectory)
             if retry_excess >= excess:
                 break
             sol, excess = retry, retry_excess
@@ -743,26 +748,36 @@ class CommandLaw:
 
 
 def plan_tilt_excess_rad(
-    plan: Trajectory, x0: np.ndarray, tilt_max_rad: float, horizon_s: float, step_s: float = 0.01
+    plan: Trajectory,
+    x0: np.ndarray,
+    tilt_max_rad: float,
+    horizon_s: float,
+    recover_s: float = 0.0,
+    step_s: float = 0.01,
 ) -> float:
     """Return how far a plan's |phi|, |theta| leave the tilt box within horizon_s of its start [rad].
 
     Parameters
     ----------
     plan : the plan, evaluated between its nodes every ``step_s`` [s] and at the horizon's end.
-    x0 : (12,) the state it starts from; a start tilted past the bound widens the box to it.
+    x0 : (12,) the state it starts from. A start tilted past the bound widens the box to its
+        tilt for the first ``recover_s`` [s]; after that the plan must be back inside.
     tilt_max_rad : the tilt bound [rad].
     horizon_s : how much of the plan is judged [s].
 
     Returns
     -------
     float
-        max |phi|, |theta| over the judged part minus the box (<= 0: inside).
+        max over the judged part of |phi|, |theta| minus the box (<= 0: inside).
     """
     t_end = plan.t0_s + min(horizon_s, plan.end_time_s - plan.t0_s)
     times = np.append(np.arange(plan.t0_s, t_end, step_s), t_end)
-    tilt = max(float(np.max(np.abs(plan.state_at(float(t))[6:8]))) for t in times)
-    return tilt - max(tilt_max_rad, float(np.max(np.abs(x0[6:8]))))
+    start_box = max(tilt_max_rad, float(np.max(np.abs(x0[6:8]))))
+    return max(
+        float(np.max(np.abs(plan.state_at(float(t))[6:8])))
+        - (start_box if t < plan.t0_s + recover_s else tilt_max_rad)
+        for t in times
+    )
 
 
 def brake_state(x: np.ndarray) -> np.ndarray:
