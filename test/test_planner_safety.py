@@ -9,6 +9,7 @@ does not depend on wall time.
 
 from __future__ import annotations
 
+import collections
 import signal
 import sys
 import time
@@ -148,11 +149,6 @@ def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known: since the planner holds a mission back for its graph to settle, the mission-2 "
-    "statuses of one of the two planners are sometimes missing; detection itself is logged",
-)
 def test_a_second_planner_is_detected_and_yields(procs: ProcessGroup, ros_node: ProbeNode) -> None:
     """A second planner comes up while mission 1 flies; mission 2 then reaches both."""
     start_nodes(procs)
@@ -166,16 +162,23 @@ def test_a_second_planner_is_detected_and_yields(procs: ProcessGroup, ros_node: 
                           STARTUP_TIMEOUT_S)  # fmt: skip
     procs.wait_for_output("planner", r"another (publisher|node named).*: keeping mission 1 flying", 30.0)
     rec.wait_captured(procs, 1)
+    # Seeing planner 1's command publisher does not mean planner2 has matched the test's
+    # waypoint publisher yet: mission 2 must reach both.
+    procs.wait_for(lambda: rec.waypoints_pub.get_subscription_count() >= 2, STARTUP_TIMEOUT_S,
+                   "both planners subscribed to the waypoints", spin=ros_node)  # fmt: skip
     second = Mission(np.array([[2.0, 2.0, 3.0]]), np.array([0.0, 2.0, 3.0]), 0.0)
     rec.publish(second)
+    procs.wait_for_output("planner2", r"mission 1 received", STARTUP_TIMEOUT_S)  # its own numbering
     procs.wait_for(lambda: rec.captured(2) and rec.odom[-1][0] > float(rec.status(2)["capture_time_s"]) + 0.5,
                    150.0, "mission 2 captured", spin=ros_node)  # fmt: skip
 
     # Each planner numbers its own missions: planner2 calls the second mission its first.
     mine = [v for level, m, v in rec.planner if v["mission_id"] == "2" and "keeps flying" in m]
     theirs = [v for level, m, v in rec.planner if v["phase"] != "idle" and "not commanding" in m]
-    assert mine and all(v["commanding"] == "true" for v in mine)
-    assert theirs and all(v["commanding"] == "false" for v in theirs)  # planner2 flew it silently
+    seen = collections.Counter((v["mission_id"], v["phase"], m.split(": ")[-1]) for _, m, v in rec.planner)
+    assert mine and all(v["commanding"] == "true" for v in mine), (seen, procs.report())
+    # planner2 flew it silently
+    assert theirs and all(v["commanding"] == "false" for v in theirs), (seen, procs.report())
     assert all(level == ERROR for level, m, _ in rec.planner if "another" in m)
     assert_flown(rec, second, mission_id=2)
     assert procs.stop("planner2") == 0, procs.report()
