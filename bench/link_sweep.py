@@ -221,7 +221,8 @@ def run_real(args: argparse.Namespace, delays: list[float], losses: list[float])
     reason = can_create_namespaces()
     if reason is not None:
         raise SystemExit(f"link sweep --real: {reason}")
-    cells: list[tuple[float | None, float]] = [(d, p) for d in delays for p in losses]
+    grid = [(d, p) for d in delays for p in losses]
+    cells: list[tuple[float | None, float]] = list(grid)
     cells += [(float(d), 0.0) for d in args.beyond_ms.split(",") if d.strip()]
     plan: list[tuple[float | None, float]] = [(None, 0.0)]
     for k, cell in enumerate(cells, start=1):
@@ -233,7 +234,9 @@ def run_real(args: argparse.Namespace, delays: list[float], losses: list[float])
     flights = []
     for k, (delay, loss) in enumerate(plan):
         name = "loopback" if delay is None else f"{delay:g}ms-{loss:g}"
-        flights.append(fly_real(delay, loss, args.seed, args.timeout_s, flights_dir / f"{k:02d}-{name}"))
+        beyond = delay is not None and (delay, loss) not in grid
+        timeout_s = args.beyond_timeout_s if beyond else args.timeout_s
+        flights.append(fly_real(delay, loss, args.seed, timeout_s, flights_dir / f"{k:02d}-{name}"))
         f = flights[-1]
         outcome = "completed" if f["success"] else f"NOT completed ({f['stop_reason']})"
         print(f"link sweep: {name}: {outcome}; {eta_text(k + 1, len(plan), time.monotonic() - start)}",
@@ -254,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--beyond-ms", default="", help="--real: further delays at 0 loss (e.g. 200,400)")
     p.add_argument("--loopback-every", type=int, default=4, help="--real: a loopback flight after N cells")
     p.add_argument("--timeout-s", type=float, default=60.0, help="--real: wall time allowed per flight")
+    p.add_argument("--beyond-timeout-s", type=float, default=30.0, help="--real: the same for --beyond-ms")
     p.add_argument("--out", type=Path, default=Path("bench/results/link-sweep.json"))
     args = p.parse_args(argv)
     delays = [float(v) for v in args.delays_ms.split(",")]
