@@ -479,10 +479,40 @@ def test_the_demo_knows_when_the_planner_has_the_mission_and_keeps_what_the_node
     copy.add_diagnostics(diagnostics_from_report("planner: mpc", 0, "x", {"missions_duplicate": 1}, 1.0))
     assert copy.mission_heard()  # the planner had it already
     for k in range(2 * MAX_WARNINGS):
-        hear("planner: mpc", 2, "odometry stale (0.41 s old): not commanding", mission_id=1)
-        hear("planner: mpc", 1, f"solver: iteration limit {k}; using previous plan", mission_id=1)
-    assert log.warnings[:2] == [
+        hear("planner: mpc", 2, f"odometry stale (0.4{k} s old): not commanding", mission_id=1)
+        hear("planner: mpc", 1, f"solver: {k}: using previous plan", mission_id=1)
+    hear("plant: sim", 2, "failsafe hold: no setpoint yet")
+    assert log.warnings == [  # each kind of message once, however its numbers change
         ("plant", "failsafe hold: no setpoint yet"),
-        ("planner", "odometry stale (0.41 s old): not commanding"),
+        ("planner", "odometry stale (0.40 s old): not commanding"),
+        ("planner", "solver: 0: using previous plan"),
     ]
-    assert len(log.warnings) == MAX_WARNINGS  # distinct messages, the first few
+    for k in range(2 * MAX_WARNINGS):
+        hear("planner: mpc", 2, f"fault {chr(65 + k)}", mission_id=1)
+    assert len(log.warnings) == MAX_WARNINGS  # the first few kinds
+
+
+@pytest.mark.ros
+@needs_namespaces
+def test_beyond_what_the_stamps_cover_the_planner_stops_commanding_and_says_why(procs, tmp_path):
+    # 400 ms one way: every odometry sample arrives older than odom_timeout_s (0.3 s), whatever
+    # the machine's load, so the planner refuses to command from it and the plant's failsafe holds.
+    import json
+
+    from ros_harness import executable
+
+    out = tmp_path / "demo"
+    argv = [executable("vhmpc"), "demo", "--two-hosts", "--link-delay-ms", "400", "--link-seed", "1",
+            "--timeout-s", "8", "--out", str(out)]  # fmt: skip
+    proc = procs.start("demo", argv)
+    assert proc.wait(timeout=8.0 + STOP_MARGIN_S) == 1, procs.report()  # the mission failed, cleanly
+    summary = json.loads((out / "sim.json").read_text())
+    assert summary["success"] is False and summary["mission_started"] is False
+    assert summary["exit_codes"] == {"plant": 0, "planner": 0}
+    assert summary["max_tilt_rad"] < 0.1 and summary["final_speed_mps"] < 0.1  # held, upright
+    assert 5.0 < summary["flight_time_s"] < 30.0  # watched from the mission's publication
+    said = {(w["node"], w["message"].split(" (")[0]) for w in summary["warnings"]}
+    assert ("planner", "odometry stale") in said
+    stale = next(w["message"] for w in summary["warnings"] if w["message"].startswith("odometry stale"))
+    assert "timeout 0.3 s" in stale and "not commanding" in stale
+    assert any(node == "plant" and "failsafe" in message for node, message in said)

@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -54,6 +55,7 @@ RECORDED_TOPICS = ("odom", "cmd_wrench", "waypoints", "diagnostics")  # recordin
 MISSION_RESEND_S = 3.0
 WARN_LEVEL = 1  # diagnostic_msgs/DiagnosticStatus.WARN
 MAX_WARNINGS = 20
+_NUMBER = re.compile(r"-?\d+(\.\d+)?")
 
 
 class DemoError(RuntimeError):
@@ -274,10 +276,14 @@ class FlightLog:
                 self.plant = diagnostic_values(status)
 
     def _note_warning(self, name: str, status: Any) -> None:
+        """Keep a WARN/ERROR message unless one differing only in its numbers was kept."""
         level = status.level if isinstance(status.level, int) else ord(status.level)
-        entry = (name.split(":")[0], status.message)
-        if level >= WARN_LEVEL and len(self.warnings) < MAX_WARNINGS and entry not in self.warnings:
-            self.warnings.append(entry)
+        if level < WARN_LEVEL or len(self.warnings) >= MAX_WARNINGS:
+            return
+        node = name.split(":")[0]
+        shape = _NUMBER.sub("#", status.message)
+        if all(n != node or _NUMBER.sub("#", m) != shape for n, m in self.warnings):
+            self.warnings.append((node, status.message))
 
     def mission_heard(self, mission_id: int = 1) -> bool:
         """Return True once the planner's status shows it has the mission (pending, flying or a copy)."""
@@ -444,6 +450,7 @@ class Flight:
         self.cfg = cfg
         self.judge = VhMpc(cfg, mission)  # only observe() is used: passage along the path, capture
         self.t0_s: float | None = None  # mission start (ROS time of the planner's first plan)
+        self.published_s: float | None = None  # the newest odometry stamp when the mission was published
         self._fed = 0
 
     def feed(self, odom: list[tuple[float, np.ndarray]]) -> None:
@@ -549,6 +556,7 @@ def run_demo(
         )
         watcher.publish_mission()
         flight = Flight(cfg, mission)
+        flight.published_s = watcher.odom[-1][0] if watcher.odom else None
         deadline = time.monotonic() + options.timeout_s
         next_progress = time.monotonic()
         next_resend = time.monotonic() + MISSION_RESEND_S
@@ -576,7 +584,8 @@ def run_demo(
                 timed_out = True
                 break
         say(flight.progress_line(watcher.odom, watcher.mission_report()))
-        if watcher.odom and not watcher.drain_statuses(watcher.odom[-1][0]):
+        started = flight.t0_s is not None  # a mission that never started has no statuses to wait for
+        if started and watcher.odom and not watcher.drain_statuses(watcher.odom[-1][0]):
             say(f"the planner's statuses to the end of the flight did not arrive in {DRAIN_TIMEOUT_S:g} s")
         watcher.spin_for(0.2)  # the plant's latest diagnostics
     finally:
@@ -691,10 +700,13 @@ def _record(
     timed_out: bool,
     wall_s: float,
 ) -> DemoRecord:
-    result, log_fields = flight_result(watcher.log, cfg, mission, flight.t0_s, wall_s)
+    # A mission that never started is judged from its publication (not from the clock's zero).
+    t0_s = flight.t0_s if flight.t0_s is not None else flight.published_s
+    result, log_fields = flight_result(watcher.log, cfg, mission, t0_s, wall_s)
     bound, profile = disturbance_choice(options, cfg)
     tilt = tilt_rad(result.states)
     extra = {
+        "mission_started": flight.t0_s is not None,
         "max_tilt_rad": float(np.max(tilt)),
         "final_tilt_rad": float(tilt[-1]),
         "warnings": [{"node": node, "message": message} for node, message in watcher.log.warnings],
