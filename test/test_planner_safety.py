@@ -17,8 +17,20 @@ import time
 import numpy as np
 import pytest
 
-from nodes_support import LOCKSTEP, REALTIME, SHORT, THESIS, Recorder, assert_flown, start_nodes
+from nodes_support import (
+    CFG,
+    FLOWN_TILT_MARGIN_RAD,
+    LOCKSTEP,
+    REALTIME,
+    SHORT,
+    THESIS,
+    Recorder,
+    assert_flown,
+    start_nodes,
+)
+from oracle import assert_commands_within_bounds, assert_flown_within_tilt
 from ros_harness import ProbeNode, ProcessGroup, executable
+from vhmpc_ros.core.controller import WINDOW_PHASES
 from vhmpc_ros.core.params import Mission
 
 pytestmark = pytest.mark.ros
@@ -184,6 +196,62 @@ def test_a_second_planner_is_detected_and_yields(procs: ProcessGroup, ros_node: 
     assert procs.stop("planner2") == 0, procs.report()
     procs.wait_for_output("planner", r"no other publisher any more", 30.0)
     assert procs.stop_all() == {"plant": 0, "planner": 0, "planner2": 0}, procs.report()
+
+
+def lawnmower(n_poses: int, spacing_m: float = 2.0, per_row: int = 5, altitude_m: float = 2.0) -> Mission:
+    """Return a survey of n_poses: rows of per_row points spacing_m apart, to and fro; rests at the end."""
+    rows, cols = np.divmod(np.arange(n_poses), per_row)
+    cols = np.where(rows % 2 == 0, cols, per_row - 1 - cols)
+    points = np.column_stack([spacing_m * (cols + 1), spacing_m * rows, np.full(n_poses, altitude_m)])
+    return Mission(points[:-1], points[-1], 0.0)
+
+
+def _peak_rss_mb(pid: int) -> float:
+    """Return a process's peak resident set size (VmHWM) [MB]."""
+    with open(f"/proc/{pid}/status") as f:
+        line = next(row for row in f if row.startswith("VmHWM:"))
+    return int(line.split()[1]) / 1024.0
+
+
+def test_long_lists_are_flown_in_a_window_with_bounded_memory(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    """50 poses replacing a flying mission, then 200: each planned at once, flown, memory bounded.
+
+    A 200-waypoint survey takes about 70 s of flight: the first five waypoints of each are
+    flown here; the window, the NLP count and the RSS do not grow with the mission.
+    """
+    start_nodes(procs)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(SHORT)
+    procs.wait_for(lambda: rec.status(1) is not None, STARTUP_TIMEOUT_S, "mission 1", spin=ros_node)
+    start = rec.mission_start_s(1)
+    procs.wait_for(lambda: rec.odom[-1][0] > start + 0.5, 60.0, "0.5 s of flight", spin=ros_node)
+    last = {}
+    for mission_id, n_poses in ((2, 50), (3, 200)):
+        mission = lawnmower(n_poses, altitude_m=1.0 + mission_id)  # distinct lists
+        sent_s = rec.odom[-1][0]
+        rec.publish(mission)
+        passed = lambda m=mission_id: (s := rec.status(m)) is not None and int(s["active_waypoint"]) >= 5  # noqa: E731
+        procs.wait_for(passed, 90.0, f"mission {mission_id}: five waypoints passed", spin=ros_node)
+        # Lockstep: the list is built and solved at the step it arrives (simulated time waits).
+        assert rec.mission_start_s(mission_id) - sent_s <= 2 * CFG.mpc.cycle_period_s + 0.05
+        statuses = [v for _, _, v in rec.planner if v["mission_id"] == str(mission_id)]
+        assert int(statuses[-1]["n_targets"]) == n_poses
+        assert max(int(v["n_phases"]) for v in statuses) <= WINDOW_PHASES  # a sliding window
+        # Re-solves that miss at a passage fly the previous plan (WARN); none falls back to braking.
+        sources = collections.Counter(v["source"] for v in statuses)
+        assert sources["solved"] >= 0.5 * len(statuses) and sources["hover"] == 0, sources
+        last[n_poses] = statuses[-1]
+        assert _peak_rss_mb(procs["planner"].pid) <= 400.0
+    # The 200-pose window needs no NLP the 50-pose one did not (same windows).
+    assert int(last[200]["nlps"]) == int(last[50]["nlps"]) <= 2 * (WINDOW_PHASES + 1)
+    _, flown = rec.samples_since(rec.mission_start_s(1))
+    assert_flown_within_tilt(flown, CFG.limits, FLOWN_TILT_MARGIN_RAD)
+    assert_commands_within_bounds(np.array([u for _, u in rec.commands]), CFG.limits)
+    rec.assert_nothing_rejected()
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
 
 
 @pytest.mark.parametrize("count", [2, 3])
