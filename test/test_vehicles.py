@@ -15,7 +15,7 @@ from test_record import FLIGHT_TIMEOUT_S, SHORT_MISSION
 from vhmpc_ros.core.params import load_config
 from vhmpc_ros.ros import qos
 from vhmpc_ros.tools.fleet import VEHICLE_SPACING_M
-from vhmpc_ros.tools.record import read_messages
+from vhmpc_ros.tools.record import read_messages, recorded_flight
 
 CFG = load_config()
 
@@ -81,6 +81,11 @@ def test_two_vehicles_fly_their_own_missions_in_one_domain(procs: ProcessGroup, 
         assert {(m.header.frame_id, m.child_frame_id) for m in msgs[f"/{ns}/odom"]} == {
             (f"{ns}/odom", f"{ns}/base_link")
         }
+    # vhmpc plot --namespace reads each vehicle's own mission (in its own frame) from the record.
+    for i, ns in enumerate(("uav1", "uav2")):
+        mission = recorded_flight(out / "flight.mcap", ns).mission
+        final = np.array([2.0 + i * VEHICLE_SPACING_M, 2.0, 1.0])
+        assert mission is not None and np.allclose(mission.final_position_m, final)
     names = {s.name for m in msgs["/diagnostics"] for s in m.status}
     assert {
         "uav1/planner: mpc",

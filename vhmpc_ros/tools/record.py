@@ -429,7 +429,7 @@ def recorded_flight(path: Path, namespace: str = "") -> RecordedFlight:
             log.add_diagnostics(rec.msg)
         elif rec.topic == waypoints and mission is None:
             with contextlib.suppress(AdapterError):
-                mission = mission_from_pose_array(rec.msg)
+                mission = mission_from_pose_array(rec.msg, frame_ids=("", log.frames[0]))
     if not log.odom:
         raise RecordError(f"{path}: no odometry on {odom} (topics: {', '.join(sorted(counts))})")
     report = log.mission_report(1)
