@@ -121,11 +121,13 @@ def test_the_lifecycle_command_refuses_bad_arguments_with_the_reason(argv, reaso
     assert reason in capsys.readouterr().err
 
 
-def test_the_lifecycle_command_says_when_no_node_answers(capsys) -> None:
-    from vhmpc_ros.tools.commands import lifecycle
+def test_the_lifecycle_and_trigger_commands_say_when_no_node_answers(capsys) -> None:
+    from vhmpc_ros.tools.commands import lifecycle, trigger
 
     assert lifecycle.main(["get", "/nobody_here", "--timeout-s", "0.5"]) == 2
     assert "no service /nobody_here/get_state within 0.5 s" in capsys.readouterr().err
+    assert trigger.main(["/nobody_here/hold", "--timeout-s", "0.5"]) == 2
+    assert "no service /nobody_here/hold within 0.5 s" in capsys.readouterr().err
 
 
 # ---- over DDS
@@ -191,6 +193,13 @@ class Statuses:
                 self.waypoints.append(s.message)
 
 
+def vhmpc_cli(procs, *argv: str) -> subprocess.CompletedProcess:
+    """Run ``vhmpc ARGV`` in the test's ROS environment (bounded); return what it did."""
+    env = {k: v for k, v in procs.env.items() if k != BOOTSTRAP_GUARD}
+    command = [executable("vhmpc"), *argv]
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=2 * SERVICE_TIMEOUT_S)
+
+
 def _no_commander(probe) -> bool:
     return probe.node.count_publishers("/cmd_wrench") == 0
 
@@ -211,9 +220,7 @@ def test_managed_planner_configure_activate_deactivate_cleanup_shutdown_over_dds
     assert "unconfigured: configure it first" in statuses.waypoints[-1]
 
     # Configure with the package's own stand-in for `ros2 lifecycle set` (no ros2cli wheels exist).
-    env = {k: v for k, v in procs.env.items() if k != BOOTSTRAP_GUARD}
-    argv = [executable("vhmpc"), "lifecycle", "set", "/planner", "configure"]
-    cli = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=2 * SERVICE_TIMEOUT_S)
+    cli = vhmpc_cli(procs, "lifecycle", "set", "/planner", "configure")
     assert cli.returncode == 0, (cli.stdout, cli.stderr, procs.report())
     assert cli.stdout.splitlines() == ["Transitioning successful", "inactive [2]"]
     assert life.state() == "inactive"

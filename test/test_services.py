@@ -94,6 +94,7 @@ def test_services_hold_resume_cancel_and_latched_markers_over_dds(procs, ros_nod
 
     from nodes_support import SHORT as NODE_SHORT
     from nodes_support import Recorder, start_nodes
+    from test_lifecycle import vhmpc_cli
     from vhmpc_ros.ros import qos
 
     start_nodes(procs)  # lockstep plant and planner
@@ -109,8 +110,9 @@ def test_services_hold_resume_cancel_and_latched_markers_over_dds(procs, ros_nod
     assert speed(rec.odom[-1][1]) < 0.1 and not rec.captured(1)
     assert rec.status(1)["held"] == "true"
 
-    answer = _trigger(procs, ros_node, "/planner/resume")
-    assert answer.success and answer.message.startswith("resumed mission 1: replanning from")
+    cli = vhmpc_cli(procs, "trigger", "/planner/resume")  # as ros2 service call does, without ros2cli
+    assert cli.returncode == 0, (cli.stdout, cli.stderr)
+    assert cli.stdout.startswith("success: true, message: 'resumed mission 1: replanning from")
     rec.wait_captured(procs, 1)
     assert np.linalg.norm(rec.odom[-1][1][0:3] - NODE_SHORT.final_position_m) <= RHO
 
@@ -135,5 +137,6 @@ def test_services_hold_resume_cancel_and_latched_markers_over_dds(procs, ros_nod
     )
     assert speed(rec.odom[-1][1]) < 0.1 and not rec.captured(2)
     assert rec.planner[-1][2]["phase"] == "idle"
-    assert not _trigger(procs, ros_node, "/planner/resume").success  # nothing held
+    cli = vhmpc_cli(procs, "trigger", "/planner/resume")  # nothing held: refused, and why
+    assert cli.returncode == 1 and cli.stdout == "success: false, message: 'not holding: nothing to resume'\n"
     rec.assert_nothing_rejected()

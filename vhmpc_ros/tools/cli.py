@@ -19,6 +19,7 @@ COMMANDS = {
     "record": "record every topic of a ROS flight to an MCAP file",
     "plot": "the flight figures of an MCAP record",
     "lifecycle": "get or set a managed node's lifecycle state (ros2 lifecycle without ros2cli)",
+    "trigger": "call a std_srvs/Trigger service, e.g. /planner/hold (ros2 service call without ros2cli)",
 }
 
 

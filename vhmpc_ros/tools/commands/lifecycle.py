@@ -12,13 +12,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
-from typing import Any
 
 from vhmpc_ros.tools import cli_common
 
 TRANSITIONS = ("configure", "activate", "deactivate", "cleanup", "shutdown")
-SPIN_PERIOD_S = 0.05
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,51 +34,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _wait(node_executor: Any, done: Any, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not done():
-        if time.monotonic() >= deadline:
-            raise cli_common.CliError(f"no {what} within {timeout_s:g} s (is the node running, same domain?)")
-        node_executor.spin_once(timeout_sec=SPIN_PERIOD_S)
-
-
 def run(args: argparse.Namespace) -> int:
     """Print the node's state, or request a transition and print the state reached."""
     if (args.verb == "set") != (args.transition is not None):
         raise cli_common.CliError("set takes a transition (get takes none)")
     name = "/" + args.node.strip("/")
-    import rclpy
     from lifecycle_msgs.srv import ChangeState, GetState
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
 
-    context = rclpy.context.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    try:
-        node = rclpy.create_node("vhmpc_lifecycle", context=context)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        get = node.create_client(GetState, f"{name}/get_state")
-        change = node.create_client(ChangeState, f"{name}/change_state")
+    from vhmpc_ros.tools.ros_client import service_client
 
-        def call(client: Any, request: Any, what: str) -> Any:
-            _wait(executor, client.service_is_ready, args.timeout_s, f"service {client.srv_name}")
-            future = client.call_async(request)
-            _wait(executor, future.done, args.timeout_s, f"answer from {what}")
-            return future.result()
-
+    with service_client("vhmpc_lifecycle", args.timeout_s) as client:
         success = True
         if args.verb == "set":
             request = ChangeState.Request()
             request.transition.label = args.transition
-            success = call(change, request, f"{name}/change_state").success
+            success = client.call(ChangeState, f"{name}/change_state", request).success
             print("Transitioning successful" if success else f"Transition {args.transition} refused")
         if args.transition != "shutdown":  # a finalized planner exits: nothing left to ask
-            state = call(get, GetState.Request(), f"{name}/get_state").current_state
+            state = client.call(GetState, f"{name}/get_state", GetState.Request()).current_state
             print(f"{state.label} [{state.id}]")
-        node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
     return 0 if success else 1
 
 
