@@ -195,8 +195,11 @@ def test_stamps_at_their_edges() -> None:
     assert (t.sec, t.nanosec) == (2, 0)
     t = time_from_seconds(0)
     assert (t.sec, t.nanosec) == (0, 0)
-    with pytest.raises(AdapterError, match=r"^stamp: time 2147483647.9999999999 s|^stamp: time 2147483648"):
-        time_from_seconds(2.0**31 - 1e-7)  # rounds to 2**31 s: past int32
+    # the largest double below 2**31 s still rounds into int32 seconds; 2**31 - 1e-7 is 2**31 in float
+    t = time_from_seconds(math.nextafter(2.0**31, 0.0))
+    assert (t.sec, t.nanosec) == (2**31 - 1, 999999744)  # the product rounds to a multiple of 256 ns
+    with pytest.raises(AdapterError, match=r"^stamp: time 2147483648.0 s is outside \[0, 2147483647\] s$"):
+        time_from_seconds(2.0**31 - 1e-7)
     with pytest.raises(AdapterError, match=r"^stamp: 'x' is not a time in seconds$"):
         time_from_seconds("x")
     with pytest.raises(AdapterError, match=r"^stamp: non-finite time nan$"):
@@ -348,3 +351,76 @@ def test_quaternion_words_and_the_wrap_edges() -> None:
     assert wrap_angle(math.pi) == -math.pi
     assert wrap_angle(-math.pi) == -math.pi
     assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+
+
+# ---- survivors of `make mutate` (adapters group), each killed by its outcome
+
+
+def test_any_other_value_is_shown_as_its_text() -> None:
+    assert format_value([1, 2]) == "[1, 2]"
+    assert format_value(Marker) != "None"
+
+
+def test_a_bad_target_array_is_named_in_the_scene_error() -> None:
+    import dataclasses
+
+    with pytest.raises(AdapterError, match=r"^markers: targets_m: expected shape nx3"):
+        markers_from_scene(dataclasses.replace(SCENE, targets_m=np.zeros((2, 2))), 0.0)
+
+
+def test_one_phase_has_two_knots() -> None:
+    xs = np.zeros((1, 4, 12))
+    xs[0, 0, 0], xs[0, -1, 0] = 1.0, 2.0
+    np.testing.assert_array_equal(scene_knots(xs), [[1, 0, 0], [2, 0, 0]])
+
+
+def test_the_default_trail_keeps_2000_points_and_takes_any_position_shape() -> None:
+    trail = Trail()
+    for i in range(2001):
+        assert trail.add([0.1 * i, 0.0, 0.0])
+    assert trail.points_m.shape == (2000, 3) and trail.points_m[0, 0] == pytest.approx(0.1)
+    assert not trail.add([200.0 + 0.049, 0.0, 0.0])  # the default spacing is 5 cm
+    column = Trail()
+    assert column.add([[1], [2], [3]]) and column.add(np.array([[4, 5, 6]]))
+    assert column.points_m.dtype == np.float64
+    np.testing.assert_array_equal(column.points_m, [[1, 2, 3], [4, 5, 6]])
+
+
+def test_a_velocity_that_overflows_in_rotation_is_refused_both_ways() -> None:
+    x = np.zeros(12)
+    x[3:5] = 1.7e308
+    x[8] = math.pi / 4  # facing (1, 1) / sqrt 2: the body velocity along x is 1.7e308 * sqrt 2
+    with np.errstate(over="ignore"), pytest.raises(AdapterError, match=r"^state: body velocity overflowed"):
+        odometry_from_state(x, 0.0)
+    msg = odometry_from_state(np.zeros(12), 0.0)
+    msg.pose.pose.orientation.z, msg.pose.pose.orientation.w = math.sin(math.pi / 8), math.cos(math.pi / 8)
+    msg.twist.twist.linear.x = msg.twist.twist.linear.y = 1.7e308
+    with (
+        np.errstate(over="ignore"),
+        pytest.raises(AdapterError, match=r"^odometry world velocity: non-finite"),
+    ):
+        state_from_odometry(msg)
+
+
+def test_the_first_decrease_is_named_after_equal_times() -> None:
+    with pytest.raises(AdapterError, match=r"^plan times: decrease at index 3 \(0.5 -> 0.2 s\)$"):
+        path_from_plan([0.0, 0.5, 0.5, 0.2], np.zeros((4, 12)), 0.0)
+    with pytest.raises(AdapterError, match=r"^plan times: non-finite value nan"):
+        path_from_plan([0.0, math.nan], np.zeros((2, 12)), 0.0)
+
+
+def test_the_default_names_of_the_quaternion_and_the_mission_in_errors() -> None:
+    with pytest.raises(AdapterError, match=r"^quaternion: expected 4 components"):
+        normalized_quaternion([0.0, 0.0, 1.0])
+    with pytest.raises(
+        AdapterError, match=r"^waypoints: the pose list is empty \(need at least the final rest point\)$"
+    ):
+        mission_from_pose_array(PoseArray())
+    bad = Mission(np.array([[0.0, math.inf, 1.0]]), np.zeros(3))
+    with pytest.raises(AdapterError, match=r"^mission\.waypoints_m: non-finite value inf at entry \(0, 1\)$"):
+        pose_array_from_mission(bad, 0.0)
+
+
+def test_a_missing_number_is_non_finite() -> None:
+    with pytest.raises(AdapterError, match=r"^v: non-finite value nan at entry \(1,\)$"):
+        require_finite([1.0, None], "v")
