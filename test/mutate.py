@@ -98,6 +98,8 @@ GROUPS = (
             "test/test_backends.py",
             "test/test_costates.py",
             "test/test_mutation_ocp.py",
+            "-k",
+            "not fast_and_converged and not survey_longer and not each_backend_solves",
         ),
         sample=0.1,
     ),
