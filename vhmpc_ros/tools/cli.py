@@ -20,6 +20,7 @@ COMMANDS = {
     "plot": "the flight figures of an MCAP record",
     "lifecycle": "get or set a managed node's lifecycle state (ros2 lifecycle without ros2cli)",
     "trigger": "call a std_srvs/Trigger service, e.g. /planner/hold (ros2 service call without ros2cli)",
+    "live": "serve every topic on a Foxglove WebSocket (a live view in the Foxglove app)",
 }
 
 

@@ -233,9 +233,9 @@ class McapRecord:
 
 
 class Recorder:
-    """An rclpy node recording every topic of its domain into a :class:`McapRecord`."""
+    """An rclpy node recording every topic of its domain into a :class:`McapRecord` (or a live sink)."""
 
-    def __init__(self, node: Any, record: McapRecord, exclude: tuple[str, ...] = ()) -> None:
+    def __init__(self, node: Any, record: Any, exclude: tuple[str, ...] = ()) -> None:
         self.node = node
         self.record = record
         self.exclude = set(exclude)
@@ -306,6 +306,20 @@ def record_graph(out: Path, duration_s: float | None = None, say=print) -> dict[
     is still queued (until nothing arrived for ``DRAIN_QUIET_S``, at most
     ``DRAIN_MAX_S``): a recorder behind a busy flight loses no message it got.
     """
+    record = McapRecord(out)
+    try:
+        return run_recorder(record, duration_s, say, f"recording every topic to {out} (Ctrl-C to stop)")
+    finally:
+        record.close()
+
+
+def run_recorder(sink: Any, duration_s: float | None, say=print, started: str = "") -> dict[str, int]:
+    """Feed every topic of the domain to ``sink`` until SIGINT/SIGTERM or ``duration_s``; return counts.
+
+    ``sink`` is a :class:`McapRecord` or anything with its ``add_channel``, ``write``
+    and ``counts`` (``vhmpc_ros.tools.live.FoxgloveSink``). ``started`` is said once
+    the recorder node is up.
+    """
     import signal
 
     import rclpy
@@ -316,29 +330,28 @@ def record_graph(out: Path, duration_s: float | None = None, say=print) -> dict[
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop.set())
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    record = McapRecord(out)
     node = rclpy.create_node("vhmpc_recorder")
     executor = SingleThreadedExecutor()
     recorder: Recorder | None = None
     try:
-        recorder = Recorder(node, record)
+        recorder = Recorder(node, sink)
         executor.add_node(node)
-        say(f"recording every topic to {out} (Ctrl-C to stop)")
+        if started:
+            say(started)
         deadline = math.inf if duration_s is None else time.monotonic() + duration_s
         while not stop.is_set() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
-        _drain(executor, record)
+        _drain(executor, sink)
     finally:
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
-        record.close()
     for topic, why in sorted(recorder.skipped.items() if recorder is not None else ()):
         say(f"not recorded: {topic}: {why}")
-    return dict(record.counts)
+    return dict(sink.counts)
 
 
-def _drain(executor: Any, record: McapRecord) -> None:
+def _drain(executor: Any, record: Any) -> None:
     """Take queued messages until none arrived for DRAIN_QUIET_S (at most DRAIN_MAX_S)."""
     end = time.monotonic() + DRAIN_MAX_S
     total, quiet_since = sum(record.counts.values()), time.monotonic()
