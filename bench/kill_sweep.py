@@ -188,6 +188,13 @@ def inprocess_sweep(bound: float, kill_times_s: tuple[float, ...], opt: SweepOpt
         result = judge(times, states, float(flight.times_s[k]), cfg.limits.thrust_max_n, cfg.vehicle.mass_kg,
                        cfg.vehicle.gravity_mps2, disturbed=bound > 0)  # fmt: skip
         result["final_phase"] = failsafe.phase.value
+        # w on the position rows moves the vehicle at |w_p| whatever the thrust: holding a point
+        # needs |v| = |w_p|, and stopping (v = 0) drifts at |w_p|; rest (< 0.3 m/s) needs |w_p| < 0.3.
+        w = disturbance()
+        last = times >= times[-1] - 2.0
+        result["position_row_w_last_2s_mps"] = float(
+            np.mean([np.linalg.norm(w(float(t))[0:3]) for t in times[last]])
+        )
         out.append(result)
     return out
 
