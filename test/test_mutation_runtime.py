@@ -14,8 +14,9 @@ import math
 import numpy as np
 import pytest
 
-from test_runtime import ListLog
+from test_runtime import ListLog, flying_short
 from vhmpc_ros.core.controller import Phase, brake_state
+from vhmpc_ros.core.ocp import SolveStatus
 from vhmpc_ros.core.params import Mission, PlannerSettings, load_config
 from vhmpc_ros.core.runtime import (
     Level,
@@ -33,6 +34,10 @@ DET = dataclasses.replace(CFG, mpc=dataclasses.replace(CFG.mpc, solve_budget_s=0
 SHORT = Mission(np.array([[2.0, 0.0, 2.0]]), np.array([2.0, 2.0, 2.0]), 0.0)
 OTHER = Mission(np.array([[0.0, 2.0, 1.0]]), np.array([-1.0, 2.0, 1.0]), 0.0)
 A_MAX = CFG.limits.thrust_max_n / CFG.vehicle.mass_kg + CFG.vehicle.gravity_mps2  # 34.3 m/s^2
+
+
+def said(answer) -> tuple[bool, str]:
+    return answer.success, answer.message
 
 
 def errors(log: ListLog) -> list[str]:
@@ -319,8 +324,8 @@ def test_the_setpoint_stream_stall_is_measured_in_wall_time_and_logged() -> None
 def test_hold_resume_and_cancel_say_what_they_did() -> None:
     rt, log, _ = runtime()
     assert rt.hold() == type(rt.hold())(False, "no odometry yet: nothing to hold")
-    assert (rt.resume().success, rt.resume().message) == (False, "not holding: nothing to resume")
-    assert (rt.cancel().success, rt.cancel().message) == (
+    assert said(rt.resume()) == (False, "not holding: nothing to resume")
+    assert said(rt.cancel()) == (
         False,
         "no mission flying or waiting: nothing to cancel",
     )
@@ -360,8 +365,9 @@ def test_an_idle_planner_yields_while_another_commands_and_comes_back() -> None:
     assert out.status.message == "another publisher on cmd_wrench: not commanding"
     assert out.status.values["conflict"] == "another publisher on cmd_wrench"
     assert out.status.values["commanding"] is False
-    rt.set_conflict("another publisher on cmd_wrench")  # still there: said once
-    assert len(errors(log)) == 1
+    rt.set_conflict("another publisher on cmd_wrench")  # still there: said once, still yielding
+    assert len(errors(log)) == 1 and infos(log) == []
+    assert rt.setpoint(0.0) is None
     rt.set_conflict(None)
     assert infos(log)[-1] == "the command topic has no other publisher any more"
     assert rt.setpoint(0.01) is not None
@@ -435,3 +441,216 @@ def test_a_report_stamps_its_time_after_the_epoch() -> None:
     rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=log, epoch_s=1765000000.0)
     rt.on_odometry(2.5, at())
     assert rt.run_cycle(2.5).status.values["time_s"] == "1765000002.500000"
+
+
+# ---- suspension, release and the closed door (the managed planner's transitions)
+
+
+def test_suspended_nothing_is_commanded_planned_or_answered() -> None:
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    answer = rt.suspend()
+    assert (answer.success, answer.message) == (True, "not commanding: no mission flying")
+    assert rt.suspended
+    assert said(rt.suspend()) == (False, "already suspended")
+    rt.submit_mission(SHORT)  # taken while suspended, started at wake
+    assert rt.setpoint(0.0) is None and rt.run_cycle(0.0) is None
+    step = rt.answer_step(0.0)
+    assert step.setpoint is None and step.output is None
+    assert rt.mission_id == 0
+
+
+def test_wake_holds_where_the_vehicle_is_now_when_idle() -> None:
+    rt, _, _ = runtime()
+    assert said(rt.wake()) == (False, "not suspended")
+    rt.suspend()
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.on_odometry(0.5, at(4.0, 5.0, 6.0))  # the failsafe moved it meanwhile
+    woke = rt.wake()
+    assert (woke.success, woke.message) == (True, "commanding: holding at [4.0, 5.0, 6.0] m")
+    assert not rt.suspended
+    np.testing.assert_array_equal(rt.law.hold_state, brake_state(at(4.0, 5.0, 6.0)))
+    assert rt.setpoint(0.5) is not None
+    blind, _, _ = runtime()
+    blind.suspend()
+    woke = blind.wake()
+    assert (woke.success, woke.message) == (True, "commanding")
+
+
+def test_wake_after_a_hold_keeps_holding_the_held_point() -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at(1.0, 0.0, 1.0))
+    rt.hold()
+    rt.suspend()
+    rt.on_odometry(0.1, at(3.0, 0.0, 1.0))
+    assert rt.wake().message == "commanding: holding at [3.0, 0.0, 1.0] m"
+    np.testing.assert_array_equal(rt.law.hold_state, brake_state(at(1.0, 0.0, 1.0)))  # the hold stands
+
+
+def test_release_drops_the_missions_and_says_which() -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    assert said(rt.release()) == (True, "released 0 NLPs and no mission")
+    rt.submit_mission(SHORT)
+    rt.submit_mission(OTHER)
+    rt.hold()
+    released = rt.release()
+    assert (released.success, released.message) == (True, "released 0 NLPs and mission 2 (waiting)")
+    out = rt.run_cycle(0.0)
+    assert out.status.values["mission_pending"] == 0 and out.status.values["held"] is False
+    np.testing.assert_array_equal(rt.law.hold_state, brake_state(at(1.0, 2.0, 3.0)))
+    assert rt.submit_mission(OTHER).verdict is Verdict.ACCEPTED  # not a copy of a forgotten mission
+
+
+def test_release_waits_for_a_running_cycle_and_gives_up_saying_so() -> None:
+    rt, _, _ = runtime()
+    rt.submit_mission(SHORT)
+    assert rt._cycle_token.acquire(blocking=False)  # a cycle is running
+    try:
+        answer = rt.release(timeout_s=0.01)
+    finally:
+        rt._cycle_token.release()
+    assert (answer.success, answer.message) == (False, "a cycle still ran after 0.01 s: nothing released")
+    assert rt.submit_mission(SHORT).verdict is Verdict.ACCEPTED  # the missions were dropped all the same
+
+
+def test_a_closed_door_refuses_every_mission_with_its_reason_until_opened() -> None:
+    rt, log, _ = runtime()
+    rt.close_door("the planner is inactive")
+    answer = rt.submit_mission(SHORT)
+    assert (answer.verdict, answer.reason) == (Verdict.REJECTED, "the planner is inactive")
+    assert errors(log) == ["waypoint list rejected: the planner is inactive; no mission change"]
+    rt.close_door(None)
+    assert rt.submit_mission(SHORT).verdict is Verdict.ACCEPTED
+
+
+# ---- what the diagnostics report, field by field
+
+
+REQUIRED_FIELDS = (
+    "mission_id phase cycle time_s status source solve_ms iterations cost_J horizon_T_s active_waypoint"
+    " n_targets n_phases fallback cold fallbacks solver_failures odom_fallbacks deadline_misses"
+    " latency_compensation_ms expected_latency_ms odom_age_ms setpoint_lead_ms mission_start_s"
+    " mission_build_s mission_nlps_built nlps capture_time_s missions_rejected missions_duplicate"
+    " last_rejection mission_pending odom_errors odom_losses commanding command_source cycle_exceptions"
+    " command_fallbacks nonfinite_plans thread_restarts conflict held clock_mode solve_budget_ms"
+    " setpoint_gap_max_ms"
+).split()
+COUNTERS = (
+    "odom_fallbacks deadline_misses missions_rejected missions_duplicate odom_errors odom_losses"
+    " cycle_exceptions command_fallbacks nonfinite_plans thread_restarts"
+).split()
+
+
+def test_every_diagnostics_field_is_there_and_the_counters_start_at_zero() -> None:
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at())
+    values = rt.run_cycle(0.0).status.values
+    assert set(REQUIRED_FIELDS) <= set(values), sorted(set(REQUIRED_FIELDS) - set(values))
+    assert {k: values[k] for k in COUNTERS} == dict.fromkeys(COUNTERS, 0)
+    assert all(type(values[k]) is int for k in COUNTERS)
+    assert (values["active_waypoint"], values["n_targets"], values["last_rejection"]) == (0, 0, "")
+    assert math.isnan(values["horizon_T_s"]) and values["setpoint_lead_ms"] == 0.0
+
+
+def test_two_unreadable_waypoint_messages_count_two_received() -> None:
+    rt, _, _ = runtime()
+    rt.reject_waypoints("a")
+    assert rt.reject_waypoints("b").status.values["missions_received"] == 2
+
+
+def test_the_expected_latency_is_the_median_of_the_cycle_solves_not_the_first() -> None:
+    from vhmpc_ros.core.controller import CommandSource, CycleReport
+
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at())
+
+    def report(solve_s: float) -> CycleReport:
+        return CycleReport(0.0, None, CommandSource.SOLVED, solve_s, 1, 1.0, 1.0, 0, 1, False)
+
+    rt._record(dataclasses.replace(report(0.5), status=SolveStatus.OPTIMAL), first=True)
+    for solve_s in (0.02, 0.03, 0.04):
+        rt._record(dataclasses.replace(report(solve_s), status=SolveStatus.OPTIMAL), first=False)
+    rt._record(report(9.0), first=False)  # no status: not a solve, not counted
+    values = rt.run_cycle(0.0).status.values
+    assert values["expected_latency_ms"] == pytest.approx(30.0)
+    assert values["cycle"] == 3 and values["deadline_misses"] == 0
+
+
+def test_a_held_planner_still_reports_a_fault_as_an_error() -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at())
+    rt.hold()
+    rt.on_odometry_invalid(0.01, "nan in pose")
+    out = rt.run_cycle(0.01)
+    assert out.status.level is Level.ERROR
+    assert out.status.message.startswith("odometry invalid (nan in pose): not commanding")
+
+
+def test_close_returns_within_its_timeout_when_a_cycle_hangs() -> None:
+    import threading
+
+    stuck = threading.Event()
+    entered = threading.Event()
+
+    def publish(output) -> None:
+        entered.set()
+        stuck.wait(30.0)
+
+    log, wall = ListLog(), Wall()
+    rt = PlannerRuntime(DET, RuntimeSettings(), clock=lambda: 0.0, publish=publish, log=log, wall=wall)
+    rt.on_odometry(0.0, at())
+    rt.start()
+    rt.request_cycle()
+    assert entered.wait(10.0), "the solver thread did not publish"
+    closer = threading.Thread(target=rt.close, kwargs={"timeout_s": 0.2}, daemon=True)
+    closer.start()
+    closer.join(10.0)
+    hung = closer.is_alive()
+    stuck.set()
+    assert not hung, "close() waited past its timeout for a hung solver thread"
+
+
+def test_a_flight_counts_its_cycles_and_reports_its_phases() -> None:
+    rt, _, f = flying_short(31)  # 0.31 s: the start and three cycles
+    values = f.last().values
+    assert values["mission_id"] == 1 and values["cycle"] == 4
+    assert values["n_phases"] == 2 and values["horizon_T_s"] > 0.5
+    assert values["mission_nlps_built"] == 3 and values["nlps"] == 3
+
+
+def test_a_second_mission_with_the_same_settings_builds_no_nlp() -> None:
+    rt, log, f = flying_short(11)
+    rt.submit_mission(OTHER)
+    f.steps(11)
+    values = f.last().values
+    assert values["mission_id"] == 2 and values["mission_nlps_built"] == 0 and values["nlps"] == 3
+    assert values["cycle_exceptions"] == 0
+
+
+def test_a_cancelled_flight_hovers_with_no_mission_and_no_exception() -> None:
+    rt, _, f = flying_short(11)
+    rt.cancel()
+    f.steps(11)
+    values = f.last().values
+    assert values["phase"] == "idle" and values["cycle_exceptions"] == 0 and values["n_targets"] == 0
+    assert values["nlps"] == 3  # the idle controller keeps the built NLPs
+
+
+def test_realtime_plans_start_after_the_expected_latency_and_never_go_back() -> None:
+    now = {"t": 0.0}
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=False), clock=lambda: now["t"], log=log, wall=Wall())
+    rt.on_odometry(0.0, at(0.0, 0.0, 2.0))
+    rt.set_conflict(None, settled=True)
+    rt.submit_mission(SHORT)
+    assert rt.build_pending()
+    out = rt.run_cycle(0.0)
+    assert rt.mission_id == 1 and out.status.values["cycle_exceptions"] == 0
+    start_s = rt.controller.plan.t0_s
+    assert start_s == pytest.approx(0.05 + rt.lead_s())  # the initial latency, then the link's lead
+    assert out.status.values["latency_compensation_ms"] == pytest.approx(start_s * 1e3)
+    now["t"] = 0.01
+    rt.on_odometry(0.01, at(0.0, 0.0, 2.0))
+    rt.run_cycle(0.01)
+    assert rt.controller.plan.t0_s >= start_s  # a later plan never starts earlier
