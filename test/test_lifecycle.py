@@ -106,6 +106,112 @@ def test_release_drops_the_mission_and_every_nlp_and_the_closed_door_says_why(
     assert f.last().values["mission_nlps_built"] > 0  # built again after the release
 
 
+def test_realtime_suspension_sends_nothing_and_is_no_stall_of_the_stream(prepared) -> None:
+    from sim_plant.plant import Plant
+    from test_runtime import STEP_S, ListLog
+    from vhmpc_ros.core.controller import CommandSource
+    from vhmpc_ros.core.runtime import PlannerRuntime, RuntimeSettings
+
+    wall = [0.0]
+    log = ListLog()
+    settings = RuntimeSettings(lockstep=False, latency_compensation=False)
+    rt = PlannerRuntime(DET, settings, log=log, wall=lambda: wall[0])
+    assert rt.controller.reuse_solvers(prepared[0])
+    plant = Plant(CFG.vehicle, CFG.limits)
+
+    def tick(t: float) -> np.ndarray | None:
+        wall[0] += STEP_S
+        rt.on_odometry(t, plant.state)
+        u = rt.setpoint(t)
+        plant.advance(u, STEP_S)  # None: the plant holds its last input (the test's stand-in failsafe)
+        return u
+
+    rt.on_odometry(0.0, plant.state)
+    rt.submit_mission(SHORT)
+    assert rt.build_pending()
+    t = 0.0
+    for k in range(50):  # 0.5 s of flight, a cycle every 0.1 s
+        t = k * STEP_S
+        if k % 10 == 0:
+            rt.run_cycle(t)
+        assert tick(t) is not None
+    assert rt.suspend().success and rt.suspended
+    for k in range(300):  # 3 s suspended: nothing commanded, no cycle
+        assert tick(t + (k + 1) * STEP_S) is None
+        assert rt.run_cycle(t) is None
+    t += 3.0
+    answer = rt.wake()
+    assert answer.message.startswith("commanding: mission 1 replanned from")
+    assert tick(t) is not None and rt.law.source is CommandSource.HOVER  # braking until the replan
+    out = rt.run_cycle(t)
+    assert out.status.values["setpoint_gap_max_ms"] <= 1e3 * STEP_S + 1e-6  # the pause is no stall
+    assert log.count("warning", "setpoint stream stalled") == 0
+    assert not rt.wake().success and rt.suspend().success and not rt.suspend().success
+
+
+class FakeNode:
+    """What PlannerLifecycle needs of the planner node, recorded."""
+
+    def __init__(self, runtime) -> None:
+        from test_runtime import ListLog
+
+        self.runtime = runtime
+        self.log = ListLog()
+        self.statuses: list = []
+        self.streaming = False
+        self.exit_delay_s: float | None = None
+
+    def get_logger(self):
+        return self.log
+
+    def open_command_stream(self) -> None:
+        self.streaming = True
+
+    def close_command_stream(self) -> None:
+        self.streaming = False
+
+    def publish_status(self, name: str, status) -> None:
+        self.statuses.append((name, status))
+
+    def exit_soon(self, delay_s: float) -> None:
+        self.exit_delay_s = delay_s
+
+
+def test_every_transition_in_process_and_a_failed_configure_says_why(prepared) -> None:
+    from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
+
+    from vhmpc_ros.core.runtime import Level
+    from vhmpc_ros.ros.lifecycle import LIFECYCLE_STATUS, UNCONFIGURED_REASON, PlannerLifecycle
+
+    rt, _ = prepared_runtime(prepared)
+    node = FakeNode(rt)
+    life = PlannerLifecycle(node, prepare_all=True)
+    state = LifecycleState(state_id=1, label="unconfigured")
+    assert rt.suspended and rt.submit_mission(SHORT).reason == UNCONFIGURED_REASON
+
+    def broken() -> tuple[int, float]:
+        raise RuntimeError("no memory for the NLPs")
+
+    rt.prepare_all, working = broken, rt.prepare_all
+    assert life.on_configure(state) == TransitionCallbackReturn.FAILURE
+    name, status = node.statuses[-1]
+    assert name == LIFECYCLE_STATUS and status.level is Level.ERROR
+    assert "on_configure failed: RuntimeError('no memory for the NLPs')" in status.message
+    assert node.log.count("error", "Traceback") == 1
+    assert rt.submit_mission(SHORT).verdict is Verdict.REJECTED  # still unconfigured
+    rt.prepare_all = working
+
+    ok = TransitionCallbackReturn.SUCCESS
+    assert life.on_configure(state) == ok and node.statuses[-1][1].values["state"] == "inactive"
+    assert rt.submit_mission(SHORT).verdict is Verdict.ACCEPTED and rt.suspended and not node.streaming
+    assert life.on_activate(state) == ok and node.streaming and not rt.suspended
+    assert life.on_deactivate(state) == ok and not node.streaming and rt.suspended
+    assert life.on_cleanup(state) == ok and rt.controller.problems == ()
+    assert node.statuses[-1][1].message.startswith("unconfigured: released ")
+    assert life.on_shutdown(state) == ok and node.exit_delay_s is not None
+    assert node.statuses[-1][1].values["state"] == "finalized"
+
+
 @pytest.mark.parametrize(
     "argv, reason",
     [
