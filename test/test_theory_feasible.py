@@ -30,15 +30,15 @@ def _dense(
     traj: ca.Function, duration_s: float, count: int = 4001
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ts = np.linspace(0.0, duration_s, count)
-    x, u, sphi, tth = traj.map(count)(ts.reshape(1, -1))
-    return ts, np.asarray(x), np.vstack([np.asarray(u), np.asarray(sphi), np.asarray(tth)])
+    x, u, sphi, tth, lift = traj.map(count)(ts.reshape(1, -1))
+    return ts, np.asarray(x), np.vstack([np.asarray(u), np.asarray(sphi), np.asarray(tth), np.asarray(lift)])
 
 
 def test_a_flat_segment_is_a_trajectory_of_the_model_from_rest_to_rest() -> None:
     duration = 5.0
     traj = fz.flat_trajectory(CFG, START_M, END_M, duration)
     t = ca.SX.sym("t")
-    x, u, _, _ = traj(t)
+    x, u, *_ = traj(t)
     xdot = ca.Function("xdot", [t], [ca.jacobian(x, t), x, u])
     worst = 0.0
     for ti in np.linspace(0.05, duration - 0.05, 57):
@@ -57,10 +57,11 @@ def test_the_certified_checks_contain_a_dense_sample_and_are_tight() -> None:
     duration = 5.0
     checks = fz._certified_segment_checks(CFG, START_M, END_M, duration)
     ts, _, out = _dense(fz.flat_trajectory(CFG, START_M, END_M, duration), duration)
-    u, sphi, tth = out[0:4], out[4], out[5]
+    u, sphi, tth, lift = out[0:4], out[4], out[5], out[6]
     assert checks["thrust_lo"] <= np.min(u[0]) and np.max(u[0]) <= checks["thrust_hi"]
     assert np.all(np.max(np.abs(u[1:4]), axis=1) <= checks["torque_abs"])
     assert np.max(np.abs(sphi)) <= checks["sin_phi"] and np.max(np.abs(tth)) <= checks["tan_theta"]
+    assert 0 < checks["lift_lo"] <= np.min(lift)
     cost = running_cost(u, CFG.mpc.gamma, CFG.mpc.torque_regularization, CFG.limits)
     integral = float(np.sum(0.5 * (cost[1:] + cost[:-1]) * np.diff(ts)))
     assert integral <= checks["cost_upper"] <= 1.01 * integral

@@ -17,7 +17,8 @@ arithmetic (``vhmpc_ros.tools.intervals``) over sub-intervals of time covering e
 segment: the thrust and torques within their bounds and |phi|, |theta| within the
 tilt bound at every instant (via |sin phi| and |tan theta|), and the cost integral
 bounded from above by the sum of the certified maxima of L times the sub-interval
-widths. T is the shortest of a geometric sequence of durations whose check passes.
+widths. T is the shortest passing duration of a 5 % geometric grid starting at the
+bang-bang time at full spare thrust (found by exponential search and bisection).
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ from vhmpc_ros.tools.intervals import Interval, interval_eval
 # tau^5 (126 - 420 tau + 540 tau^2 - 315 tau^3 + 70 tau^4), highest power first).
 SMOOTHSTEP9 = (70.0, -315.0, 540.0, -420.0, 126.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 TIME_PIECES = 4000  # sub-intervals of each segment for the interval check
-DURATION_START_S = 0.5  # first duration tried per segment (scaled up until certified)
-DURATION_GROWTH = 1.05  # factor between the durations tried
+DURATION_START_S = 0.5  # shortest duration tried per segment
+DURATION_GROWTH = 1.05  # ratio of neighbouring durations on the grid searched
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,8 +113,9 @@ def flat_trajectory(cfg: Config, start_m: np.ndarray, end_m: np.ndarray, duratio
     Returns
     -------
     ca.Function
-        ``traj(t) -> [x, u]``: the state (yaw 0) and input that make the model follow
-        p(t) = A + (B - A) s(t / T) exactly (up to rounding).
+        ``traj(t) -> [x, u, sin_phi, tan_theta, lift_mps2]``: the state (yaw 0) and input
+        that make the model follow p(t) = A + (B - A) s(t / T) exactly (up to rounding),
+        and the quantities the tilt check bounds (lift_mps2 = z'' + g).
     """
     vp = cfg.vehicle
     t = ca.SX.sym("t")
@@ -150,21 +152,29 @@ def flat_trajectory(cfg: Config, start_m: np.ndarray, end_m: np.ndarray, duratio
     x = ca.vertcat(pos, vel, phi, theta, ca.SX.zeros(1), rates)
     u = ca.vertcat(thrust, torque)
     return ca.Function(
-        "flat_segment", [t], [x, u, sphi, sth / cth], ["t"], ["x", "u", "sin_phi", "tan_theta"]
+        "flat_segment",
+        [t],
+        [x, u, sphi, sth / cth, cz],
+        ["t"],
+        ["x", "u", "sin_phi", "tan_theta", "lift_mps2"],
     )
 
 
 def _certified_segment_checks(cfg: Config, start_m: np.ndarray, end_m: np.ndarray, duration_s: float) -> dict:
-    """Return certified maxima over [0, T] of thrust, |torques|, |sin phi|, |tan theta| and the cost bound."""
+    """Return certified bounds over [0, T]: thrust, |torques|, |sin phi|, |tan theta|, c_z, the cost integral.
+
+    |sin phi| and |tan theta| bound the tilt because phi = -atan(c_y / rho) lies in
+    (-pi/2, pi/2) always and theta = atan(c_x / c_z) does while c_z = z'' + g > 0.
+    """
     full = flat_trajectory(cfg, start_m, end_m, duration_s)
     t = ca.SX.sym("t")
-    _, u, sphi, tth = full(t)
+    _, u, sphi, tth, lift = full(t)
     lim = cfg.limits
     cost = running_cost(u, cfg.mpc.gamma, cfg.mpc.torque_regularization, lim)
-    fn = ca.Function("flat_checks", [t], [u, sphi, tth, cost])
+    fn = ca.Function("flat_checks", [t], [u, sphi, tth, cost, lift])
     edges = np.linspace(0.0, duration_s, TIME_PIECES + 1)
     with np.errstate(over="ignore", divide="ignore", invalid="ignore"):  # unbounded pieces fail the check
-        (u_iv, sphi_iv, tth_iv, cost_iv) = interval_eval(fn, [Interval(edges[:-1], edges[1:])])
+        (u_iv, sphi_iv, tth_iv, cost_iv, lift_iv) = interval_eval(fn, [Interval(edges[:-1], edges[1:])])
     widths = np.diff(edges)
     return {
         "thrust_lo": float(np.min(u_iv[0].lo)),
@@ -172,6 +182,7 @@ def _certified_segment_checks(cfg: Config, start_m: np.ndarray, end_m: np.ndarra
         "torque_abs": np.array([float(np.max(v.mag)) for v in u_iv[1:4]]),
         "sin_phi": float(np.max(sphi_iv[0].mag)),
         "tan_theta": float(np.max(tth_iv[0].mag)),
+        "lift_lo": float(np.min(lift_iv[0].lo)),
         "cost_upper": float(np.sum(cost_iv[0].hi * widths) * (1 + 1e-12)),
     }
 
@@ -186,6 +197,7 @@ def _segment_feasible(cfg: Config, checks: dict) -> bool:
         and np.all(checks["torque_abs"] <= torque_max)
         and checks["sin_phi"] <= math.sin(tilt)
         and checks["tan_theta"] <= math.tan(tilt)
+        and checks["lift_lo"] > 0.0  # c_z > 0: theta = atan(c_x / c_z) within (-pi/2, pi/2)
         and all(math.isfinite(v) for v in (checks["thrust_hi"], checks["cost_upper"]))
     )
 
@@ -209,19 +221,45 @@ def certified_feasible_trajectory(
 
 
 def _certified_segment(cfg: Config, start_m: np.ndarray, end_m: np.ndarray) -> FeasibleSegment:
-    """Return the shortest duration of the sequence whose flat segment passes the certified check."""
+    """Return the flat segment of the shortest passing duration on the grid T_0 DURATION_GROWTH^k.
+
+    Exponential search then bisection over k: where the check passes for every duration
+    beyond the first that passes (as it does once the accelerations shrink with T), this
+    is the first passing grid point; otherwise still a passing (certified) one.
+    """
     t_min, t_max = cfg.mpc.phase_duration_min_s, cfg.mpc.phase_duration_max_s
     vp, lim = cfg.vehicle, cfg.limits
     # No rest-to-rest flight is faster than bang-bang at the full spare acceleration.
     spare_mps2 = max(lim.thrust_max_n / vp.mass_kg - vp.gravity_mps2, 1e-9)
     distance_m = float(np.linalg.norm(np.asarray(end_m) - np.asarray(start_m)))
-    duration = max(2.0 * math.sqrt(distance_m / spare_mps2), DURATION_START_S, t_min)
-    while duration <= t_max:
-        checks = _certified_segment_checks(cfg, start_m, end_m, duration)
-        if _segment_feasible(cfg, checks):
-            return FeasibleSegment(
-                np.array(start_m, float), np.array(end_m, float), duration, checks["cost_upper"],
-                checks["thrust_hi"], checks["torque_abs"], checks["sin_phi"], checks["tan_theta"],
-            )  # fmt: skip
-        duration *= DURATION_GROWTH
-    raise ValueError(f"no certified flat segment from {list(start_m)} to {list(end_m)} within {t_max:g} s")
+    first = max(2.0 * math.sqrt(distance_m / spare_mps2), DURATION_START_S, t_min)
+    refusal = f"no certified flat segment from {list(start_m)} to {list(end_m)} within {t_max:g} s"
+    if first > t_max:
+        raise ValueError(refusal)
+    last_k = int(math.floor(math.log(t_max / first) / math.log(DURATION_GROWTH) + 1e-12))
+    results: dict[int, dict | None] = {}
+
+    def passing(k: int) -> bool:
+        if k not in results:
+            checks = _certified_segment_checks(cfg, start_m, end_m, first * DURATION_GROWTH**k)
+            results[k] = checks if _segment_feasible(cfg, checks) else None
+        return results[k] is not None
+
+    failing, step, k = -1, 1, 0
+    while not passing(k):
+        failing = k
+        if k == last_k:
+            raise ValueError(refusal)
+        k, step = min(k + step, last_k), 2 * step
+    while k - failing > 1:
+        mid = (failing + k) // 2
+        if passing(mid):
+            k = mid
+        else:
+            failing = mid
+    checks = results[k]
+    assert checks is not None
+    return FeasibleSegment(
+        np.array(start_m, float), np.array(end_m, float), first * DURATION_GROWTH**k, checks["cost_upper"],
+        checks["thrust_hi"], checks["torque_abs"], checks["sin_phi"], checks["tan_theta"],
+    )  # fmt: skip

@@ -252,7 +252,7 @@ def report_markdown(doc: dict[str, Any], command: str) -> str:
     )
     lines += [f"| {name} | {_fmt(value)} | {status} |" for name, value, status in rows]
     tilt = max(visited["abs_max"][6:8])
-    lines += ["", feasible_text(doc)]
+    lines += ["", per_cycle_text(doc), "", feasible_text(doc)]
     lines += [
         "",
         f"Visited states ({visited['count']}: {visited['source']}): largest |tilt| {tilt:.4g} rad, "
@@ -269,6 +269,20 @@ def report_markdown(doc: dict[str, Any], command: str) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def per_cycle_text(doc: dict[str, Any]) -> str:
+    """Return the report's line of L_t's and L_J's gradient norms at each sampled cycle state."""
+    points = doc["L_t"]["details"]["per_point"]
+    cells = [
+        f"{p['remaining_s']:.3g} s: {_fmt(p['gradient_norm'])}, {_fmt(p['cost_gradient_norm'])}"
+        for p in points
+    ]
+    failed = doc["L_t"]["details"]["failed_solves"]
+    return (
+        "Per sampled cycle (time to go: norm of the gradient of t_f*, of J*): " + "; ".join(cells)
+        + f"; {failed} re-solve(s) failed."
+    )  # fmt: skip
 
 
 def feasible_text(doc: dict[str, Any]) -> str:
