@@ -146,7 +146,7 @@ def test_the_flown_tilt_stays_near_its_bound_under_the_admissible_disturbance(di
     (0.004 rad per unit step): not the cause. So the bound is the nominal margin plus that
     transient for the largest angle-row step of this sequence (0.62 rad/s: 1.314 rad);
     measured 1.293 rad (2.26 rad before a plan leaving the tilt box between its nodes was
-    re-solved), past tilt_max + 0.05 four times, for 0.23 s at most (1.6 s before).
+    re-solved), past tilt_max + 0.05 five times, for 0.25 s at most (1.6 s before).
     """
     result, _, _ = disturbed_flight
     disturbance = make_disturbance("random", ADMISSIBLE_W, "all", seed=1, resample_period_s=0.5)

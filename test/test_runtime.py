@@ -633,10 +633,14 @@ def test_a_mission_replaced_mid_manoeuvre_is_flown_upright() -> None:
     assert speed0 > 5.0  # mid-manoeuvre
 
     assert rt.submit_mission(BACK).mission_id == 2
+    f.step()
+    built = len(rt.controller.problems)  # the mission's NLPs, prepared before its first solve
     f.fly_until(lambda: rt.controller.done, 10.0)
 
     # Before the node tilt bound was tightened on such plans: 1.41 rad.
     _assert_upright_to_capture(f, BACK, switch, speed0)
+    assert rt.controller.tilt_resolves >= 1
+    assert len(rt.controller.problems) == built  # the re-solves built no NLP in flight
     assert log.count("info", "mission 2 complete") == 1
 
 

@@ -553,17 +553,24 @@ class VhMpc:
         )  # fmt: skip
         excess = judge(sol.trajectory)
         bound = limits.tilt_max_rad
-        # From the plan just found, but with the cold NLP's iteration limit: moving the node bound
-        # moves the solution further than a warm start's 30 iterations reach (measured).
-        retry_ocp = self.solver(ocp.settings.n_phases, ocp.settings.terminal, warm=False)
+        # From the plan just found, with the cold NLP's iteration limit when this window's is built
+        # (a mission's first; none is built here, in flight): moving the node bound moves the
+        # solution further than a warm start's 30 iterations reach (measured).
+        cold = self._solvers.get((ocp.settings.n_phases, ocp.settings.terminal, False))
         for _ in range(TILT_RESOLVES):
             if excess <= TILT_EXCESS_TOL_RAD:
                 break
             bound = max(bound - excess, TILT_NODE_BOUND_MIN * limits.tilt_max_rad)
             self.tilt_resolves += 1
-            retry = retry_ocp.solve(
-                x, interior, final, self.mpc.gamma, guess=sol.trajectory, t0_s=t_s, tilt_max_rad=bound
-            )
+            if cold is not None:
+                retry = cold.solve(
+                    x, interior, final, self.mpc.gamma, guess=sol.trajectory, t0_s=t_s, tilt_max_rad=bound
+                )
+            else:
+                retry = ocp.solve(
+                    x, interior, final, self.mpc.gamma, guess=sol.trajectory,
+                    multipliers=(sol.lam_g, sol.lam_x), t0_s=t_s, tilt_max_rad=bound,
+                )  # fmt: skip
             if not self._usable(retry):
                 break
             retry_excess = judge(retry.trajectory)
