@@ -654,3 +654,82 @@ def test_realtime_plans_start_after_the_expected_latency_and_never_go_back() -> 
     rt.on_odometry(0.01, at(0.0, 0.0, 2.0))
     rt.run_cycle(0.01)
     assert rt.controller.plan.t0_s >= start_s  # a later plan never starts earlier
+
+
+# ---- survivors of `make mutate` (runtime group), each killed by its outcome
+
+
+def test_without_a_log_the_lines_go_to_the_planner_logger(caplog: pytest.LogCaptureFixture) -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True))
+    with caplog.at_level("INFO", logger="vhmpc.planner"):
+        rt.submit_mission(SHORT)
+    assert [r.getMessage() for r in caplog.records if r.name == "vhmpc.planner"] == [
+        "mission 1 received: 1 waypoints, final rest point [2.0, 2.0, 2.0] m"
+    ]
+
+
+def test_dead_threads_are_restarted_said_and_the_builder_builds_what_waits() -> None:
+    import threading
+    import time
+
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=False), clock=lambda: 0.0, log=log, wall=Wall())
+    rt.on_odometry(0.0, at(0.0, 0.0, 2.0))
+    rt.set_conflict(None, settled=True)
+    rt.submit_mission(SHORT)  # waits: no builder thread runs yet
+    dead = threading.Thread(target=lambda: None)
+    dead.start()
+    dead.join()
+    rt._solver_thread = rt._builder_thread = dead
+    try:
+        rt.setpoint(0.0)  # the watchdog runs with every setpoint
+        assert errors(log) == [
+            "vhmpc_solver thread died; restarted (restart 1); braking in place until the next plan",
+            "vhmpc_builder thread died; restarted (restart 2); braking in place until the next plan",
+        ]
+        deadline = time.monotonic() + 60.0
+        while rt.mission_id != 1 and time.monotonic() < deadline:
+            rt.run_cycle(0.0)  # starts the mission once the restarted builder has built it
+            time.sleep(0.05)
+        assert rt.mission_id == 1, "the restarted builder never built the waiting mission"
+    finally:
+        rt.close(5.0)
+
+
+def test_a_lockstep_gap_longer_than_the_plan_age_replans_cold_at_once() -> None:
+    rt, log, f = flying_short(25)
+    for _ in range(60):  # 0.6 s without odometry (dropped): the plant flies its last input
+        f.plant.advance(f.setpoints[-1], 0.01)
+    t = f.plant.time_s
+    rt.on_odometry(t, f.plant.state)
+    answer = rt.answer_step(t)
+    assert answer.output is not None and answer.output.status.values["cold"] is True
+    assert f"replanned from the current state at t = {t:.3f} s" in infos(log)
+
+
+def test_wake_while_flying_replans_at_once_from_where_the_vehicle_is() -> None:
+    rt, log, f = flying_short(25)  # the next cycle is due at 0.3 s
+    assert said(rt.suspend()) == (True, "not commanding: mission 1 kept")
+    f.plant.advance(f.setpoints[-1], 0.02)
+    t, x = f.plant.time_s, f.plant.state
+    rt.on_odometry(t, x)
+    woke = rt.wake()
+    at_m = np.round(x[0:3], 2).tolist()
+    assert said(woke) == (True, f"commanding: mission 1 replanned from {at_m} m")
+    answer = rt.answer_step(t)  # 0.27 s: before the cycle boundary, the replan runs at once
+    assert answer.output is not None and answer.output.status.values["cold"] is True
+    assert answer.setpoint is not None
+
+
+def test_a_flight_started_while_yielding_replans_warm_when_the_other_leaves() -> None:
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at(0.0, 0.0, 2.0))
+    rt.set_conflict("another publisher on cmd_wrench")
+    rt.submit_mission(SHORT)
+    first = rt.answer_step(0.0)
+    assert first.setpoint is None and rt.mission_id == 1  # planned, not commanded
+    rt.set_conflict(None)
+    rt.on_odometry(0.01, at(0.0, 0.0, 2.0))
+    answer = rt.answer_step(0.01)  # no gap: the plan in use is still a warm start
+    assert answer.setpoint is not None
+    assert answer.output is not None and answer.output.status.values["cold"] is False
