@@ -449,3 +449,91 @@ def test_continuable_needs_a_limit_and_finite_iterates() -> None:
     assert not _continuable(dataclasses.replace(good, lam_x=None))
     assert not _continuable(dataclasses.replace(good, lam_g=np.array([math.nan])))
     assert not _continuable(dataclasses.replace(good, primal=np.array([math.inf])))
+
+
+# ---- survivors of `make mutate` (controller group), each killed by its outcome
+
+
+def test_a_fallback_report_is_stamped_with_its_cycle_time() -> None:
+    ctrl = ctrl_with([failed()])
+    assert ctrl.cycle(1.25, np.zeros(12)).time_s == 1.25
+
+
+def test_a_path_with_more_times_than_states_is_refused() -> None:
+    with pytest.raises(ValueError):
+        ctrl_with([]).observe_path(np.array([0.0, 0.1, 0.2]), np.zeros((2, 12)))
+
+
+def test_any_windows_covers_every_mission_length_and_prepare_any_builds_them_warm_and_cold() -> None:
+    ctrl = ctrl_with([], None)
+    expected = [(k, "rest") for k in range(1, 7)] + [(6, "position")]
+    assert ctrl.any_windows() == expected
+    assert ctrl.prepare_any() == 2 * len(expected)
+    built = {(s.n_phases, s.terminal, s.warm_start) for s in ctrl.backend.built}
+    assert built == {(k, t, warm) for k, t in expected for warm in (True, False)}
+    assert ctrl.prepare_any() == 0
+    assert ctrl_with([], None, lookahead_phases=2).any_windows() == [
+        (1, "rest"),
+        (2, "rest"),
+        (2, "position"),
+    ]
+
+
+def real_ocp(k: int) -> object:
+    from vhmpc_ros.core.ocp import WaypointOcp
+
+    return WaypointOcp(CFG.vehicle, CFG.limits, OcpSettings.from_mpc(CFG.mpc, k))
+
+
+def seeded(ctrl: VhMpc, traj: Trajectory, first_target: int = 0) -> None:
+    from vhmpc_ros.core.controller import Seed
+
+    ctrl._seed = Seed(traj, first_target, (np.zeros(1), np.zeros(1)), None)
+
+
+def moving_plan(k: int) -> Trajectory:
+    """A plan along MISSION's targets: phase p ends at target p (states only; zero controls)."""
+    tau = np.linspace(0.0, 1.0, N + 1)
+    targets = np.vstack([np.zeros(3), MISSION.targets()])
+    states = np.zeros((k, N + 1, 12))
+    for p in range(k):
+        states[p, :, 0:3] = targets[p] + tau[:, None] * (targets[p + 1] - targets[p])
+    return Trajectory(0.0, np.full(k, 1.0), states, np.zeros((k, N + 1, 4)))
+
+
+def test_a_limited_look_ahead_extends_the_last_plan_with_a_straight_line_to_the_new_target() -> None:
+    ctrl = VhMpc(cfg(solve_budget_s=0.0, lookahead_phases=2), MISSION)
+    ctrl.active = 1  # waypoint 0 passed: the window is now waypoint 1 and the final point
+    plan2 = moving_plan(2)
+    ocp = real_ocp(2)
+    out = ctrl._extended_plan(ocp, plan2, 1, 2)
+    assert out.n_phases == 3 and out.t0_s == plan2.t0_s
+    np.testing.assert_array_equal(out.states[:2], plan2.states)
+    np.testing.assert_array_equal(out.durations_s[:2], plan2.durations_s)
+    np.testing.assert_array_equal(out.states[2, 0], plan2.states[1, -1])  # joined where the plan ended
+    np.testing.assert_array_equal(out.states[2, -1], MISSION.final_state())  # on to the final state
+    d = np.linalg.norm(MISSION.final_position_m - MISSION.waypoints_m[1])
+    assert out.durations_s[2] == pytest.approx(np.clip(2 * np.sqrt(d / 4.0), 0.5, 30.0))
+    seeded(ctrl, plan2)
+    guess = ctrl._guess(0.0, ocp, plan2.states[1, 0])
+    assert guess.n_phases == 2  # the seed's phase 1 (j = active - first target), then the straight line
+    np.testing.assert_allclose(guess.states[0, -1], plan2.states[1, -1], atol=1e-12)
+    np.testing.assert_allclose(guess.states[1, -1], MISSION.final_state(), atol=1e-12)
+
+
+def test_no_guess_from_a_seed_that_ends_before_the_active_target() -> None:
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION)
+    seeded(ctrl, moving_plan(1))
+    ctrl.active = 1
+    assert ctrl._guess(0.0, real_ocp(2), np.zeros(12)) is None
+
+
+def test_a_waypoint_not_reached_at_its_knot_time_keeps_a_short_phase() -> None:
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION, profile=REFERENCE_PROFILE)  # no smoothing of node 0
+    plan3 = moving_plan(3)
+    seeded(ctrl, plan3)
+    guess = ctrl._guess(1.5, real_ocp(3), np.zeros(12))  # half a second past the first knot
+    assert guess.t0_s == 1.5
+    assert guess.durations_s[0] == pytest.approx(0.5 * CFG.mpc.cycle_period_s)
+    np.testing.assert_allclose(guess.states[0, -1], plan3.states[0, -1], atol=1e-9)  # still ends there
+    np.testing.assert_array_equal(guess.durations_s[1:], plan3.durations_s[1:])
