@@ -394,6 +394,58 @@ def test_managed_planner_configure_activate_deactivate_cleanup_shutdown_over_dds
 
 
 @pytest.mark.ros
+def test_a_standby_planner_takes_the_mission_over_when_the_active_one_is_deactivated(procs, ros_node) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from nodes_support import LOCKSTEP, diag_values
+    from nodes_support import SHORT as HOP
+    from vhmpc_ros.ros import qos
+
+    # The standby: in its own namespace (its statuses apart), on the pair's topics by remapping.
+    topics = ("odom", "waypoints", "cmd_wrench", "vhmpc/predicted_path", "vhmpc/active_target")
+    standby_args = ["-r", "__ns:=/standby", *(a for t in topics for a in ("-r", f"{t}:=/{t}"))]
+    start_nodes(procs, plant_args=("-p", "lockstep_timeout_s:=0.5"))
+    procs.start(
+        "standby", [executable("planner"), "--ros-args", *LOCKSTEP, "-p", "autostart:=false", *standby_args]
+    )
+    rec = Recorder(ros_node)
+    standby: list[dict[str, str]] = []
+    ros_node.node.create_subscription(
+        DiagnosticArray,
+        "/diagnostics",
+        lambda m: standby.extend(diag_values(s) for s in m.status if s.name == "standby/planner: mpc"),
+        qos.DIAGNOSTICS,
+    )
+    active, spare = Lifecycle(procs, ros_node), Lifecycle(procs, ros_node, "/standby/planner")
+    rec.wait_ready(procs)
+    assert spare.set("configure") and _one_commander(ros_node)  # inactive: not a commander
+    rec.publish(HOP)  # both take it; only the active one flies it
+    procs.wait_for(lambda: rec.odom[-1][0] > 0.8, FLIGHT_TIMEOUT_S, what="0.8 s of flight", spin=ros_node)
+    assert not standby
+
+    assert active.set("deactivate")
+    procs.wait_for(lambda: _no_commander(ros_node), 30.0, what="no commander", spin=ros_node)
+    t_off = rec.odom[-1][0]
+    assert spare.set("activate")
+
+    def captured() -> bool:
+        return bool(standby) and standby[-1]["phase"] == "captured"
+
+    procs.wait_for(captured, FLIGHT_TIMEOUT_S, what="the standby's capture", spin=ros_node)
+    assert float(standby[0]["mission_start_s"]) >= t_off - 1e-9  # planned from where the vehicle was
+    assert np.linalg.norm(rec.odom[-1][1][0:3] - HOP.final_position_m) <= CFG.mpc.waypoint_tolerance_m
+    # Never two commanders: the standby commanded only with no other publisher on cmd_wrench (its
+    # activation looks at the graph at once, not at its view from its time as a standby).
+    assert all(v["conflict"] == "" or v["commanding"] == "false" for v in standby)
+    assert standby[-1]["conflict"] == "" and _one_commander(ros_node)
+    rec.assert_nothing_rejected()
+
+
+def _one_commander(probe) -> bool:
+    return probe.node.count_publishers("/cmd_wrench") == 1
+
+
+@pytest.mark.ros
 def test_default_start_is_active_and_flies_the_thesis_mission(procs, ros_node) -> None:
     start_nodes(procs)  # no autostart parameter: configured and activated at start
     rec = Recorder(ros_node)

@@ -210,13 +210,16 @@ class PlannerNode(LifecycleNode):
 
     def _check_conflict(self) -> None:
         """Look for another publisher on the command topic or another node of this name."""
+        if self.cmd_pub is None:
+            return  # not active, so no commander: activate looks at the graph at once
         topic = self.resolve_topic_name(self.section.cmd_topic)
-        others = self.count_publishers(topic) - (self.cmd_pub is not None)
+        publishers = self.count_publishers(topic)
+        others = publishers - 1
         name, namespace = self.get_name(), self.get_namespace()
         twins = sum(1 for n, ns in self.get_node_names_and_namespaces() if (n, ns) == (name, namespace)) - 1
         reason = None
         if others > 0:
-            reason = f"another publisher on {topic} ({others + 1} in all)"
+            reason = f"another publisher on {topic} ({publishers} in all)"
         elif twins > 0:
             reason = f"another node named {namespace.rstrip('/')}/{name} on the graph"
         settled = (self._wall.now().nanoseconds - self._up_ns) * 1e-9 >= GRAPH_SETTLE_S
@@ -244,6 +247,7 @@ class PlannerNode(LifecycleNode):
         """Create the cmd_wrench publisher (activate)."""
         if self.cmd_pub is None:
             self.cmd_pub = self.create_publisher(WrenchStamped, self.section.cmd_topic, qos.CMD_WRENCH)
+            self._check_conflict()  # what the graph shows now, not at the last periodic look
 
     def close_command_stream(self) -> None:
         """Destroy the cmd_wrench publisher (deactivate, shutdown): no commander left on the graph."""
