@@ -64,8 +64,10 @@ class ScriptedOcp:
         self.script = script
         self.calls: list[dict] = []
 
-    def solve(self, x0, interior, final, gamma, guess=None, multipliers=None, t0_s=0.0):
-        self.calls.append({"x0": x0, "interior": interior, "final": final, "t0_s": t0_s})
+    def solve(self, x0, interior, final, gamma, guess=None, multipliers=None, t0_s=0.0, tilt_max_rad=None):
+        self.calls.append(
+            {"x0": x0, "interior": interior, "final": final, "t0_s": t0_s, "tilt": tilt_max_rad}
+        )
         return self.script.pop(0)(t0_s, self.settings.n_phases) if self.script else None
 
 
@@ -537,3 +539,57 @@ def test_a_waypoint_not_reached_at_its_knot_time_keeps_a_short_phase() -> None:
     assert guess.durations_s[0] == pytest.approx(0.5 * CFG.mpc.cycle_period_s)
     np.testing.assert_allclose(guess.states[0, -1], plan3.states[0, -1], atol=1e-9)  # still ends there
     np.testing.assert_array_equal(guess.durations_s[1:], plan3.durations_s[1:])
+
+
+def tilted_plan(phi_rad: float, k: int = 3, t0_s: float = 0.0, psi_rad: float = 0.0) -> Trajectory:
+    traj = plan(t0_s, k)
+    traj.states[..., 6] = phi_rad
+    traj.states[..., 8] = psi_rad
+    return traj
+
+
+def test_the_tilt_excess_is_judged_on_roll_and_pitch_over_the_horizon() -> None:
+    from vhmpc_ros.core.controller import plan_tilt_excess_rad
+
+    x0 = np.zeros(12)
+    assert plan_tilt_excess_rad(tilted_plan(0.3), x0, 0.5, 0.3) == pytest.approx(-0.2)
+    pitched = plan(0.0, 3)
+    pitched.states[..., 7] = -0.7
+    assert plan_tilt_excess_rad(pitched, x0, 0.5, 0.3) == pytest.approx(0.2)
+    assert plan_tilt_excess_rad(tilted_plan(0.0, psi_rad=2.0), x0, 0.5, 0.3) == pytest.approx(
+        -0.5
+    )  # yaw free
+    late = plan(0.0, 3)
+    late.states[2, :, 6] = 1.0  # tilted only in the last phase, 2 s on: outside the judged 0.3 s
+    assert plan_tilt_excess_rad(late, x0, 0.5, 0.3) == pytest.approx(-0.5)
+    start = np.zeros(12)
+    start[6] = 0.9  # a tilted start widens the box for recover_s only
+    assert plan_tilt_excess_rad(tilted_plan(0.6), start, 0.5, 0.3, recover_s=0.1) == pytest.approx(0.1)
+    assert plan_tilt_excess_rad(tilted_plan(0.6), start, 0.5, 0.05, recover_s=0.1) == pytest.approx(-0.3)
+
+
+class TiltBackend(ScriptedBackend):
+    takes_tilt_bound = True
+
+
+def test_a_plan_leaving_the_tilt_box_is_re_solved_with_a_tighter_node_bound() -> None:
+    bound = CFG.limits.tilt_max_rad
+    # 0.3 rad past the box, then 0.2, then 0.1: two re-solves, each from the plan just found
+    script = [
+        lambda t0, k, e=e: solution(SolveStatus.OPTIMAL, tilted_plan(bound + e, k, t0))
+        for e in (0.3, 0.2, 0.1)
+    ]
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION, backend=TiltBackend(script))
+    report = ctrl.cycle(0.0, np.zeros(12))
+    assert report.source is CommandSource.SOLVED and ctrl.tilt_resolves == 2
+    calls = ctrl.solver(3, "rest", warm=False).calls
+    assert [c["tilt"] for c in calls] == [None, pytest.approx(bound - 0.3), pytest.approx(bound - 0.3 - 0.2)]
+    assert all(np.array_equal(c["final"], MISSION.final_state()) for c in calls)
+    assert np.max(np.abs(ctrl.plan.states[..., 6])) == pytest.approx(bound + 0.1)  # the best one is flown
+    inside = [lambda t0, k: solution(SolveStatus.OPTIMAL, tilted_plan(bound - 0.1, k, t0))]
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION, backend=TiltBackend(inside))
+    ctrl.cycle(0.0, np.zeros(12))
+    assert ctrl.tilt_resolves == 0
+    untilted = ctrl_with([lambda t0, k: solution(SolveStatus.OPTIMAL, tilted_plan(bound + 0.3, k, t0))])
+    untilted.cycle(0.0, np.zeros(12))
+    assert untilted.tilt_resolves == 0  # a backend without the bound is not re-solved
