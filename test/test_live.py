@@ -145,3 +145,13 @@ def test_live_serves_the_plants_odometry_to_a_foxglove_client(procs, tmp_path) -
     assert np.allclose([p.x, p.y, p.z], [0.0, 0.0, 0.0], atol=1e-6)  # the plant at its start, held
     assert procs.stop("live") == 0, procs.report()
     assert re.search(r"^\s+\d+\s+/odom$", live.output(), re.MULTILINE)  # its count of /odom served
+
+
+def test_live_without_foxglove_sdk_says_what_to_install(monkeypatch, capsys) -> None:
+    import sys
+
+    from vhmpc_ros.tools.commands import live
+
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # as on a ROS install without the package
+    assert live.main(["--duration", "0"]) == 2
+    assert "needs the foxglove-sdk package: pip install foxglove-sdk" in capsys.readouterr().err

@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until stopped; print the message count of each topic."""
+    try:
+        import foxglove  # noqa: F401 - a requirement of the pip path, perhaps not of a ROS install
+    except ImportError:
+        raise cli_common.CliError("needs the foxglove-sdk package: pip install foxglove-sdk") from None
     from vhmpc_ros.tools.live import serve_graph
 
     counts = serve_graph(args.host, args.port, args.duration, say=lambda line: print(line, flush=True))
