@@ -66,7 +66,14 @@ class ScriptedOcp:
 
     def solve(self, x0, interior, final, gamma, guess=None, multipliers=None, t0_s=0.0, tilt_max_rad=None):
         self.calls.append(
-            {"x0": x0, "interior": interior, "final": final, "t0_s": t0_s, "tilt": tilt_max_rad}
+            {
+                "x0": x0,
+                "interior": interior,
+                "final": final,
+                "t0_s": t0_s,
+                "tilt": tilt_max_rad,
+                "guess": guess,
+            }
         )
         return self.script.pop(0)(t0_s, self.settings.n_phases) if self.script else None
 
@@ -593,3 +600,37 @@ def test_a_plan_leaving_the_tilt_box_is_re_solved_with_a_tighter_node_bound() ->
     untilted = ctrl_with([lambda t0, k: solution(SolveStatus.OPTIMAL, tilted_plan(bound + 0.3, k, t0))])
     untilted.cycle(0.0, np.zeros(12))
     assert untilted.tilt_resolves == 0  # a backend without the bound is not re-solved
+
+
+def test_without_cold_first_only_a_solve_is_cold_until_there_is_a_seed_and_after_a_new_mission() -> None:
+    ctrl = ctrl_with([solved(), solved(), failed(), solved()], profile=REFERENCE_PROFILE)
+    assert ctrl.mission is not None and ctrl_with([], None).mission is None
+    assert ctrl.cycle(0.0, np.zeros(12)).cold
+    assert not ctrl.cycle(0.1, np.zeros(12)).cold
+    ctrl.set_mission(Mission(np.zeros((0, 3)), np.ones(3)))
+    report = ctrl.cycle(0.2, np.zeros(12))
+    assert report.cold and report.iterations == 7  # a failed solve reports its iterations too
+    assert ctrl.cycle(0.3, np.zeros(12)).cold  # no seed after a failure without warm_after_failure
+
+
+def test_the_tilted_start_is_forgiven_for_one_cycle_and_re_solves_start_from_the_plan() -> None:
+    bound = CFG.limits.tilt_max_rad
+    x0 = np.zeros(12)
+    x0[6] = bound + 0.1
+
+    def ramp(t0, k):  # from the start's tilt back inside the box within the first 0.1 s phase
+        traj = plan(t0, k)
+        traj.durations_s[0] = CFG.mpc.cycle_period_s
+        tau = traj.tau
+        traj.states[0, :, 6] = bound + 0.09 - (0.29) * 0.5 * (tau + 1.0)
+        traj.states[1:, :, 6] = bound - 0.2
+        return solution(SolveStatus.OPTIMAL, traj)
+
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION, backend=TiltBackend([ramp]))
+    ctrl.cycle(0.0, x0)
+    assert ctrl.tilt_resolves == 0
+    script = [lambda t0, k: solution(SolveStatus.OPTIMAL, tilted_plan(bound + 0.3, k, t0)), solved()]
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION, backend=TiltBackend(script))
+    ctrl.cycle(0.0, np.zeros(12))
+    first, retry = ctrl.solver(3, "rest", warm=False).calls
+    assert first["guess"] is None and np.max(retry["guess"].states[..., 6]) == pytest.approx(bound + 0.3)
