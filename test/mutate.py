@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-COPIED = ("vhmpc_ros", "msg_adapters", "sim_plant", "config", "test", "setup.cfg")
+COPIED = ("vhmpc_ros", "msg_adapters", "sim_plant", "config", "bench", "test", "setup.cfg")
 EQUIVALENT_FILE = ROOT / "test" / "equivalent_mutants.txt"
 SEED = 17
 
@@ -138,7 +138,7 @@ def _prepare(group: Group, work: Path, root: Path = ROOT) -> tuple[list[str], li
     lines = ["", "[mutmut]", "source_paths =", "    vhmpc_ros", "    msg_adapters", "    sim_plant"]
     lines += ["only_mutate =", *(f"    {f}" for f in files)]
     lines += ["pytest_add_cli_args_test_selection =", *(f"    {t}" for t in tests)]
-    lines += ["pytest_add_cli_args =", "    -p", "    no:randomly", "also_copy =", "    config"]
+    lines += ["pytest_add_cli_args =", "    -p", "    no:randomly", "also_copy =", "    config", "    bench"]
     lines += ["timeout_multiplier = 5.0", "timeout_constant = 20.0"]
     with open(work / "setup.cfg", "a") as cfg:
         cfg.write("\n".join(lines) + "\n")
