@@ -327,3 +327,40 @@ def test_a_solver_that_raises_or_returns_nan_is_a_failure_not_a_plan(monkeypatch
     sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4)
     assert sol.status is SolveStatus.FAILED  # IPOPT said it succeeded; the iterate is not finite
     assert sol.solver_status == "Solve_Succeeded" and sol.iterations == 3
+
+
+# ---- survivors of `make mutate` (ocp group), each killed by its outcome
+
+
+def test_the_guess_moves_each_phase_toward_its_own_target() -> None:
+    sigma = np.array([0.0, 0.5, 1.0])
+    final = np.zeros(12)
+    final[0:3] = [4.0, 4.0, 0.0]
+    _, states, _ = straight_line_guess(np.zeros(12), [[4.0, 0.0, 0.0]], final, VP, [sigma, sigma])
+    np.testing.assert_allclose(states[1][1, 3:6], [0.0, 1.5 * 4.0 / 2.0, 0.0])  # along +y only
+
+
+def test_the_phase_count_and_duration_guards_at_their_edges() -> None:
+    assert OcpSettings(n_phases=50).n_phases == 50
+    with pytest.raises(ValueError, match=r"^n_phases must be in \[1, 50\], got 51$"):
+        OcpSettings(n_phases=51)
+    with pytest.raises(ValueError, match=r"^need 0 < duration_min_s < duration_max_s$"):
+        OcpSettings(n_phases=1, duration_min_s=2.0, duration_max_s=1.0)
+
+
+def test_a_wall_time_limit_stops_the_solve() -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=8, max_wall_time_s=1e-9))
+    final = np.zeros(12)
+    final[0] = 1.0
+    sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4)
+    assert sol.status is SolveStatus.TIME_LIMIT and sol.solver_status == "Maximum_WallTime_Exceeded"
+
+
+def test_a_two_phase_solve_passes_through_its_waypoint() -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=2, nodes_per_phase=8))
+    final = np.zeros(12)
+    final[0:3] = [2.0, 0.0, 0.0]
+    sol = ocp.solve(np.zeros(12), [1.0, 1.0, 0.0], final, 1e-4)  # a flat list is one waypoint
+    assert sol.status.usable
+    np.testing.assert_allclose(sol.trajectory.states[0, -1, 0:3], [1.0, 1.0, 0.0], atol=1e-8)
+    np.testing.assert_allclose(sol.trajectory.states[1, -1], final, atol=1e-8)
