@@ -510,7 +510,7 @@ def moving_plan(k: int) -> Trajectory:
     return Trajectory(0.0, np.full(k, 1.0), states, np.zeros((k, N + 1, 4)))
 
 
-def test_a_limited_look_ahead_extends_the_last_plan_with_a_straight_line_to_the_new_target() -> None:
+def test_a_short_window_extends_the_last_plan_with_a_straight_line_to_the_new_target() -> None:
     ctrl = VhMpc(cfg(solve_budget_s=0.0, lookahead_phases=2), MISSION)
     ctrl.active = 1  # waypoint 0 passed: the window is now waypoint 1 and the final point
     plan2 = moving_plan(2)
