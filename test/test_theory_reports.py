@@ -11,10 +11,14 @@ Two checks keep them from going stale:
   number within ``REL_TOL`` (printed to 3-4 significant digits; the solves are
   deterministic, IPOPT without a wall-time budget, seeded samples). Only the wall-time
   line is skipped.
+
+The fresh plan's ``plan.json`` is also checked for what docs/theory.md says of it: which
+nodes the spread covers, sum w H = 0, the spread goal, H flat on every thrust arc.
 """
 
 from __future__ import annotations
 
+import json
 import re
 import shlex
 from pathlib import Path
@@ -77,7 +81,6 @@ def test_docs_quote_the_committed_reports_verbatim() -> None:
     [
         ("bounds_reduced.md", bounds_cmd.main, []),
         ("experiments_reduced.md", experiments_cmd.main, []),
-        ("plan_hamiltonian.md", plan_cmd.main, ["--no-figures"]),
     ],
 )
 def test_reduced_report_matches_a_fresh_run(
@@ -90,6 +93,30 @@ def test_reduced_report_matches_a_fresh_run(
     bad = _numbers_match(fresh, committed)
     hint = f"docs/theory_reports/{name} is stale: re-run the command at its top and update docs/theory.md"
     assert not bad, hint + "\n" + "\n".join(bad[:20])
+
+
+@pytest.fixture(scope="module")
+def plan_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("plan")
+    argv = _command((REPORTS / "plan_hamiltonian.md").read_text())
+    assert plan_cmd.main([*argv, "--no-figures", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_plan_report_matches_a_fresh_run(plan_dir: Path) -> None:
+    bad = _numbers_match((plan_dir / "report.md").read_text(), (REPORTS / "plan_hamiltonian.md").read_text())
+    assert not bad, "docs/theory_reports/plan_hamiltonian.md is stale\n" + "\n".join(bad[:20])
+
+
+def test_plan_json_says_which_nodes_and_passes_the_primary_check(plan_dir: Path) -> None:
+    plan = json.loads((plan_dir / "plan.json").read_text())
+    assert plan["hamiltonian_spread_nodes"].startswith("interior nodes 1..N-1")
+    assert all(abs(v) < 1e-8 for v in plan["hamiltonian_weighted_mean"])  # sum w H = 0: the KKT condition
+    assert max(plan["hamiltonian_rel_spread"]) <= 0.2  # the goal on the spread
+    arcs = plan["hamiltonian_thrust_arcs"]
+    assert len(arcs) == len(plan["phase_durations_s"]) and all(arcs)
+    # docs/theory.md: H is flat on every thrust arc; what is left steps at the switches.
+    assert max(a["max_deviation"] for phase in arcs for a in phase) < 0.02
 
 
 def test_the_comparison_catches_a_changed_figure() -> None:
