@@ -78,14 +78,17 @@ def stop_reason(summary: dict[str, Any]) -> str | None:
     """Return why a flight did not complete, from what the planner and plant said (None if it did)."""
     if summary.get("success"):
         return None
-    said = summary.get("warnings", [])
-    for node in ("planner", "plant"):
-        for w in said:
-            if w["node"] == node and ("not commanding" in w["message"] or "failsafe" in w["message"]):
-                return f"{node}: {w['message']}"
-    if said:
-        return f"{said[-1]['node']}: {said[-1]['message']}"
-    return "timed out" if summary.get("timed_out") else "not completed"
+    # The plant's failsafe holds every vehicle before its first setpoint: that says nothing.
+    said = [w for w in summary.get("warnings", []) if "no setpoint yet" not in w["message"]]
+    stopped = [w for w in said if w["node"] == "planner" and "not commanding" in w["message"]]
+    passed = sum(1 for w in summary["waypoints"] if w["passed"])
+    where = f"{passed}/{len(summary['waypoints'])} waypoints passed"
+    if not summary.get("mission_started", True):
+        why = stopped[0]["message"] if stopped else "no plan"
+        return f"mission never started: planner: {why}"
+    last = stopped[-1] if stopped else (said[-1] if said else None)
+    said_last = f"; last said: {last['node']}: {last['message']}" if last else ""
+    return f"{'timed out' if summary.get('timed_out') else 'not completed'}, {where}{said_last}"
 
 
 def fly_real(delay_ms: float | None, loss: float, seed: int, timeout_s: float, out: Path) -> dict[str, Any]:
