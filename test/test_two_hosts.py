@@ -459,9 +459,7 @@ def test_demo_completes_over_fifty_milliseconds_and_ten_percent_loss_between_two
         assert counts["forwarded"] > 300
 
 
-def test_the_demo_knows_when_the_planner_has_the_mission_and_keeps_what_the_nodes_said_was_wrong():
-    # The demo publishes the mission again until the planner's status shows it (a sample written
-    # just after the match can miss a reader that had not matched yet over a lossy link).
+def test_the_demo_keeps_each_kind_of_warning_the_nodes_gave():
     from msg_adapters import diagnostics_from_report
     from vhmpc_ros.tools.demo import MAX_WARNINGS, FlightLog
 
@@ -470,14 +468,8 @@ def test_the_demo_knows_when_the_planner_has_the_mission_and_keeps_what_the_node
     def hear(name, level, message, **values):
         log.add_diagnostics(diagnostics_from_report(name, level, message, values, 1.0))
 
-    hear("planner: mpc", 0, "idle: holding hover, waiting for waypoints", mission_id=0, mission_pending=0)
+    hear("planner: mpc", 0, "idle: holding hover, waiting for waypoints", mission_id=0)
     hear("plant: sim", 2, "failsafe hold: no setpoint yet")
-    assert not log.mission_heard()
-    hear("planner: mpc", 0, "idle: holding hover, mission pending", mission_id=0, mission_pending=1)
-    assert log.mission_heard() and not log.mission_heard(2)
-    copy = FlightLog()
-    copy.add_diagnostics(diagnostics_from_report("planner: mpc", 0, "x", {"missions_duplicate": 1}, 1.0))
-    assert copy.mission_heard()  # the planner had it already
     for k in range(2 * MAX_WARNINGS):
         hear("planner: mpc", 2, f"odometry stale (0.4{k} s old): not commanding", mission_id=1)
         hear("planner: mpc", 1, f"solver: {k}: using previous plan", mission_id=1)

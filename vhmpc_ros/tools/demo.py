@@ -49,10 +49,6 @@ SPIN_PERIOD_S = 0.01
 PROGRESS_PERIOD_S = 1.0
 RECORDER_NODE = "vhmpc_recorder"
 RECORDED_TOPICS = ("odom", "cmd_wrench", "waypoints", "diagnostics")  # recording before the mission
-# Until the planner's status shows the mission, it is published again this often: over a lossy link
-# a reliable sample written right after the match may never reach a reader that had not yet
-# matched the writer (the planner ignores a copy of the mission it has).
-MISSION_RESEND_S = 3.0
 WARN_LEVEL = 1  # diagnostic_msgs/DiagnosticStatus.WARN
 MAX_WARNINGS = 20
 _NUMBER = re.compile(r"-?\d+(\.\d+)?")
@@ -284,14 +280,6 @@ class FlightLog:
         shape = _NUMBER.sub("#", status.message)
         if all(n != node or _NUMBER.sub("#", m) != shape for n, m in self.warnings):
             self.warnings.append((node, status.message))
-
-    def mission_heard(self, mission_id: int = 1) -> bool:
-        """Return True once the planner's status shows it has the mission (pending, flying or a copy)."""
-        mid = str(mission_id)
-        return any(
-            mid in (v.get("mission_id"), v.get("mission_pending")) or _number(v, "missions_duplicate") > 0
-            for v in self.planner
-        )
 
     def mission_report(self, mission_id: int = 1) -> dict[str, str] | None:
         """Return the planner's latest status of the given mission."""
@@ -559,15 +547,10 @@ def run_demo(
         flight.published_s = watcher.odom[-1][0] if watcher.odom else None
         deadline = time.monotonic() + options.timeout_s
         next_progress = time.monotonic()
-        next_resend = time.monotonic() + MISSION_RESEND_S
         timed_out = False
         while True:
             watcher.spin_for(SPIN_PERIOD_S * 5)
             _check_alive(watched)
-            if time.monotonic() >= next_resend and not watcher.log.mission_heard():
-                say(f"no word of the mission from the planner in {MISSION_RESEND_S:g} s: publishing it again")
-                watcher.publish_mission()
-                next_resend = time.monotonic() + MISSION_RESEND_S
             report = watcher.mission_report()
             if flight.t0_s is None and report is not None:
                 flight.t0_s = _number(report, "mission_start_s")
