@@ -150,8 +150,9 @@ def real_table(flights: list[dict[str, Any]], reference_s: float | None) -> str:
     """Return the Markdown table of realtime flights (flight time also over the loopback reference)."""
     lines = [
         "| one-way delay | loss each way | completed | flight time [s] | / loopback | fallbacks / cycles "
-        "| plant failsafe | frames forwarded / dropped | load (1 min) | why not completed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| plant failsafe | max tilt [rad] | end: distance [m], speed [m/s] | frames forwarded / dropped "
+        "| load (1 min) | why not completed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for f in flights:
         where = "loopback (one host)" if f["loopback"] else f"{f['delay_ms']:g} ms"
@@ -164,10 +165,16 @@ def real_table(flights: list[dict[str, Any]], reference_s: float | None) -> str:
         lines.append(
             f"| {where} | {loss} | {'yes' if f['success'] else 'NO'} | {'-' if t is None else f'{t:.2f}'} "
             f"| {ratio} | {f.get('fallbacks', '-')} / {f.get('cycles', '-')} "
-            f"| {f.get('plant_failsafe_engagements', '-')} | {frames} | {f['load_average_start'][0]:.1f} "
+            f"| {f.get('plant_failsafe_engagements', '-')} | {_num(f.get('max_tilt_rad'))} "
+            f"| {_num(f.get('final_error_m'), 1)}, {_num(f.get('final_speed_mps'))} "
+            f"| {frames} | {f['load_average_start'][0]:.1f} "
             f"| {f.get('stop_reason') or ''} |"
         )
     return "\n".join(lines)
+
+
+def _num(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def reference_time_s(flights: list[dict[str, Any]]) -> float | None:
@@ -193,14 +200,15 @@ def figure(
     linked = [f for f in flights if not f.get("loopback")]
     done = [f["flight_time_s"] for f in linked if f["success"]]
     top = max(done + ([reference_s] if reference_s else []), default=10.0) * 1.15
-    for loss in sorted({f["loss"] for f in linked}):
+    for k, loss in enumerate(sorted({f["loss"] for f in linked})):
         row = sorted((f for f in linked if f["loss"] == loss), key=lambda f: f["delay_ms"])
         ok = [f for f in row if f["success"]]
         (line,) = ax.plot([f["delay_ms"] for f in ok], [f["flight_time_s"] for f in ok], "o-",
                           label=f"loss {100 * loss:g} % each way")  # fmt: skip
         failed = [f["delay_ms"] for f in row if not f["success"]]
         if failed:
-            ax.plot(failed, [top] * len(failed), "x", color=line.get_color(), markersize=10, mew=2)
+            top_k = top * (1.0 - 0.03 * k)  # one row per loss, so coinciding failures stay visible
+            ax.plot(failed, [top_k] * len(failed), "x", color=line.get_color(), markersize=10, mew=2)
     if reference_s:
         ax.axhline(reference_s, color="k", lw=1, ls="--", label=f"{reference} {reference_s:.2f} s")
         ax.axhspan(reference_s, 1.1 * reference_s, color="0.85", label=f"within 10 % of {reference}")
@@ -232,7 +240,7 @@ def run_real(args: argparse.Namespace, delays: list[float], losses: list[float])
         plan.append(cell)
         if k % args.loopback_every == 0 or k == len(cells):
             plan.append((None, 0.0))
-    flights_dir = args.out.with_suffix("")
+    flights_dir = args.flights_dir or Path("runs") / args.out.stem  # figures and logs: not for the repo
     start = time.monotonic()
     flights = []
     for k, (delay, loss) in enumerate(plan):
@@ -261,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loopback-every", type=int, default=4, help="--real: a loopback flight after N cells")
     p.add_argument("--timeout-s", type=float, default=60.0, help="--real: wall time allowed per flight")
     p.add_argument("--beyond-timeout-s", type=float, default=30.0, help="--real: the same for --beyond-ms")
+    p.add_argument("--flights-dir", type=Path, help="--real: each demo's output (default runs/<out stem>)")
     p.add_argument("--out", type=Path, default=Path("bench/results/link-sweep.json"))
     args = p.parse_args(argv)
     delays = [float(v) for v in args.delays_ms.split(",")]

@@ -125,6 +125,9 @@ def test_failure_causes_name_what_went_wrong():
     capture = failure_cause({**base, "fallbacks": 0}, CFG, max_tilt_rad=0.2)
     assert capture["cause_kind"] == "not_captured"
     assert "speed 3.00 m/s" in capture["cause"] and "fallback" not in capture["cause"]
+    assert "not attainable" not in capture["cause"]
+    pushed = failure_cause({**base, "fallbacks": 0}, CFG, max_tilt_rad=0.2, position_drift_mps=0.88)
+    assert "rest not attainable: w moves the position at 0.88 m/s" in pushed["cause"]
     assert failure_cause({**base, "success": True}, CFG, 0.0) == {"cause_kind": None, "cause": None}
 
 

@@ -263,11 +263,16 @@ def run_campaign_member(cfg: Config, draw: Draw, plan_nodes: int = 20) -> dict[s
             traceback=traceback.format_exc(limit=4),
         )
         return record
-    record.update(_flight_record(result, cfg, optimal_s))
+    # w on the position rows moves the vehicle at that speed whatever its velocity: holding a
+    # point then takes a velocity of that size, which no capture below capture_speed_mps allows.
+    w_end = np.asarray(disturbance(float(result.times_s[-1]), result.states[-1]), dtype=float)
+    record.update(_flight_record(result, cfg, optimal_s, float(np.linalg.norm(w_end[0:3]))))
     return record
 
 
-def _flight_record(result: SimResult, cfg: Config, optimal_s: float | None) -> dict[str, Any]:
+def _flight_record(
+    result: SimResult, cfg: Config, optimal_s: float | None, position_drift_mps: float = 0.0
+) -> dict[str, Any]:
     summary = result.summary()
     targets = summary["waypoints"] + [summary["final"]]
     flight_s = float(summary["flight_time_s"])
@@ -290,19 +295,24 @@ def _flight_record(result: SimResult, cfg: Config, optimal_s: float | None) -> d
         "solver_failures": summary["solver_failures"],
         "solver_failure_statuses": summary["solver_failure_statuses"],
         "max_disturbance_norm": summary["max_disturbance_norm"],
+        "final_position_drift_mps": position_drift_mps,
         "wall_time_s": summary["wall_time_s"],
         "solve_times_ms": [round(float(v), 3) for v in result.solve_times_ms()],
     }
-    record.update(failure_cause(summary, cfg, float(tilt)))
+    record.update(failure_cause(summary, cfg, float(tilt), position_drift_mps))
     return record
 
 
-def failure_cause(summary: dict[str, Any], cfg: Config, max_tilt_rad: float) -> dict[str, Any]:
+def failure_cause(
+    summary: dict[str, Any], cfg: Config, max_tilt_rad: float, position_drift_mps: float = 0.0
+) -> dict[str, Any]:
     """Return {cause_kind, cause} of a flight (both None when it succeeded).
 
     The kinds: ``stalled`` (the time limit came with an interior waypoint not yet passed),
     ``not_captured`` (every waypoint passed, the final rest state not held), each with what
-    was seen: the closest approach, the fallbacks and their solver statuses, a tilt at the limit.
+    was seen: the closest approach, the fallbacks and their solver statuses, a tilt at the limit,
+    and, when the disturbance on the position rows at the end (``position_drift_mps``, the
+    speed it moves the vehicle at) exceeds the capture speed, that rest was not attainable.
     """
     if summary["success"]:
         return {"cause_kind": None, "cause": None}
@@ -324,11 +334,17 @@ def failure_cause(summary: dict[str, Any], cfg: Config, max_tilt_rad: float) -> 
             "cause": f"waypoint {k + 1} of {len(summary['waypoints'])} not passed by {t_end:.1f} s: "
             f"closest approach {d:.2f} m > rho {rho} m{tail}",
         }
+    capture_mps = cfg.mpc.capture_speed_mps
+    if position_drift_mps > capture_mps:
+        tail += (
+            f"; rest not attainable: w moves the position at {position_drift_mps:.2f} m/s, so holding "
+            f"the point takes a velocity of that size, above the capture speed {capture_mps} m/s"
+        )
     return {
         "cause_kind": "not_captured",
         "cause": f"final rest state not captured by {t_end:.1f} s: position error "
         f"{summary['final_error_m']:.2f} m, speed {summary['final_speed_mps']:.2f} m/s "
-        f"(capture within rho {rho} m below {cfg.mpc.capture_speed_mps} m/s){tail}",
+        f"(capture within rho {rho} m below {capture_mps} m/s){tail}",
     }
 
 
