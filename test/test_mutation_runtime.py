@@ -677,6 +677,7 @@ def test_dead_threads_are_restarted_said_and_the_builder_builds_what_waits() -> 
     rt.on_odometry(0.0, at(0.0, 0.0, 2.0))
     rt.set_conflict(None, settled=True)
     rt.submit_mission(SHORT)  # waits: no builder thread runs yet
+    rt._build_due.clear()  # as a builder that took the request and died would have left it
     dead = threading.Thread(target=lambda: None)
     dead.start()
     dead.join()
@@ -687,7 +688,7 @@ def test_dead_threads_are_restarted_said_and_the_builder_builds_what_waits() -> 
             "vhmpc_solver thread died; restarted (restart 1); braking in place until the next plan",
             "vhmpc_builder thread died; restarted (restart 2); braking in place until the next plan",
         ]
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + 30.0
         while rt.mission_id != 1 and time.monotonic() < deadline:
             rt.run_cycle(0.0)  # starts the mission once the restarted builder has built it
             time.sleep(0.05)
