@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pytest
 
+from bench.long_mission import lawnmower, peak_rss_mb
 from nodes_support import (
     CFG,
     FLOWN_TILT_MARGIN_RAD,
@@ -198,21 +199,6 @@ def test_a_second_planner_is_detected_and_yields(procs: ProcessGroup, ros_node: 
     assert procs.stop_all() == {"plant": 0, "planner": 0, "planner2": 0}, procs.report()
 
 
-def lawnmower(n_poses: int, spacing_m: float = 2.0, per_row: int = 5, altitude_m: float = 2.0) -> Mission:
-    """Return a survey of n_poses: rows of per_row points spacing_m apart, to and fro; rests at the end."""
-    rows, cols = np.divmod(np.arange(n_poses), per_row)
-    cols = np.where(rows % 2 == 0, cols, per_row - 1 - cols)
-    points = np.column_stack([spacing_m * (cols + 1), spacing_m * rows, np.full(n_poses, altitude_m)])
-    return Mission(points[:-1], points[-1], 0.0)
-
-
-def _peak_rss_mb(pid: int) -> float:
-    """Return a process's peak resident set size (VmHWM) [MB]."""
-    with open(f"/proc/{pid}/status") as f:
-        line = next(row for row in f if row.startswith("VmHWM:"))
-    return int(line.split()[1]) / 1024.0
-
-
 def test_long_lists_are_flown_in_a_window_with_bounded_memory(
     procs: ProcessGroup, ros_node: ProbeNode
 ) -> None:
@@ -244,7 +230,7 @@ def test_long_lists_are_flown_in_a_window_with_bounded_memory(
         sources = collections.Counter(v["source"] for v in statuses)
         assert sources["solved"] >= 0.5 * len(statuses) and sources["hover"] == 0, sources
         last[n_poses] = statuses[-1]
-        assert _peak_rss_mb(procs["planner"].pid) <= 400.0
+        assert peak_rss_mb(procs["planner"].pid) <= 400.0
     # The 200-pose window needs no NLP the 50-pose one did not (same windows).
     assert int(last[200]["nlps"]) == int(last[50]["nlps"]) <= 2 * (WINDOW_PHASES + 1)
     _, flown = rec.samples_since(rec.mission_start_s(1))

@@ -494,6 +494,15 @@ class VhMpc:
         guess = self._guess(t_s, ocp, x) if warm and self.backend.uses_warm_start else None
         mult = self._warm_multipliers(ocp) if guess is not None else None
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
+        cold = self._solvers.get((k, terminal, False))
+        slid = self._seed is not None and self._seed.first_target != self.active
+        if slid and not self._usable(sol) and cold is not None and cold is not ocp:
+            # Just after a passage the warm start has a straight-line last phase, and its 30
+            # iterations often cannot finish it (a 2 m survey: every third cycle, then braking
+            # from a fast state, rolled over): carry on with the cold NLP's iteration limit
+            # (built already; never built in flight). If that fails too, the warm failure stands.
+            retry = cold.solve(x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s)
+            sol = retry if self._usable(retry) else sol
         sol = self._within_tilt(t_s, x, ocp, interior, final, sol)
         elapsed = time.perf_counter() - start
         # With no plan left to fly, a rougher iterate beats a hover and a cold restart.
