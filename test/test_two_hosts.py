@@ -510,3 +510,17 @@ def test_beyond_what_the_stamps_cover_the_planner_stops_commanding_and_says_why(
     stale = next(w["message"] for w in summary["warnings"] if w["message"].startswith("odometry stale"))
     assert "timeout 0.3 s" in stale and "not commanding" in stale
     assert any(node == "plant" and "failsafe" in message for node, message in said)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known regression since the controller's tilt re-solve with the cold NLP's iteration limit "
+    "(a2f95ce): at 100 ms one way the thesis flight overturns at 2.7 s (it completed in 10.21 s before)",
+)
+def test_the_thesis_mission_completes_over_a_hundred_milliseconds_in_simulated_time():
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.link_sim import fly_over_link
+
+    cfg = load_config()
+    flight = fly_over_link(cfg, cfg.mission, LinkSpec(0.1, 0.0, seed=1), compensate=True, max_time_s=40.0)
+    assert flight["success"] and flight["max_tilt_rad"] < 1.4 and flight["waypoints_passed"] == 4
