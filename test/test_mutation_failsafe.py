@@ -74,6 +74,7 @@ def test_tilt_is_the_body_z_axis_angle_for_one_state_and_many() -> None:
     ],
 )
 def test_the_hold_point_is_latched_only_at_rest(x0: np.ndarray, phase: FailsafePhase) -> None:
+    x0 = x0.copy()  # the parameter is shared by every run of this test
     f = Failsafe(VP, LIM)
     f.command(x0, 0.0)
     assert f.phase is phase
