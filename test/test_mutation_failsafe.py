@@ -275,7 +275,9 @@ def test_the_rate_loop_torque_cancels_the_gyroscopic_term_and_saturates_per_axis
     )
 
 
-@pytest.mark.parametrize("dt_s, estimated", [(0.01, True), (0.1, True), (0.1001, False), (0.0, False)])
+@pytest.mark.parametrize(
+    "dt_s, estimated", [(0.01, True), (0.1, True), (0.1001, False), (0.0, False), (1e-6, False), (2e-6, True)]
+)
 def test_the_disturbance_is_estimated_from_one_recent_step_only(dt_s: float, estimated: bool) -> None:
     f = Failsafe(VP, LIM)
     x0 = state(vx=2.0)  # arresting: level, thrust m g, so the model's acceleration is 0
@@ -379,3 +381,21 @@ def test_fly_failsafe_returns_every_fine_step_from_the_start() -> None:
     assert len(path.times_s) == len(path.states)
     short = fly_failsafe(Plant(VP, LIM, x0=state()), Failsafe(VP, LIM), 0.02, period_s=0.01)
     assert short.times_s[-1] == pytest.approx(0.02)
+
+
+# ---- survivors of `make mutate` (failsafe group, all mutants), each killed by its outcome
+
+
+def test_a_vehicle_tilted_exactly_at_the_bound_is_not_at_rest() -> None:
+    x = state(phi=0.3)
+    at_bound = float(tilt_rad(x))
+    f = Failsafe(VP, LIM, gains=FailsafeGains(tilt_max_rad=at_bound))
+    f.command(x, 0.0)
+    assert f.phase is FailsafePhase.ARREST
+
+
+def test_holding_near_the_ground_is_not_landing() -> None:
+    f = latched("hold", state(z=0.02))
+    assert f.phase is FailsafePhase.HOLD and f.hold_position_m[2] == 0.02
+    f.command(state(z=0.01), 0.01)
+    assert f.phase is FailsafePhase.HOLD and f.hold_position_m[2] == 0.02
