@@ -399,3 +399,9 @@ def test_holding_near_the_ground_is_not_landing() -> None:
     assert f.phase is FailsafePhase.HOLD and f.hold_position_m[2] == 0.02
     f.command(state(z=0.01), 0.01)
     assert f.phase is FailsafePhase.HOLD and f.hold_position_m[2] == 0.02
+
+
+def test_within_a_nanometre_of_the_hold_point_no_horizontal_demand_is_made() -> None:
+    f = latched()
+    assert f.desired_acceleration(state(x=1e-9), 5.0)[0] == 0.0
+    assert f.desired_acceleration(state(x=2e-9), 5.0)[0] < 0.0
