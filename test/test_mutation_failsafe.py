@@ -8,6 +8,7 @@ documented law, on the thesis vehicle (m = 0.468 kg, F_max = 11.477 N, I_xx = I_
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -405,3 +406,29 @@ def test_within_a_nanometre_of_the_hold_point_no_horizontal_demand_is_made() -> 
     f = latched()
     assert f.desired_acceleration(state(x=1e-9), 5.0)[0] == 0.0
     assert f.desired_acceleration(state(x=2e-9), 5.0)[0] < 0.0
+
+
+def test_gain_guards_at_their_edges_and_the_defaults() -> None:
+    assert FailsafeGains(arrest_tilt_max_rad=1.1).arrest_tilt_max_rad == 1.1  # below pi/2 is allowed
+    with pytest.raises(ValueError, match=r"^failsafe gains need tilt_max_rad <= arrest_tilt_max_rad < pi/2$"):
+        FailsafeGains(tilt_max_rad=0.9)
+    with pytest.raises(ValueError, match=r"^failsafe braking_fraction and thrust_cos_min must be <= 1$"):
+        FailsafeGains(braking_fraction=2.0)
+    f = Failsafe(VP, LIM)
+    assert f.land_speed_mps == 0.5 and f.land_altitude_m == 0.0
+    f.reset()
+    assert f.engaged_s == 0.0
+
+
+def test_a_steep_climb_is_braked_by_at_most_0_9_g() -> None:
+    f = Failsafe(VP, LIM, gains=FailsafeGains(descent_accel_max_mps2=12.0))
+    np.testing.assert_allclose(f.desired_acceleration(state(vz=5.0), 0.0), [0, 0, -0.9 * G], atol=1e-12)
+
+
+def test_the_thrust_fade_below_cos_min_and_the_thrust_floor() -> None:
+    f = Failsafe(VP, LIM, gains=FailsafeGains(thrust_cos_min=0.4))
+    x = state(phi=math.acos(0.3))
+    assert f.thrust_n(x, np.zeros(3)) == pytest.approx(M * G * 0.3 / 0.16)
+    floor = dataclasses.replace(LIM, thrust_min_n=1.0)
+    inverted = Failsafe(VP, floor)
+    assert inverted.thrust_n(state(phi=math.pi), np.zeros(3)) == 1.0
