@@ -512,12 +512,12 @@ def test_beyond_what_the_stamps_cover_the_planner_stops_commanding_and_says_why(
     assert any(node == "plant" and "failsafe" in message for node, message in said)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known regression since the controller's tilt re-solve with the cold NLP's iteration limit "
-    "(a2f95ce): at 100 ms one way the thesis flight overturns at 2.7 s (it completed in 10.21 s before)",
-)
 def test_the_thesis_mission_completes_over_a_hundred_milliseconds_in_simulated_time():
+    """At 100 ms one way the tilt re-solve's plans fail warm for a while; the brake keeps it upright.
+
+    Measured: 12.91 s, 29 fallbacks, tilt 1.229 rad (10.21 s before the tilt re-solve; with it and
+    the brake toward rest at once, the vehicle overturned at 2.7 s).
+    """
     from vhmpc_ros.core.params import load_config
     from vhmpc_ros.tools.link_sim import fly_over_link
 

@@ -51,6 +51,12 @@ TILT_RESOLVES = 2
 TILT_JUDGED_CYCLES = 3  # the part of a plan judged: this many cycle periods from its start
 TILT_NODE_BOUND_MIN = 0.5  # the node bound is never tightened below this fraction of the limit
 
+# Braking with no plan to fly: the hover LQR sees at most this velocity error. From the full
+# error (a reference at rest) it pitched a vehicle at 10 m/s to 2.59 rad and one at 8 m/s,
+# pitched 1.1 rad, to 2.87 rad: over the top. With the error capped at 2 m/s the same starts
+# stay within their initial tilt (0.60 and 1.10 rad) and stop within 8 s (test/test_braking.py).
+BRAKE_SPEED_ERROR_MPS = 2.0
+
 # What a solve takes beyond IPOPT's own wall-time limit: the iteration running when
 # the limit passes, building the guess and unpacking the plan (docs/performance.md).
 BUDGET_MARGIN_S = 0.004
@@ -726,8 +732,8 @@ class CommandLaw:
     While a plan is flown: the plan's u*(t) plus the tracking feedback toward x*(t).
     Captured: the hover LQR toward the final rest state. Otherwise (no mission, or
     no usable plan) the hover LQR toward ``hold_state`` when one is given and the
-    controller is not flying, else toward braking where the vehicle is (level and
-    motionless at its position and heading). Reading it never changes anything, so
+    controller is not flying, else braking where the vehicle is (``braking_reference``:
+    level at its position and heading, the velocity error capped). Reading it never changes anything, so
     one thread may apply it while another runs the next cycle.
     """
 
@@ -749,7 +755,7 @@ class CommandLaw:
         """Return the hover LQR's reference state when no plan is followed."""
         if self.hold_state is not None and self.phase is not Phase.FLYING:
             return self.hold_state
-        return brake_state(x)
+        return braking_reference(x)
 
     def command(self, t_s: float, x: np.ndarray) -> np.ndarray:
         """Return the input at time t [s] for the measured state x (12,): shape (4,), inside the box.
@@ -803,6 +809,27 @@ def brake_state(x: np.ndarray) -> np.ndarray:
     ref = np.zeros(NX)
     ref[0:3] = x[0:3]
     ref[8] = x[8]
+    return ref
+
+
+def braking_reference(x: np.ndarray, speed_error_max_mps: float = BRAKE_SPEED_ERROR_MPS) -> np.ndarray:
+    """Return the hover LQR's reference for braking from x.
+
+    Parameters
+    ----------
+    x : (12,) the measured state.
+    speed_error_max_mps : the largest velocity error the reference presents [m/s].
+
+    Returns
+    -------
+    (12,) ``brake_state(x)`` (level, at x's position and heading) with the velocity
+    v·(1 - min(1, cap/|v|)): the LQR decelerates at most as hard as from ``speed_error_max_mps``.
+    """
+    ref = brake_state(x)
+    v = np.asarray(x[3:6], float)
+    speed_mps = float(np.linalg.norm(v))
+    if speed_mps > speed_error_max_mps:
+        ref[3:6] = v * (1.0 - speed_error_max_mps / speed_mps)
     return ref
 
 
