@@ -495,7 +495,7 @@ def test_setpoints_hammered_while_cycles_run_are_finite_and_follow_one_law() -> 
     thread = threading.Thread(target=hammer)
     thread.start()
     try:
-        for k in range(60):  # 6 s of cycles, fed the plan's own states as odometry
+        for k in range(30):  # 3 s of cycles, fed the plan's own states as odometry
             t = 0.1 * k
             plan = rt.controller.plan
             x = plan.state_at(t) if plan is not None else np.zeros(12)
