@@ -39,7 +39,7 @@ WINDOW_PHASES = 6
 WINDOW_TERMINAL = "position"
 
 # The tilt bound holds at the LGL nodes only. A plan whose polynomial leaves it by more
-# than this between the nodes, within the time it may be flown (mpc.plan_max_age_s), is
+# than this between the nodes, within its first TILT_JUDGED_CYCLES cycle periods, is
 # re-solved with the node bound tightened by the excess, at most TILT_RESOLVES times a
 # cycle. Measured (docs/faults.md): a mission replaced at 7 m/s mid-manoeuvre planned a
 # pitch of 1.38 rad 0.3 s ahead between nodes at the 1.2 rad bound; re-gridded, that plan
