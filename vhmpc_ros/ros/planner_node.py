@@ -213,10 +213,16 @@ class PlannerNode(LifecycleNode):
         if self.cmd_pub is None:
             return  # not active, so no commander: activate looks at the graph at once
         topic = self.resolve_topic_name(self.section.cmd_topic)
-        publishers = self.count_publishers(topic)
-        others = publishers - 1
         name, namespace = self.get_name(), self.get_namespace()
-        twins = sum(1 for n, ns in self.get_node_names_and_namespaces() if (n, ns) == (name, namespace)) - 1
+        try:
+            publishers = self.count_publishers(topic)
+            nodes = self.get_node_names_and_namespaces()
+        except Exception:  # noqa: BLE001 - re-raised unless the context is gone
+            if self.context.ok():
+                raise
+            return  # shut down under this timer (a Ctrl-C): the planner exited 1 from here
+        others = publishers - 1
+        twins = sum(1 for n, ns in nodes if (n, ns) == (name, namespace)) - 1
         reason = None
         if others > 0:
             reason = f"another publisher on {topic} ({publishers} in all)"
