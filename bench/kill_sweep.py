@@ -344,7 +344,10 @@ def process_kill(mode: str, bound: float, t_kill_s: float, opt: SweepOptions) ->
         vp = flight.cfg.vehicle
         result = judge(times, states, last_command_s, flight.cfg.limits.thrust_max_n, vp.mass_kg,
                        vp.gravity_mps2, disturbed=bound > 0)  # fmt: skip
-        result["t_kill_mission_s"] = float(last_command_s - start)
+        # judge() stamps the kill on the odometry's clock (the wall clock in realtime): the
+        # sweep's axis is the mission time, as in lockstep and in process.
+        result["t_kill_stamp_s"] = result["t_kill_s"]
+        result["t_kill_s"] = result["t_kill_mission_s"] = float(last_command_s - start)
         result["failsafe_engagements_before_kill"] = engagements_before
         keys = ("failsafe_engagements", "failsafe_releases", "failsafe_phase", "skipped_s", "resends")
         result["plant"] = {k: flight.watcher.plant.get(k) for k in keys}
