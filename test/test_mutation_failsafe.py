@@ -258,6 +258,22 @@ def test_upright_asks_no_rate_and_inverted_turns_about_body_x() -> None:
     np.testing.assert_allclose(out, [-1.4, 0, 0], atol=1e-9)
 
 
+def test_the_attitude_dead_band_and_the_inverted_case_end_below_1e_9() -> None:
+    """Both thresholds of body_rate_demand exactly at 1e-9 (|b3 x b3_des| = 1e-9 and the angle too).
+
+    Level vehicle, b3 = (0, 0, 1): toward (1e-9, 0, 1) the angle is 1e-9 rad and the cross
+    product's norm 1e-9, both exactly in floating point.
+    """
+    f = Failsafe(VP, LIM)
+    tiny = f.body_rate_demand(state(), np.array([1e-9, 0.0, 1.0]))
+    # A tilt of exactly 1e-9 rad is still turned back (the dead band is below it): gain * angle.
+    assert float(np.linalg.norm(tiny)) == pytest.approx(7.0 * 1e-9, rel=1e-12)
+    # Within |b3 x b3_des| = 1e-9 of inverted the axis counts as undefined: body x at the cap,
+    # whichever way the cross product points (here body +y, then body -x).
+    for b3_des in ([1e-9, 0.0, -1.0], [0.0, 1e-9, -1.0]):
+        np.testing.assert_array_equal(f.body_rate_demand(state(), np.array(b3_des)), [12.0, 0.0, 0.0])
+
+
 def test_the_rate_loop_torque_cancels_the_gyroscopic_term_and_saturates_per_axis() -> None:
     f = Failsafe(VP, LIM)
     np.testing.assert_allclose(

@@ -364,3 +364,22 @@ def test_a_two_phase_solve_passes_through_its_waypoint() -> None:
     assert sol.status.usable
     np.testing.assert_allclose(sol.trajectory.states[0, -1, 0:3], [1.0, 1.0, 0.0], atol=1e-8)
     np.testing.assert_allclose(sol.trajectory.states[1, -1], final, atol=1e-8)
+
+
+def test_a_warm_start_from_its_own_solution_converges_in_a_few_iterations() -> None:
+    """The warm-start options at work: the same NLP re-solved from its solution and multipliers.
+
+    Measured: cold 45 iterations, warm 12 (20 with warm_start_mult_bound_push 1.000001 instead
+    of 1e-6, whose plan is the same); held to 15. IPOPT with MUMPS is deterministic here.
+    """
+    final = np.zeros(12)
+    final[0:3] = [2.0, 0.0, 1.0]
+    waypoint = np.array([[1.0, 1.0, 1.5]])
+    cold = WaypointOcp(VP, LIM, OcpSettings(n_phases=2, nodes_per_phase=8))
+    first = cold.solve(np.zeros(12), waypoint, final, 1e-4)
+    warm = WaypointOcp(VP, LIM, OcpSettings(n_phases=2, nodes_per_phase=8, warm_start=True))
+    again = warm.solve(np.zeros(12), waypoint, final, 1e-4, guess=first.trajectory,
+                       multipliers=(first.lam_g, first.lam_x))  # fmt: skip
+    assert first.status is SolveStatus.OPTIMAL and again.status is SolveStatus.OPTIMAL
+    assert again.cost == pytest.approx(first.cost, rel=1e-6)
+    assert again.iterations <= 15 < first.iterations, (again.iterations, first.iterations)

@@ -577,6 +577,20 @@ def test_the_expected_latency_is_the_median_of_the_cycle_solves_not_the_first() 
     assert values["cycle"] == 3 and values["deadline_misses"] == 0
 
 
+def test_the_start_line_gives_the_first_solve_in_milliseconds(monkeypatch: pytest.MonkeyPatch) -> None:
+    from vhmpc_ros.core.controller import VhMpc
+
+    real = VhMpc.cycle
+
+    def one_second(self, t_s, x):
+        return dataclasses.replace(real(self, t_s, x), solve_time_s=1.0)  # every solve took 1 s
+
+    monkeypatch.setattr(VhMpc, "cycle", one_second)
+    _, log, _ = flying_short(2)
+    started = [m for m in infos(log) if "started from" in m]
+    assert len(started) == 1 and "first solve 1000 ms" in started[0], started
+
+
 def test_a_held_planner_still_reports_a_fault_as_an_error() -> None:
     rt, _, _ = runtime()
     rt.on_odometry(0.0, at())
