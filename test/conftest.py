@@ -12,6 +12,10 @@ Fixtures:
 
 When a test using ``procs`` fails, every process's exit code and output tail are added
 to the failure report.
+
+``--burn-cpus N`` runs the session beside N busy-loop processes at the tests' own
+priority (``ros_harness.start_burners``): a check that no verdict depends on the
+machine being idle, e.g. ``pytest -m ros --burn-cpus 4 test/test_nodes_safety.py``.
 """
 
 from __future__ import annotations
@@ -28,6 +32,17 @@ import ros_harness
 _session: dict[str, object] = {}
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    """Add ``--burn-cpus``."""
+    parser.addoption(
+        "--burn-cpus",
+        type=int,
+        default=0,
+        metavar="N",
+        help="keep N busy-loop processes running beside the whole session (artificial CPU load)",
+    )
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """Lease a ROS domain for the session and make this process use the isolated settings."""
     lease = ros_harness.lease_domain_id()
@@ -35,10 +50,20 @@ def pytest_configure(config: pytest.Config) -> None:
     env = ros_harness.isolated_env(lease.domain_id, log_dir)
     ros_harness.adopt_isolated_env(env)
     _session.update(lease=lease, log_dir=log_dir, env=env)
+    burners = config.getoption("burn_cpus")
+    if burners < 0:
+        raise pytest.UsageError(f"--burn-cpus must be 0 or more, got {burners}")
+    if burners:
+        group = ros_harness.ProcessGroup(env, log_dir / "burners")
+        _session["burners"] = group
+        ros_harness.start_burners(group, burners)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    """Release the domain and remove the ROS log directory."""
+    """Stop the burners, release the domain and remove the ROS log directory."""
+    burners = _session.pop("burners", None)
+    if isinstance(burners, ros_harness.ProcessGroup):
+        burners.stop_all()
     lease = _session.pop("lease", None)
     if isinstance(lease, ros_harness.DomainLease):
         lease.release()
@@ -51,7 +76,11 @@ def pytest_report_header(config: pytest.Config) -> str:
     """Show the session's ROS isolation in pytest's header."""
     env = _session.get("env", {})
     assert isinstance(env, dict)
-    return f"ROS_DOMAIN_ID={env.get('ROS_DOMAIN_ID')} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"
+    header = f"ROS_DOMAIN_ID={env.get('ROS_DOMAIN_ID')} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"
+    burners = _session.get("burners")
+    if isinstance(burners, ros_harness.ProcessGroup):
+        header += f"; {len(list(burners))} CPU burners running"
+    return header
 
 
 @pytest.hookimpl(wrapper=True)

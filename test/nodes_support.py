@@ -10,6 +10,10 @@
 - :func:`judge_flight` is the test's own judge of a flight (``oracle.judge``, which
   shares no code with the controller): passage along the continuous path through
   the odometry samples, and capture of the final rest state.
+- :func:`set_plant_parameters` sets the running plant's parameters;
+  :func:`planner_gone` shortens its lockstep wait once a test has stopped or frozen
+  the planner on purpose (while it flies, the default wait holds), :func:`planner_back`
+  restores it.
 """
 
 from __future__ import annotations
@@ -28,6 +32,9 @@ LOCKSTEP = ("-p", "clock_mode:=lockstep", "-p", "use_sim_time:=true")
 REALTIME = ("-p", "clock_mode:=realtime")
 STARTUP_TIMEOUT_S = 60.0  # process start, imports and discovery on a loaded 2-core machine
 FLIGHT_TIMEOUT_S = 150.0  # wall time for a lockstep thesis flight (about 15 s when idle)
+# Wall time the lockstep plant waits for a planner a test has stopped or frozen on purpose,
+# set only after that stop (planner_gone): a shorter test, and no loaded-machine false alarm.
+PLANNER_GONE_WAIT_S = 0.5
 
 CFG = load_config()
 RHO_M = CFG.mpc.waypoint_tolerance_m
@@ -52,6 +59,48 @@ def start_nodes(
     plant_exe, planner_exe = executables or (executable("plant"), executable("planner"))
     procs.start("plant", [*prefix, plant_exe, "--ros-args", *clock, *plant_args])
     procs.start("planner", [*prefix, planner_exe, "--ros-args", *clock, *planner_args])
+
+
+def set_plant_parameters(
+    probe: ProbeNode, procs: ProcessGroup, values: dict[str, float | list[float]]
+) -> None:
+    """Set the running plant's parameters through its set_parameters service; fail on a refusal."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    def value(v: float | list[float]) -> ParameterValue:
+        if isinstance(v, list):
+            return ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=v)
+        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
+
+    client = probe.node.create_client(SetParameters, "/plant/set_parameters")
+    try:
+        watch = ["plant"]  # the planner may be gone on purpose
+        procs.wait_for(client.service_is_ready, 20.0, "the plant's parameter service", watch, probe)
+        request = SetParameters.Request()
+        request.parameters = [Parameter(name=k, value=value(v)) for k, v in values.items()]
+        future = client.call_async(request)
+        procs.wait_for(future.done, 20.0, "the plant's parameter answer", watch, probe)
+    finally:
+        probe.node.destroy_client(client)
+    results = future.result().results
+    assert all(r.successful for r in results), [r.reason for r in results]
+
+
+def planner_gone(probe: ProbeNode, procs: ProcessGroup, wait_s: float = PLANNER_GONE_WAIT_S) -> None:
+    """Tell the lockstep plant to count the planner lost after ``wait_s`` of wall time without an answer.
+
+    Call it after stopping, killing or freezing the planner on purpose. Flights keep the
+    default wait (``lockstep_timeout_s``, 5 s): a wait short enough to keep a test short is
+    shorter than a slow answer on a loaded machine (a cold solve at a passage), whose false
+    alarm would engage the failsafe mid-flight. Set now, it can only see the planner gone.
+    """
+    set_plant_parameters(probe, procs, {"lockstep_timeout_s": wait_s})
+
+
+def planner_back(probe: ProbeNode, procs: ProcessGroup) -> None:
+    """Give the lockstep plant its default wait again, before a planner flies once more."""
+    set_plant_parameters(probe, procs, {"lockstep_timeout_s": CFG.plant.lockstep_timeout_s})
 
 
 def _deep(profile, depth: int):

@@ -315,6 +315,22 @@ class ProcessGroup:
 
 
 # ---------------------------------------------------------------------------------------------
+# Artificial CPU load
+
+# A process that keeps one core busy until SIGINT (exit 0) or SIGTERM.
+BURN_SOURCE = "import signal, sys; signal.signal(signal.SIGINT, lambda *a: sys.exit(0))\nwhile True: pass"
+
+
+def start_burners(group: ProcessGroup, count: int, prefix: str = "burner") -> list[ManagedProcess]:
+    """Start ``count`` busy-loop processes at the test's own priority in ``group``; return them.
+
+    They load the machine the way other work beside a test run does (each keeps a core
+    busy); :meth:`ProcessGroup.stop_all` ends them with the group.
+    """
+    return [group.start(f"{prefix}{k}", [sys.executable, "-c", BURN_SOURCE]) for k in range(count)]
+
+
+# ---------------------------------------------------------------------------------------------
 # A node inside the test process
 
 

@@ -12,18 +12,16 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from nodes_support import SHORT, Recorder, start_nodes
-from ros_harness import ProbeNode, ProcessGroup
+from ros_harness import ProbeNode, ProcessGroup, start_burners
 from vhmpc_ros.core.controller import VhMpc
 from vhmpc_ros.core.params import load_config
 
-BURN = "import signal, sys; signal.signal(signal.SIGINT, lambda *a: sys.exit(0))\nwhile True: pass"
 DISTURBANCE = [
     "-p",
     "disturbance.bound:=0.5",
@@ -51,8 +49,7 @@ def test_a_zero_budget_reaches_no_nlp_as_a_wall_time_limit() -> None:
 def _fly(group: ProcessGroup, probe: ProbeNode, burners: int) -> tuple[dict, dict, dict[str, str]]:
     """Fly SHORT in lockstep with ``burners`` busy processes beside; return odometry, setpoints, status."""
     with group:
-        for k in range(burners):
-            group.start(f"burner{k}", [sys.executable, "-c", BURN])
+        start_burners(group, burners)
         start_nodes(group, plant_args=DISTURBANCE)
         rec = Recorder(probe)
         rec.wait_ready(group)

@@ -12,7 +12,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from nodes_support import THESIS, Recorder, assert_flown, start_nodes
+from nodes_support import THESIS, Recorder, assert_flown, planner_back, planner_gone, start_nodes
 from ros_harness import BOOTSTRAP_GUARD, executable
 from sim_plant.failsafe import FailsafeGains, tilt_rad
 from test_runtime import CFG, DET, SHORT, flight, lockstep_runtime
@@ -312,8 +312,7 @@ def _no_commander(probe) -> bool:
 
 @pytest.mark.ros
 def test_managed_planner_configure_activate_deactivate_cleanup_shutdown_over_dds(procs, ros_node) -> None:
-    # The plant's failsafe engages 0.5 s (wall) after the planner stops answering its steps.
-    start_nodes(procs, plant_args=("-p", "lockstep_timeout_s:=0.5"), planner_args=("-p", "autostart:=false"))
+    start_nodes(procs, planner_args=("-p", "autostart:=false"))
     rec = Recorder(ros_node)
     statuses = Statuses(ros_node)
     life = Lifecycle(procs, ros_node)
@@ -353,6 +352,7 @@ def test_managed_planner_configure_activate_deactivate_cleanup_shutdown_over_dds
 
     # Deactivate mid-flight: the planner stops commanding, the plant's failsafe brings it to rest.
     assert life.set("deactivate") and life.state() == "inactive"
+    planner_gone(ros_node, procs)  # the plant's failsafe engages 0.5 s (wall) after its last answer
     procs.wait_for(lambda: _no_commander(ros_node), 30.0, what="cmd_wrench unpublished", spin=ros_node)
     t_off, x_off = rec.odom[-1]
     v_off = speed(x_off)
@@ -378,6 +378,7 @@ def test_managed_planner_configure_activate_deactivate_cleanup_shutdown_over_dds
     assert dist <= 0.5 * v_off + v_off**2 / (2 * FAILSAFE.descent_accel_max_mps2), (dist, v_off)
 
     # Activate again: the mission is replanned from where the vehicle is and flown to the end.
+    planner_back(ros_node, procs)
     assert life.set("activate")
     rec.wait_captured(procs, 1, timeout_s=FLIGHT_TIMEOUT_S)
     assert np.linalg.norm(rec.odom[-1][1][0:3] - THESIS.final_position_m) <= CFG.mpc.waypoint_tolerance_m
@@ -404,7 +405,7 @@ def test_a_standby_planner_takes_the_mission_over_when_the_active_one_is_deactiv
     # The standby: in its own namespace (its statuses apart), on the pair's topics by remapping.
     topics = ("odom", "waypoints", "cmd_wrench", "vhmpc/predicted_path", "vhmpc/active_target")
     standby_args = ["-r", "__ns:=/standby", *(a for t in topics for a in ("-r", f"{t}:=/{t}"))]
-    start_nodes(procs, plant_args=("-p", "lockstep_timeout_s:=0.5"))
+    start_nodes(procs)
     procs.start(
         "standby", [executable("planner"), "--ros-args", *LOCKSTEP, "-p", "autostart:=false", *standby_args]
     )
@@ -424,8 +425,10 @@ def test_a_standby_planner_takes_the_mission_over_when_the_active_one_is_deactiv
     assert not standby
 
     assert active.set("deactivate")
+    planner_gone(ros_node, procs)
     procs.wait_for(lambda: _no_commander(ros_node), 30.0, what="no commander", spin=ros_node)
     t_off = rec.odom[-1][0]
+    planner_back(ros_node, procs)
     assert spare.set("activate")
 
     def captured() -> bool:

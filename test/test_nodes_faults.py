@@ -28,13 +28,14 @@ from nodes_support import (
     THESIS,
     Recorder,
     judge_flight,
+    planner_gone,
+    set_plant_parameters,
     start_nodes,
 )
 from ros_harness import ProbeNode, ProcessGroup
 
 pytestmark = pytest.mark.ros
 
-LOCKSTEP_TIMEOUT_S = 1.0  # wall time a frozen planner is waited for (default 5 s), to keep tests short
 OBSERVE_S = 6.0  # simulated time recorded after a kill
 G = CFG.vehicle.gravity_mps2
 A_UP = CFG.limits.thrust_max_n / CFG.vehicle.mass_kg - G
@@ -75,31 +76,8 @@ def _judge_recovery(t: np.ndarray, x: np.ndarray) -> dict[str, float]:
     return figures
 
 
-def _set_plant_parameters(probe: ProbeNode, procs: ProcessGroup, values: dict[str, list[float]]) -> None:
-    """Set plant parameters through its set_parameters service; fail on a refusal."""
-    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-    from rcl_interfaces.srv import SetParameters
-
-    client = probe.node.create_client(SetParameters, "/plant/set_parameters")
-    procs.wait_for(lambda: client.service_is_ready(), 20.0, "the plant's parameter service", spin=probe)
-    request = SetParameters.Request()
-    request.parameters = [
-        Parameter(
-            name=k, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=v)
-        )
-        for k, v in values.items()
-    ]
-    future = client.call_async(request)
-    procs.wait_for(future.done, 20.0, "the plant's parameter answer", spin=probe)
-    results = future.result().results
-    assert all(r.successful for r in results), [r.reason for r in results]
-    probe.node.destroy_client(client)
-
-
 def _kill_mid_flight(procs, ros_node, sig: int, at_s: float, clock=LOCKSTEP, plant_args=()) -> tuple:
-    start_nodes(
-        procs, clock=clock, plant_args=["-p", f"lockstep_timeout_s:={LOCKSTEP_TIMEOUT_S}", *plant_args]
-    )
+    start_nodes(procs, clock=clock, plant_args=plant_args)
     rec = Recorder(ros_node)
     rec.wait_ready(procs)
     rec.publish(THESIS)
@@ -107,6 +85,7 @@ def _kill_mid_flight(procs, ros_node, sig: int, at_s: float, clock=LOCKSTEP, pla
     start = rec.mission_start_s(1)
     procs.wait_for(lambda: rec.odom[-1][0] >= start + at_s, 120.0, f"{at_s} s of the mission", spin=ros_node)
     procs["planner"].signal_group(sig)
+    planner_gone(ros_node, procs)
     procs.wait_for(lambda: _failsafe_statuses(rec), 30.0, "the plant's failsafe", ["plant"], ros_node)
     engaged_s = _failsafe_statuses(rec)[0][0]
     procs.wait_for(
@@ -146,7 +125,7 @@ def _fly_with_window(procs, ros_node, mission, name: str, after_s: float, length
     procs.wait_for(lambda: rec.status(1) is not None, 60.0, "the mission's first plan", spin=ros_node)
     start = rec.mission_start_s(1)
     window = [start + after_s, start + after_s + length_s]
-    _set_plant_parameters(ros_node, procs, {name: window})
+    set_plant_parameters(ros_node, procs, {name: window})
     assert rec.odom[-1][0] < window[0], "the window must be set before it begins"
     return rec, start, window
 
@@ -217,14 +196,13 @@ def test_bad_fault_parameters_are_refused(procs: ProcessGroup, ros_node: ProbeNo
 
 
 def test_land_action_lands_after_the_planner_is_lost(procs: ProcessGroup, ros_node: ProbeNode) -> None:
-    start_nodes(
-        procs, plant_args=["-p", f"lockstep_timeout_s:={LOCKSTEP_TIMEOUT_S}", "-p", "failsafe_action:=land"]
-    )
+    start_nodes(procs, plant_args=["-p", "failsafe_action:=land"])
     rec = Recorder(ros_node)
     rec.wait_ready(procs)
     rec.publish(SHORT)
     rec.wait_captured(procs, 1, hold_s=0.2)
     procs["planner"].signal_group(signal.SIGKILL)
+    planner_gone(ros_node, procs)
     procs.wait_for(lambda: _failsafe_statuses(rec), 30.0, "the plant's failsafe", ["plant"], ros_node)
     engaged_s = _failsafe_statuses(rec)[0][0]
     fall_s = SHORT.final_position_m[2] / 0.5  # failsafe_land_speed_mps

@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nodes_support import LOCKSTEP, REALTIME, RHO_M, SHORT, THESIS, Recorder, start_nodes
+from nodes_support import CFG, LOCKSTEP, REALTIME, RHO_M, SHORT, THESIS, Recorder, planner_gone, start_nodes
 from ros_harness import ProbeNode, ProcessGroup
 
 pytestmark = pytest.mark.ros
 
-SETPOINT_HOLD_S = 0.05  # config/vhmpc.yaml, plant.setpoint_hold_s
-LOCKSTEP_TIMEOUT_S = 1.0  # shortened from the default 5 s to keep the test short
+SETPOINT_HOLD_S = 0.25  # the realtime watchdog's hold in the test below (default 0.05 s)
 
 
 def _failsafe_entries(rec: Recorder) -> list[tuple[float, dict[str, str]]]:
@@ -22,7 +21,11 @@ def _failsafe_entries(rec: Recorder) -> list[tuple[float, dict[str, str]]]:
 def test_setpoint_loss_engages_the_failsafe_after_the_hold_time(
     procs: ProcessGroup, ros_node: ProbeNode
 ) -> None:
-    start_nodes(procs, clock=REALTIME)
+    # Realtime: the watchdog under test runs on the wall clock. The hold is 0.25 s here (default
+    # 0.05 s): a planner starved of the CPU for 50 ms on a loaded machine would trip it before the
+    # stop, and the hold's value is not what is tested, that it is waited out is.
+    hold = ("-p", f"setpoint_hold_s:={SETPOINT_HOLD_S}")
+    start_nodes(procs, clock=REALTIME, plant_args=hold)
     rec = Recorder(ros_node)
     rec.wait_ready(procs)
     procs.wait_for(
@@ -41,18 +44,22 @@ def test_setpoint_loss_engages_the_failsafe_after_the_hold_time(
         fail_on_exit=["plant"],
         spin=ros_node,
     )
-    stamp, values = _failsafe_entries(rec)[-1]
+    stamp, values = _failsafe_entries(rec)[engaged_before]  # published as it engaged
     procs.wait_for(lambda: rec.odom[-1][0] > stamp + 2.0, 10.0, "2 s of failsafe hover", ["plant"], ros_node)
 
     last_setpoint_s = rec.commands[-1][0]
-    # Not before the hold time (how much later depends on the machine: a wall-clock matter).
-    assert stamp - last_setpoint_s >= SETPOINT_HOLD_S - 0.02
+    # Not before the hold time, in the plant's own terms: its time since the setpoint's stamp
+    # (the status's stamp), or its wall time since the setpoint arrived (setpoint_age_s, taken as
+    # it engaged). A plant catching up after a stall engages on an early step of the catch-up,
+    # whose stamp lags the wall clock: the second then holds. 20 ms for the stamps' own slack.
+    waited_s = max(stamp - last_setpoint_s, float(values["setpoint_age_s"]))
+    assert waited_s >= SETPOINT_HOLD_S - 0.02, (stamp - last_setpoint_s, values)
     assert int(values["setpoint_losses"]) >= 1
     hold = np.array([x for t, x in rec.odom if t >= stamp])
     assert np.max(np.abs(hold[:, 2] - hold[0, 2])) < 0.2  # holds its altitude: does not fall
     assert np.linalg.norm(hold[-1, 3:6]) < 0.1
     procs.wait_for_output(
-        "plant", r"failsafe engaged: setpoint older than 0\.05 s", 5.0, fail_on_exit=["plant"]
+        "plant", r"failsafe engaged: setpoint older than 0\.25 s", 5.0, fail_on_exit=["plant"]
     )
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
 
@@ -60,13 +67,14 @@ def test_setpoint_loss_engages_the_failsafe_after_the_hold_time(
 def test_lockstep_plant_runs_on_in_failsafe_when_the_planner_is_gone(
     procs: ProcessGroup, ros_node: ProbeNode
 ) -> None:
-    start_nodes(procs, plant_args=["-p", f"lockstep_timeout_s:={LOCKSTEP_TIMEOUT_S}"])
+    start_nodes(procs)
     rec = Recorder(ros_node)
     rec.wait_ready(procs)
     rec.publish(SHORT)
     rec.wait_captured(procs, 1)
 
     assert procs.stop("planner") == 0, procs.report()
+    planner_gone(ros_node, procs)
     procs.wait_for(lambda: _failsafe_entries(rec), 20.0, "the plant's failsafe", ["plant"], ros_node)
     stamp, _ = _failsafe_entries(rec)[-1]
     procs.wait_for(
@@ -117,8 +125,13 @@ def test_setpoints_keep_their_rate_while_the_optimizer_runs(procs: ProcessGroup,
     start = float(flying[0]["time_s"])
     stamps = np.array([t for t, _ in rec.commands if t >= start])
     gap_s = float(np.max(np.diff(stamps)))
-    assert np.max(solve_ms) > 300.0, solve_ms  # the first, cold solves at N = 30 take long
-    # Wall-clock bound with margin for a loaded 2-core machine, still well below the solves
-    # (a setpoint loop that waited for the optimizer would show gaps of the solve times).
-    assert gap_s < 0.25, f"setpoints waited {gap_s * 1e3:.0f} ms (solves {np.round(solve_ms)} ms)"
+    longest_s = float(np.max(solve_ms)) * 1e-3
+    period_s = 1.0 / CFG.planner.control_rate_hz
+    # Judged against the solves themselves, not a wall-clock figure: a load that stretches the
+    # gaps stretches the solves too. The cold solves at N = 30 last many setpoint periods
+    # (0.3-2 s measured here; at least 5 periods are needed to tell anything) ...
+    assert longest_s >= 5 * period_s, solve_ms
+    # ... and a setpoint loop that waited for the optimizer (or a solver holding the GIL) would
+    # stop for a whole solve: this one never stops for half of the longest.
+    assert gap_s < 0.5 * longest_s, f"setpoints waited {gap_s * 1e3:.0f} ms (solves {np.round(solve_ms)} ms)"
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()

@@ -58,6 +58,7 @@ def test_stale_or_invalid_odometry_stops_the_setpoints_and_says_so(
 ) -> None:
     from nav_msgs.msg import Odometry
 
+    from msg_adapters import seconds_from_time
     from vhmpc_ros.ros import qos
 
     procs.start("planner", [executable("planner"), "--ros-args", *REALTIME])
@@ -81,8 +82,9 @@ def test_stale_or_invalid_odometry_stops_the_setpoints_and_says_so(
         return float(hits[0]["time_s"]) if hits else None
 
     # Odometry stops: the planner stops commanding (no open-loop hover) and says so.
-    last_odom_s = ros_node.node.get_clock().now().nanoseconds * 1e-9
-    odom_pub.publish(_odometry(x, ros_node))
+    last = _odometry(x, ros_node)
+    last_odom_s = seconds_from_time(last.header.stamp)  # the planner ages odometry by its stamp
+    odom_pub.publish(last)
 
     def stale_reports() -> list[float]:
         return [float(v["time_s"]) for level, m, v in rec.planner if level == ERROR and "odometry stale" in m]
