@@ -129,7 +129,7 @@ def test_setpoints_keep_their_rate_while_the_optimizer_runs(procs: ProcessGroup,
     period_s = 1.0 / CFG.planner.control_rate_hz
     # Judged against the solves themselves, not a wall-clock figure: a load that stretches the
     # gaps stretches the solves too. The cold solves at N = 30 last many setpoint periods
-    # (0.3-2 s measured here; at least 5 periods are needed to tell anything) ...
+    # (at least 5 are needed to tell anything) ...
     assert longest_s >= 5 * period_s, solve_ms
     # ... and a setpoint loop that waited for the optimizer (or a solver holding the GIL) would
     # stop for a whole solve: this one never stops for half of the longest.
