@@ -33,6 +33,7 @@ from bench.kill_sweep import Flight, SweepOptions, finish_figure, plant_argument
 from vhmpc_ros.tools.cli_common import eta_text
 
 GAPS_S = (0.3, 0.6, 1.0)
+LOCKSTEP_WAIT_S = 30.0  # the plant's wait for a planner answer in lockstep [s, wall time]
 STARTS_S = tuple(round(1.0 + 0.9 * k, 1) for k in range(10))  # 1.0, 1.9, ..., 9.1 s into the mission
 TILT_BEYOND_MAX_S = 1.0
 
@@ -54,7 +55,14 @@ def gap_run(
     mode: str, gap_s: float, start_s: float, bound: float, seed: int, timeout_s: float
 ) -> dict[str, Any]:
     """Fly the mission with one odometry gap; return the judged run."""
-    flight = Flight(mode == "lockstep", plant_arguments(bound, SweepOptions(seed=seed)))
+    # The planner is never frozen here: the plant's lockstep wait for its answers may be long, so
+    # that a slow answer on a loaded machine is waited for (the kill sweep's 1 s engaged the
+    # failsafe mid-flight at load 12-20) and the outcome does not depend on the load.
+    plant_args = plant_arguments(bound, SweepOptions(seed=seed)) + [
+        "-p",
+        f"lockstep_timeout_s:={LOCKSTEP_WAIT_S!r}",
+    ]
+    flight = Flight(mode == "lockstep", plant_args)
     try:
         t0 = flight.start_mission()
         window = [t0 + start_s, t0 + start_s + gap_s]
