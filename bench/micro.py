@@ -1,17 +1,25 @@
-"""Time two small pieces of the controller: building a mission's NLPs, and the decayed deviation.
+"""Time small pieces of the controller: building a mission's NLPs, the decayed deviation, the tilt judge.
 
     .venv/bin/python -m bench.micro --out runs/micro.json
 
 - ``prepare_s``: ``VhMpc.prepare()`` for the thesis mission from nothing, and
   again for a second mission that reuses the first one's NLPs (``reuse_solvers``);
 - ``decay_ms``: ``TrackingFeedback.decay`` over the 9 nodes of a first phase,
-  against the ``scipy.linalg.expm`` per node it replaced (same result).
+  against the ``scipy.linalg.expm`` per node it replaced (same result);
+- ``tilt_judge_ms``: ``plan_tilt_excess_rad`` on every plan of a budget-free thesis
+  flight, one interpolation per phase, against the ``Trajectory.state_at`` per sample
+  it replaced (same result);
+- ``warm_solve_profile``: where the thread CPU time of a budget-free thesis flight's
+  warm cycles goes: the NLP function evaluations (IPOPT's ``t_proc_nlp_*`` statistics),
+  the rest of the solver call (IPOPT and MUMPS), and the controller's Python around it
+  (guess, multipliers, bounds, unpacking, the tilt judge).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -68,13 +76,142 @@ def time_decay(repeats: int) -> dict[str, float]:
     return out
 
 
+def time_tilt_judge(repeats: int) -> dict[str, float]:
+    """Return the mean thread CPU time of judging one plan's tilt, vectorised and per sample [ms]."""
+    import dataclasses
+
+    from vhmpc_ros.core.controller import TILT_JUDGED_CYCLES, VhMpc, plan_tilt_excess_rad
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.simulation import run_closed_loop
+
+    cfg = load_config()
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
+    plans = []
+
+    def keep(t_s: float, ctrl: VhMpc, report: Any) -> None:
+        if report.source.value == "solved":  # a new plan; it starts at the measured state
+            plans.append((ctrl.plan, ctrl.plan.states[0, 0].copy()))
+
+    run_closed_loop(cfg, cfg.mission, max_time_s=30.0, progress=keep)
+    tilt, horizon_s, recover_s = cfg.limits.tilt_max_rad, TILT_JUDGED_CYCLES * cfg.mpc.cycle_period_s, 0.1
+
+    def per_sample(plan, x0) -> float:  # what plan_tilt_excess_rad did before
+        t_end = plan.t0_s + min(horizon_s, plan.end_time_s - plan.t0_s)
+        times = np.append(np.arange(plan.t0_s, t_end, 0.01), t_end)
+        start_box = max(tilt, float(np.max(np.abs(x0[6:8]))))
+        return max(
+            float(np.max(np.abs(plan.state_at(float(t))[6:8])))
+            - (start_box if t < plan.t0_s + recover_s else tilt)
+            for t in times
+        )
+
+    out: dict[str, float] = {"plans": float(len(plans))}
+    results = {}
+    for name, fn in (
+        ("vectorised", lambda p, x: plan_tilt_excess_rad(p, x, tilt, horizon_s, recover_s)),
+        ("per_sample", per_sample),
+    ):
+        start = time.thread_time()
+        for _ in range(repeats):
+            results[name] = [fn(p, x) for p, x in plans]
+        out[name] = (time.thread_time() - start) / (repeats * len(plans)) * 1e3
+    out["max_difference"] = float(np.max(np.abs(np.subtract(results["vectorised"], results["per_sample"]))))
+    return out
+
+
+def profile_warm_solves() -> dict[str, Any]:
+    """Return the CPU split of a budget-free thesis flight's warm cycles [ms: medians, totals]."""
+    import dataclasses
+
+    from vhmpc_ros.core import ocp as ocp_module
+    from vhmpc_ros.core.controller import VhMpc
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.simulation import run_closed_loop
+
+    cfg = load_config()
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
+    calls: list[dict[str, float]] = []
+    cycles: list[tuple[float, int]] = []  # (thread CPU of the cycle [ms], solver calls in it)
+    solve, cycle = ocp_module.WaypointOcp.solve, VhMpc.cycle
+
+    def timed_solve(self: Any, *args: Any, **kwargs: Any) -> Any:
+        inner = self._solver
+
+        def call(**a: Any) -> Any:
+            start = time.thread_time()
+            res = inner(**a)
+            calls[-1]["solver"] = (time.thread_time() - start) * 1e3
+            return res
+
+        calls.append({"warm": float(self.settings.warm_start)})
+        self._solver = call
+        self._solver.stats = inner.stats  # type: ignore[attr-defined]
+        start = time.thread_time()
+        try:
+            sol = solve(self, *args, **kwargs)
+        finally:
+            self._solver = inner
+        stats = inner.stats()
+        calls[-1]["solve"] = (time.thread_time() - start) * 1e3
+        calls[-1]["functions"] = 1e3 * sum(v for k, v in stats.items() if k.startswith("t_proc_nlp_"))
+        calls[-1]["iterations"] = float(sol.iterations)
+        return sol
+
+    def timed_cycle(self: Any, t_s: float, x: np.ndarray) -> Any:
+        n, start = len(calls), time.thread_time()
+        report = cycle(self, t_s, x)
+        if report.status is not None and not report.cold:
+            cycles.append(((time.thread_time() - start) * 1e3, n))
+        return report
+
+    ocp_module.WaypointOcp.solve, VhMpc.cycle = timed_solve, timed_cycle
+    try:
+        run_closed_loop(cfg, cfg.mission, max_time_s=30.0)
+    finally:
+        ocp_module.WaypointOcp.solve, VhMpc.cycle = solve, cycle
+    bounds = [n for _, n in cycles] + [len(calls)]
+    rows = []
+    for (cpu_ms, first), end in zip(cycles, bounds[1:], strict=True):
+        mine = calls[first:end]
+        rows.append(
+            {
+                "cycle": cpu_ms,
+                "functions": sum(c["functions"] for c in mine),
+                "solver_rest": sum(c["solver"] - c["functions"] for c in mine),
+                "around_solver": sum(c["solve"] - c["solver"] for c in mine),
+                "controller": cpu_ms - sum(c["solve"] for c in mine),
+                "solves": float(len(mine)),
+                "iterations": sum(c["iterations"] for c in mine),
+            }
+        )
+    out: dict[str, Any] = {"warm_cycles": len(rows)}
+    for key in rows[0]:
+        values = np.array([r[key] for r in rows])
+        out[key] = {"median": float(np.median(values)), "total": float(np.sum(values))}
+    total = out["cycle"]["total"]
+    out["share_of_cycle_cpu"] = {
+        k: out[k]["total"] / total for k in ("functions", "solver_rest", "around_solver", "controller")
+    }
+    out["ms_per_iteration"] = (out["functions"]["total"] + out["solver_rest"]["total"]) / out["iterations"][
+        "total"
+    ]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run both timings, print them and write the JSON."""
     parser = argparse.ArgumentParser(prog="bench.micro", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--repeats", type=int, default=1000)
     args = parser.parse_args(argv)
-    record: dict[str, Any] = {"prepare_s": time_prepare(), "decay_ms": time_decay(args.repeats)}
+    record: dict[str, Any] = {
+        "load_average_start": list(os.getloadavg()),
+        "prepare_s": time_prepare(),
+        "decay_ms": time_decay(args.repeats),
+        "tilt_judge_ms": time_tilt_judge(max(1, args.repeats // 100)),
+        "warm_solve_profile": profile_warm_solves(),
+        "load_average_end": list(os.getloadavg()),
+    }
     print(json.dumps(record, indent=1))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=1) + "\n")

@@ -154,3 +154,99 @@ def test_a_new_mission_reuses_the_built_nlps_when_the_settings_match():
     # Other settings, other NLPs.
     third = VhMpc(_config(nodes_per_phase=6), other)
     assert not third.reuse_solvers(first) and third.problems == ()
+
+
+# ---- deadlines: what is left of a cycle's budget
+
+
+def _deadline_ocp(deadline_stop: bool):
+    from vhmpc_ros.core.ocp import OcpSettings, WaypointOcp
+
+    cfg = load_config()
+    settings = OcpSettings.from_mpc(cfg.mpc, 2, tol=1e-8, deadline_stop=deadline_stop)
+    return WaypointOcp(cfg.vehicle, cfg.limits, settings), cfg
+
+
+def test_a_solve_stops_at_its_deadline_and_is_otherwise_untouched_by_it():
+    import time
+
+    from vhmpc_ros.core.ocp import SolveStatus
+
+    plain, cfg = _deadline_ocp(False)
+    timed, _ = _deadline_ocp(True)
+    args = (np.zeros(12), MISSION.waypoints_m, MISSION.final_state(), cfg.mpc.gamma)
+    ref = plain.solve(*args)
+    free = timed.solve(*args)  # no deadline given: the same solve as without the callback
+    assert ref.status is SolveStatus.OPTIMAL and free.status is SolveStatus.OPTIMAL
+    assert free.iterations == ref.iterations and np.allclose(free.primal, ref.primal, atol=1e-9)
+    late = timed.solve(*args, deadline_s=time.perf_counter() - 1.0)  # already passed
+    assert late.status is SolveStatus.TIME_LIMIT and late.iterations <= 1
+    assert late.trajectory is not None and np.all(np.isfinite(late.primal))
+    again = timed.solve(*args)  # a deadline holds for its own solve only
+    assert again.status is SolveStatus.OPTIMAL and again.iterations == ref.iterations
+    with pytest.raises(ValueError, match="deadline_stop"):
+        plain.solve(*args, deadline_s=time.perf_counter())
+
+
+def test_budgeted_nlps_take_deadlines_and_budget_free_ones_are_built_as_before():
+    on = _controller(_config(solve_budget_s=0.03))
+    off = _controller(_config())
+    for warm in (True, False):
+        assert on.solver(*on._window(), warm=warm).settings.deadline_stop
+        assert not off.solver(*off._window(), warm=warm).settings.deadline_stop
+
+
+def _tilt_controller(script: list, budget_s: float):
+    from test_mutation_controller import ScriptedBackend, ScriptedOcp
+
+    class DeadlineOcp(ScriptedOcp):
+        def solve(self, *args, deadline_s=None, **kwargs):
+            out = super().solve(*args, **kwargs)
+            self.calls[-1]["deadline_s"] = deadline_s
+            return out
+
+    class DeadlineBackend(ScriptedBackend):
+        takes_tilt_bound = True
+        takes_deadline = True
+
+        def build(self, cfg_, settings):
+            self.built.append(settings)
+            return DeadlineOcp(settings, self.script)
+
+    return VhMpc(_config(solve_budget_s=budget_s), MISSION, backend=DeadlineBackend(script))
+
+
+def test_tilt_re_solves_spend_only_what_is_left_of_the_cycle_budget():
+    import time
+
+    from test_mutation_controller import solution, tilted_plan
+    from vhmpc_ros.core.ocp import SolveStatus
+
+    bound = load_config().limits.tilt_max_rad
+
+    def tilted(status, excess):
+        return lambda t0, k: solution(status, tilted_plan(bound + excess, k, t0))
+
+    # Budgeted: the re-solve gets the cycle's deadline, the warm budget from the cycle's start.
+    ctrl = _tilt_controller([tilted(SolveStatus.OPTIMAL, 0.3), tilted(SolveStatus.OPTIMAL, 0.0)], 0.03)
+    before = time.perf_counter()
+    ctrl.cycle(0.0, np.zeros(12))
+    first, retry = ctrl.solver(*ctrl._window(), warm=False).calls
+    assert ctrl.tilt_resolves == 1 and first["deadline_s"] is None
+    cold_s = FAST_PROFILE.cold_budget_fraction * 0.1 - BUDGET_MARGIN_S  # a mission's first solve is cold
+    assert before + cold_s <= retry["deadline_s"] <= time.perf_counter() + cold_s
+    # A plan the budget stopped leaves no time: flown as it is, not re-solved.
+    ctrl = _tilt_controller([tilted(SolveStatus.TIME_LIMIT, 0.3), tilted(SolveStatus.OPTIMAL, 0.0)], 0.03)
+    ctrl.cycle(0.0, np.zeros(12))
+    assert ctrl.tilt_resolves == 0 and np.max(ctrl.plan.states[..., 6]) == pytest.approx(bound + 0.3)
+    # A converged plan is not replaced by a re-solve a limit stopped, however much flatter.
+    ctrl = _tilt_controller([tilted(SolveStatus.OPTIMAL, 0.3), tilted(SolveStatus.ITERATION_LIMIT, 0.0)], 0.0)
+    ctrl.cycle(0.0, np.zeros(12))
+    assert ctrl.tilt_resolves == 1 and np.max(ctrl.plan.states[..., 6]) == pytest.approx(bound + 0.3)
+    # Past the deadline (or too close to it) no re-solve starts.
+    ctrl = _tilt_controller([], 0.03)
+    ocp = ctrl.solver(*ctrl._window(), warm=True)
+    sol = tilted(SolveStatus.OPTIMAL, 0.3)(0.0, ocp.settings.n_phases)
+    interior, final = ctrl._targets(*ctrl._window())
+    kept = ctrl._within_tilt(0.0, np.zeros(12), ocp, interior, final, sol, time.perf_counter())
+    assert kept is sol and ctrl.tilt_resolves == 0 and ocp.calls == []

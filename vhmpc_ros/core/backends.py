@@ -51,8 +51,13 @@ class OcpProblem(Protocol):
         multipliers: tuple[np.ndarray, np.ndarray] | None = None,
         t0_s: float = 0.0,
         tilt_max_rad: float | None = None,
+        deadline_s: float | None = None,
     ) -> OcpSolution:
-        """Solve from x0 through the targets (tilt bound at the nodes: the limit's, or tilt_max_rad)."""
+        """Solve from x0 through the targets (tilt bound at the nodes: the limit's, or tilt_max_rad).
+
+        ``deadline_s``: a ``time.perf_counter()`` time to stop at (status TIME_LIMIT); only
+        passed to problems of a backend with ``takes_deadline``, built with ``deadline_stop``.
+        """
 
     def initial_guess(
         self, x0: np.ndarray, interior_targets: np.ndarray, final_state: np.ndarray
@@ -74,6 +79,9 @@ class SolverBackend(abc.ABC):
     # True: the problems' solve takes ``tilt_max_rad`` (the controller tightens the node bound
     # when a plan leaves the tilt box between its nodes).
     takes_tilt_bound: bool = False
+    # True: problems built with ``OcpSettings.deadline_stop`` take a per-solve ``deadline_s``
+    # (the controller's tilt re-solves share what is left of the cycle's budget).
+    takes_deadline: bool = False
 
     @abc.abstractmethod
     def build(self, cfg: Config, settings: OcpSettings) -> OcpProblem:
@@ -85,6 +93,7 @@ class IpoptBackend(SolverBackend):
 
     name = "ipopt"
     takes_tilt_bound = True
+    takes_deadline = True
 
     def build(self, cfg: Config, settings: OcpSettings) -> WaypointOcp:
         """Return the WaypointOcp of these settings with the tuned MUMPS options first."""

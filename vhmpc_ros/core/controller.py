@@ -27,6 +27,7 @@ from vhmpc_ros.core.backends import (
     make_backend,
 )
 from vhmpc_ros.core.feedback import TrackingFeedback
+from vhmpc_ros.core.lgl import barycentric_weights, interpolate
 from vhmpc_ros.core.model import hover_input
 from vhmpc_ros.core.ocp import OcpSettings, OcpSolution, SolveStatus, running_cost
 from vhmpc_ros.core.params import NU, NX, Config, Limits, Mission
@@ -50,6 +51,9 @@ TILT_EXCESS_TOL_RAD = 0.05
 TILT_RESOLVES = 2
 TILT_JUDGED_CYCLES = 3  # the part of a plan judged: this many cycle periods from its start
 TILT_NODE_BOUND_MIN = 0.5  # the node bound is never tightened below this fraction of the limit
+# With a budget, a re-solve runs only in what is left of the cycle's (the same deadline as the
+# solve's), and not when less than this is left: two iterations of a warm solve (measured).
+TILT_RESOLVE_MIN_S = 0.005
 
 # Braking with no plan to fly: the hover LQR sees at most this velocity error. From the full
 # error (a reference at rest) it pitched a vehicle at 10 m/s to 2.59 rad and one at 8 m/s,
@@ -333,6 +337,7 @@ class VhMpc:
                 acceptable_constr_viol_tol=prof.acceptable_constr_viol_tol if warm else 1e-2,
                 max_iter=prof.max_iter if warm else prof.cold_max_iter,
                 max_wall_time_s=budget,
+                deadline_stop=budgets_on and self.backend.takes_deadline,
                 extra_options=(() if warm else prof.cold_options) + prof.extra_options,
             )
             ocp = self.backend.build(self.cfg, settings)
@@ -509,7 +514,7 @@ class VhMpc:
             # (built already; never built in flight). If that fails too, the warm failure stands.
             retry = cold.solve(x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s)
             sol = retry if self._usable(retry) else sol
-        sol = self._within_tilt(t_s, x, ocp, interior, final, sol)
+        sol = self._within_tilt(t_s, x, ocp, interior, final, sol, self._deadline(start, warm))
         elapsed = time.perf_counter() - start
         # With no plan left to fly, a rougher iterate beats a hover and a cold restart.
         usable = self._usable(sol) or (not self._plan_young(t_s) and self._rescuable(sol))
@@ -549,6 +554,21 @@ class VhMpc:
             cold=not warm,
         )
 
+    def _deadline(self, start_s: float, warm: bool) -> float | None:
+        """Return the ``time.perf_counter()`` time at which a cycle started at start_s must be done.
+
+        None without budgets (or with a backend that takes no deadline): then nothing but
+        the iteration limits stops a solve.
+        """
+        prof = self.profile
+        if not (prof.use_budget and self.mpc.solve_budget_s > 0 and self.backend.takes_deadline):
+            return None
+        if warm:
+            return start_s + self.mpc.solve_budget_s - BUDGET_MARGIN_S
+        if prof.cold_budget_fraction > 0:
+            return start_s + prof.cold_budget_fraction * self.mpc.cycle_period_s - BUDGET_MARGIN_S
+        return None
+
     def _within_tilt(
         self,
         t_s: float,
@@ -557,9 +577,15 @@ class VhMpc:
         interior: np.ndarray,
         final: np.ndarray,
         sol: OcpSolution,
+        deadline_s: float | None = None,
     ) -> OcpSolution:
-        """Return sol, or a re-solve with a tighter node tilt bound if sol leaves the box between nodes."""
-        if not self.backend.takes_tilt_bound or not self._usable(sol):
+        """Return sol, or a re-solve with a tighter node tilt bound if sol leaves the box between nodes.
+
+        A re-solve never replaces a converged plan by an unconverged one. With a
+        deadline (``_deadline``) it runs only in the time left before it, and not at all
+        after a solve the wall-time limit stopped: then no time is left.
+        """
+        if not self.backend.takes_tilt_bound or not self._usable(sol) or sol.status is SolveStatus.TIME_LIMIT:
             return sol
         limits, horizon_s = self.cfg.limits, TILT_JUDGED_CYCLES * self.mpc.cycle_period_s
         judge = functools.partial(
@@ -572,21 +598,25 @@ class VhMpc:
         # (a mission's first; none is built here, in flight): moving the node bound moves the
         # solution further than a warm start's 30 iterations reach (measured).
         cold = self._solvers.get((ocp.settings.n_phases, ocp.settings.terminal, False))
+        limit = {} if deadline_s is None else {"deadline_s": deadline_s}
         for _ in range(TILT_RESOLVES):
             if excess <= TILT_EXCESS_TOL_RAD:
+                break
+            if deadline_s is not None and deadline_s - time.perf_counter() < TILT_RESOLVE_MIN_S:
                 break
             bound = max(bound - excess, TILT_NODE_BOUND_MIN * limits.tilt_max_rad)
             self.tilt_resolves += 1
             if cold is not None:
                 retry = cold.solve(
-                    x, interior, final, self.mpc.gamma, guess=sol.trajectory, t0_s=t_s, tilt_max_rad=bound
-                )
+                    x, interior, final, self.mpc.gamma, guess=sol.trajectory, t0_s=t_s, tilt_max_rad=bound,
+                    **limit,
+                )  # fmt: skip
             else:
                 retry = ocp.solve(
                     x, interior, final, self.mpc.gamma, guess=sol.trajectory,
-                    multipliers=(sol.lam_g, sol.lam_x), t0_s=t_s, tilt_max_rad=bound,
+                    multipliers=(sol.lam_g, sol.lam_x), t0_s=t_s, tilt_max_rad=bound, **limit,
                 )  # fmt: skip
-            if not self._usable(retry):
+            if not self._usable(retry) or (sol.status.usable and not retry.status.usable):
                 break
             retry_excess = judge(retry.trajectory)
             if retry_excess >= excess:
@@ -797,11 +827,26 @@ def plan_tilt_excess_rad(
     t_end = plan.t0_s + min(horizon_s, plan.end_time_s - plan.t0_s)
     times = np.append(np.arange(plan.t0_s, t_end, step_s), t_end)
     start_box = max(tilt_max_rad, float(np.max(np.abs(x0[6:8]))))
-    return max(
-        float(np.max(np.abs(plan.state_at(float(t))[6:8])))
-        - (start_box if t < plan.t0_s + recover_s else tilt_max_rad)
-        for t in times
-    )
+    box = np.where(times < plan.t0_s + recover_s, start_box, tilt_max_rad)
+    return float(np.max(np.max(np.abs(_tilts_at(plan, times)), axis=1) - box))
+
+
+def _tilts_at(plan: Trajectory, times_s: np.ndarray) -> np.ndarray:
+    """Return (phi, theta) of the plan at each of times_s, shape (len(times_s), 2) [rad].
+
+    The same values as ``plan.state_at(t)[6:8]`` at each t, one interpolation per phase.
+    """
+    knots = plan.knot_times_s
+    phases = np.clip(np.searchsorted(knots, times_s, side="right") - 1, 0, plan.n_phases - 1)
+    out = np.empty((times_s.size, 2))
+    nodes, weights = plan.tau, barycentric_weights(plan.tau)
+    for k in np.unique(phases):
+        at = phases == k
+        t = np.clip(times_s[at], knots[k], knots[k + 1])
+        dur = plan.durations_s[k]
+        tau_q = 2.0 * (t - knots[k]) / dur - 1.0 if dur > 0 else np.full(t.size, -1.0)
+        out[at] = interpolate(nodes, plan.states[k, :, 6:8], tau_q, weights=weights)
+    return out
 
 
 def brake_state(x: np.ndarray) -> np.ndarray:

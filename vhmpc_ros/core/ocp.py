@@ -148,6 +148,8 @@ _IPOPT_STATUS = {
     "Maximum_WallTime_Exceeded": SolveStatus.TIME_LIMIT,
     "Maximum_CpuTime_Exceeded": SolveStatus.TIME_LIMIT,
     "Infeasible_Problem_Detected": SolveStatus.INFEASIBLE,
+    # Only a solve's deadline (``WaypointOcp.solve(deadline_s=...)``) requests a stop.
+    "User_Requested_Stop": SolveStatus.TIME_LIMIT,
 }
 
 
@@ -192,6 +194,8 @@ class OcpSettings:
     acceptable_constr_viol_tol: float = 1e-2
     max_iter: int = 3000
     max_wall_time_s: float | None = None  # IPOPT wall-time limit per solve
+    # IPOPT stops at the first iteration past the deadline a solve is given (``solve(deadline_s=...)``).
+    deadline_stop: bool = False
     torque_regularization: float = 0.0  # weight of (T/2) sum w_i ||tau_i / tau_max||^2
     extra_options: tuple = ()  # further (name, value) solver options
 
@@ -257,6 +261,7 @@ class WaypointOcp:
         self._to_traj = {m: _resampling_matrix(lgl_nodes(m), tau_traj) for m in set(self.phase_nodes)}
         self._from_traj = {m: _resampling_matrix(tau_traj, lgl_nodes(m)) for m in set(self.phase_nodes)}
         self._f = dynamics_casadi(vehicle)
+        self._deadline: _Deadline | None = None  # set by _nlpsol when settings.deadline_stop
         self._build()
 
     # ---- layout of the decision vector w = [T (K), vec(X) (12 x K N+1), vec(U) (4 x K (N+1))]
@@ -324,6 +329,9 @@ class WaypointOcp:
                     "ipopt.mu_init": 1e-4,
                 }
             )
+        if s.deadline_stop:
+            self._deadline = _Deadline(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(nlp["p"].shape[0]))
+            opts["iteration_callback"] = self._deadline
         opts.update(dict(s.extra_options))  # last: they may override the warm-start values
         return ca.nlpsol("vhmpc_ocp", "ipopt", nlp, opts)
 
@@ -444,6 +452,7 @@ class WaypointOcp:
         multipliers: tuple[np.ndarray, np.ndarray] | None = None,
         t0_s: float = 0.0,
         tilt_max_rad: float | None = None,
+        deadline_s: float | None = None,
     ) -> OcpSolution:
         """Solve from x0 through the targets; never raises on a solver failure.
 
@@ -459,7 +468,12 @@ class WaypointOcp:
         t0_s : absolute time stamp given to the returned trajectory.
         tilt_max_rad : bound on |phi|, |theta| at the nodes [rad] (None: the limit's);
             a tighter one keeps the polynomial between the nodes inside the limit.
+        deadline_s : ``time.perf_counter()`` time after which the solve stops at its next
+            iteration (status TIME_LIMIT), besides ``settings.max_wall_time_s``; needs
+            ``settings.deadline_stop`` (None: no deadline).
         """
+        if deadline_s is not None and self._deadline is None:
+            raise ValueError("a solve deadline needs an NLP built with deadline_stop")
         interior_targets = np.asarray(interior_targets, float).reshape(-1, 3)
         lbx, ubx = self.bounds(x0, interior_targets, final_state, tilt_max_rad)
         if guess is None:
@@ -469,6 +483,8 @@ class WaypointOcp:
         if multipliers is not None:
             args["lam_g0"], args["lam_x0"] = multipliers
         start = time.perf_counter()
+        if self._deadline is not None:
+            self._deadline.at_s = np.inf if deadline_s is None else float(deadline_s)
         try:
             res = self._solver(**args)
             stats = self._solver.stats()
@@ -476,6 +492,9 @@ class WaypointOcp:
             return OcpSolution(
                 SolveStatus.FAILED, str(exc), None, float("nan"), 0, time.perf_counter() - start
             )
+        finally:
+            if self._deadline is not None:
+                self._deadline.at_s = np.inf
         elapsed = time.perf_counter() - start
         solver_status = str(stats.get("return_status", "unknown"))
         status = status_from_ipopt(solver_status)
@@ -541,6 +560,50 @@ class WaypointOcp:
         xs = [x[a : a + n + 1] for a, n in zip(self._x_start, self.phase_nodes)]
         us = [u[a : a + n + 1] for a, n in zip(self._u_start, self.phase_nodes)]
         return v[:k_ph], xs, us
+
+
+class IterationCallback(ca.Callback):
+    """The base of an nlpsol ``iteration_callback``: called with the iterate after every iteration.
+
+    ``eval`` gets the nlpsol outputs (x, f, g, lam_x, lam_g, lam_p) and returns [1] to ask
+    the solver to stop (IPOPT: ``User_Requested_Stop``), [0] to go on.
+    """
+
+    def __init__(self, name: str, n_x: int, n_g: int, n_p: int) -> None:
+        ca.Callback.__init__(self)
+        self._sizes = {"x": n_x, "lam_x": n_x, "g": n_g, "lam_g": n_g, "f": 1, "lam_p": n_p}
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._sizes[ca.nlpsol_out(i)], 1)
+
+
+class _Deadline(IterationCallback):
+    """Asks IPOPT to stop once ``time.perf_counter()`` passes ``at_s``.
+
+    Per call, unlike IPOPT's ``max_wall_time`` (fixed when the NLP is built), so that
+    several solves in one cycle share what is left of its budget. Measured: no cost
+    per iteration beyond the run-to-run noise (docs/performance.md).
+    """
+
+    def __init__(self, n_x: int, n_g: int, n_p: int) -> None:
+        self.at_s = np.inf
+        super().__init__("vhmpc_deadline", n_x, n_g, n_p)
+
+    def eval(self, arg: list) -> list:
+        return [1 if time.perf_counter() > self.at_s else 0]
 
 
 def _resample_density(values: np.ndarray, n_from: int, n_to: int) -> np.ndarray:

@@ -25,6 +25,7 @@ from vhmpc_ros.core.lgl import barycentric_weights, interpolate
 from vhmpc_ros.core.model import dynamics_casadi, dynamics_numpy
 from vhmpc_ros.core.ocp import (
     NORM_SMOOTHING,
+    IterationCallback,
     OcpSettings,
     OcpSolution,
     SolveStatus,
@@ -510,34 +511,16 @@ def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.Phas
     return out
 
 
-class _IterationMonitor(ca.Callback):
+class _IterationMonitor(IterationCallback):
     """CasADi iteration callback forwarding (iteration, objective, infeasibility)."""
 
     def __init__(self, n_phases: int, nodes: int) -> None:
-        ca.Callback.__init__(self)
         n_state_cols = n_phases * nodes + 1
         self._nx = n_phases + NX * n_state_cols + NU * n_phases * (nodes + 1)
         self._ng = n_phases * (nodes + 1) * NX
         self.count = 0
         self.listener: PlanProgress | None = None
-        self.construct("vhmpc_plan_progress", {})
-
-    def get_n_in(self) -> int:
-        return ca.nlpsol_n_out()
-
-    def get_n_out(self) -> int:
-        return 1
-
-    def get_name_in(self, i: int) -> str:
-        return ca.nlpsol_out(i)
-
-    def get_name_out(self, i: int) -> str:
-        return "ret"
-
-    def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        name = ca.nlpsol_out(i)
-        sizes = {"f": 1, "x": self._nx, "lam_x": self._nx, "g": self._ng, "lam_g": self._ng, "lam_p": 1}
-        return ca.Sparsity.dense(sizes.get(name, 0), 1)
+        super().__init__("vhmpc_plan_progress", self._nx, self._ng, 1)
 
     def eval(self, arg: list[Any]) -> list[Any]:
         listener = self.listener
