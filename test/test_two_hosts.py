@@ -441,11 +441,17 @@ def _fly_over_the_link(
 
 @pytest.mark.ros
 @needs_namespaces
-def test_demo_flies_the_thesis_mission_over_a_slow_lossy_link_between_two_hosts(procs, tmp_path):
-    summary = _fly_over_the_link(procs, tmp_path / "demo", 20.0, 0.05, [], 300.0)
-    assert len(summary["waypoints"]) == 4 and 8.0 < summary["flight_time_s"] < 14.0
+def test_demo_flies_a_two_waypoint_mission_over_a_slow_lossy_link_between_two_hosts(procs, tmp_path):
+    # In lockstep the link costs wall time only: simulated time waits for every round trip and
+    # a lost step is sent again and answered alike, so the flight is the one flown without the
+    # link (the thesis mission in lockstep: test_nodes_flight, test_demo). Two waypoints
+    # (2.0 s of flight, 1.26 s to the second, in process) cross the link about 200 steps each
+    # way; the thesis mission flown here before took 990 steps (76 s of the suite at low load).
+    mission = ["--waypoints=0,0,3;2,0,3", "--final=2,2,3"]
+    summary = _fly_over_the_link(procs, tmp_path / "demo", 20.0, 0.05, mission, 200.0)
+    assert len(summary["waypoints"]) == 2 and 1.8 < summary["flight_time_s"] < 2.3
     for counts in summary["link"]["directions"].values():
-        assert counts["forwarded"] > 1000
+        assert counts["forwarded"] > 300
 
 
 @pytest.mark.ros
