@@ -41,6 +41,7 @@ EXIT_TIMEOUT_S = 20.0  # a clean stop takes 0.2-0.3 s idle; a hung one never end
 ERROR = 2
 ODOM_TIMEOUT_S = 0.3  # the planner's odom_timeout_s
 NO_BUDGET = ("-p", "mpc.solve_budget_s:=0.0")  # realtime flights that complete on a loaded machine
+COPIES = 100  # copies of the flying mission published at once
 
 
 def _odometry(x: np.ndarray, probe: ProbeNode):
@@ -122,7 +123,7 @@ def test_stale_or_invalid_odometry_stops_the_setpoints_and_says_so(
 def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     procs: ProcessGroup, ros_node: ProbeNode
 ) -> None:
-    """1000 poses, a pose at 1e9 m, then the flying mission itself at 50 Hz: mission 1 flies on.
+    """1000 poses, a pose at 1e9 m, then 100 copies of the flying mission: mission 1 flies on.
 
     The thesis mission (9.9 s), so that it is still flying when the refusals arrive: a
     lockstep flight may run faster than the wall clock on an idle machine.
@@ -140,11 +141,8 @@ def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     for k, mission in enumerate(refused, start=1):
         rec.publish(mission)
         procs.wait_for(lambda n=k: len(rec.waypoint_errors) >= n, 20.0, f"refusal {k}", spin=ros_node)
-    copies = 0
-    until = time.monotonic() + 2.0
-    while time.monotonic() < until:  # the same mission at 50 Hz
+    for _ in range(COPIES):  # the same mission at up to 50 Hz (a count, not a wall-clock span)
         rec.publish(THESIS)
-        copies += 1
         ros_node.spin_once(0.02)
     rec.wait_captured(procs, 1)
 
@@ -157,7 +155,6 @@ def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     assert {v["mission_id"] for _, _, v in rec.planner} == {"1"}  # no restart, no new number
     assert rec.mission_start_s(1) == start
     assert int(rec.status(1)["missions_duplicate"]) >= 5  # the copies that arrived (depth 1), all ignored
-    assert copies >= 50
     assert_flown(rec, THESIS)
     log = procs["planner"].output()
     assert log.count("identical to mission 1") == 1  # logged once
