@@ -124,3 +124,23 @@ def test_bang_arcs_split_at_the_switching_nodes_and_give_the_level_of_each() -> 
     assert arcs[1].mean == pytest.approx(-0.05) and arcs[1].max_deviation == pytest.approx(0.01)
     assert arcs[2].max_deviation == 0.0
     assert cst.bang_arcs(np.full(5, 5.0), 0.0, 10.0, np.zeros(5)) == []  # never at a bound: no arc
+
+
+def test_the_switching_function_vanishes_on_the_analytic_solution_also_when_not_imposed() -> None:
+    # dH/du = u + lambda_v = 0 on an unconstrained arc. Holding the input (as the knotted plan
+    # holds the thrust) drops those rows from the fit: the end-node equations and sum w H = 0
+    # must still close the family, and the switching function comes out zero unasked.
+    phase = _double_integrator_phase(10)
+    exact = _analytic_costates(10, phase.duration_s)
+    for held in ((), (0,)):
+        lam = cst.fitted_costates([cst.PhaseKkt(**{**phase.__dict__, "held_inputs": held})])[0]
+        np.testing.assert_allclose(lam, exact, atol=1e-5 * np.max(np.abs(exact)))
+        assert np.max(np.abs(cst.switching_function(phase, lam))) < 1e-5
+    wrong = exact + np.array([0.0, 0.1])  # lambda_v off by 0.1: S = 0.1 at every node
+    np.testing.assert_allclose(cst.switching_function(phase, wrong), 0.1, atol=1e-9)
+
+
+def test_knot_continuity_needs_one_entry_per_knot() -> None:
+    phase = _double_integrator_phase(4)
+    with pytest.raises(ValueError, match="knot_continuous needs 1 entries"):
+        cst.fitted_costates([phase, phase], knot_continuous=[(0,), (1,)])

@@ -59,6 +59,9 @@ class PhaseKkt:
     running: np.ndarray  # (N+1,) L(x_i, u_i)
     running_grad_u: np.ndarray  # (N+1, nu) dL/du
     running_grad_x: np.ndarray | None = None  # (N+1, nx) dL/dx (None: L does not depend on x)
+    # Inputs held fixed over the phase (e.g. the thrust at a bound on a bang arc): their
+    # stationarity dH/du_j = 0 is no condition (the minimum principle asks only its sign).
+    held_inputs: tuple[int, ...] = ()
 
     @property
     def degree(self) -> int:
@@ -109,6 +112,7 @@ def fitted_costates(
     free_duration: bool = True,
     end_weight: float = END_EQUATION_WEIGHT,
     stationarity_weight: float = STATIONARITY_WEIGHT,
+    knot_continuous: Sequence[Sequence[int]] | None = None,
 ) -> list[np.ndarray]:
     """Return the costates of the interior-equation family that best close the system.
 
@@ -120,6 +124,9 @@ def fitted_costates(
     free_duration : the phase durations are free, so sum_i w_i H_i = 0 is a condition.
     end_weight, stationarity_weight : least-squares weights of the end-node costate
         equations and of dH/du + mu_u = 0 (only their ratio matters much).
+    knot_continuous : per knot (len(phases) - 1 entries), the state indices continuous
+        there; overrides ``continuous`` (a knot inside a phase of a mission, where no
+        state is pinned, has all of them).
 
     Returns
     -------
@@ -148,9 +155,11 @@ def fitted_costates(
         if free_duration:
             w = p.weights
             add(k, (w[:, None] * p.rhs).reshape(1, -1), np.array([-w @ p.running]), WEIGHTED_SUM_WEIGHT)
+    if knot_continuous is not None and len(knot_continuous) != len(phases) - 1:
+        raise ValueError(f"knot_continuous needs {len(phases) - 1} entries, got {len(knot_continuous)}")
     for k in range(len(phases) - 1):
         a = phases[k]
-        for c in continuous:
+        for c in continuous if knot_continuous is None else knot_continuous[k]:
             end, start = a.degree * a.nx + c, c
             row = np.zeros((1, offsets[-1]))
             row[0, offsets[k] : offsets[k + 1]] = KNOT_CONTINUITY_WEIGHT * bases[k][end]
@@ -195,7 +204,7 @@ def _costate_rows(phase: PhaseKkt, nodes: Sequence[int]) -> tuple[np.ndarray, np
 
 
 def _stationarity_rows(phase: PhaseKkt) -> tuple[np.ndarray, np.ndarray]:
-    """Return (M, b) with M vec(lambda) - b = dH/du + 2 mu_u / (T w) at every node."""
+    """Return (M, b) with M vec(lambda) - b = dH/du + 2 mu_u / (T w) at every node (held inputs left out)."""
     n1, nx, nu = phase.degree + 1, phase.nx, phase.controls.shape[1]
     w = phase.weights
     matrix = np.zeros((n1 * nu, n1 * nx))
@@ -205,7 +214,19 @@ def _stationarity_rows(phase: PhaseKkt) -> tuple[np.ndarray, np.ndarray]:
         offset[i * nu : (i + 1) * nu] = -phase.running_grad_u[i] - 2.0 * phase.input_bound_mult[i] / (
             phase.duration_s * w[i]
         )
-    return matrix, offset
+    keep = np.array([j not in phase.held_inputs for j in range(nu)] * n1)
+    return matrix[keep], offset[keep]
+
+
+def switching_function(phase: PhaseKkt, costates: np.ndarray, input_index: int = 0) -> np.ndarray:
+    """Return dH/du_j = dL/du_j + lambda' df/du_j at every node, shape (N+1,).
+
+    Where u_j sits at its upper bound the minimum principle needs it <= 0, at its lower
+    bound >= 0 (H would fall if u_j moved inside).
+    """
+    return phase.running_grad_u[:, input_index] + np.einsum(
+        "ix,ix->i", costates, phase.jac_u[:, :, input_index]
+    )
 
 
 def _interior_null_space(phase: PhaseKkt) -> np.ndarray:

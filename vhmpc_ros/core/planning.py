@@ -6,6 +6,14 @@ constant the covector-mapping Hamiltonian is within each phase, and how close
 each phase's polynomial is to a real trajectory of the model (integrated open
 loop under the interpolated control). ``PlanResult.summary()`` is the content of
 ``plan.json``.
+
+With ``switch_knots`` the plan is refined at its thrust switches (knots at the
+switches, as in the pseudospectral knotting methods of Ross and Fahroo, and the
+switching times as decision variables): each phase is split into intervals where
+the thrust of the first solve crosses from one bound to the other, the thrust of
+each interval is held at its arc's bound, the intervals' durations are free and
+only the knots at the waypoints pin the position. The MPC's NLP is not changed by
+this: it is an option of the offline plan.
 """
 
 from __future__ import annotations
@@ -21,7 +29,7 @@ from scipy.integrate import solve_ivp
 from vhmpc_ros.core import costates as cst
 from vhmpc_ros.core.controller import MUMPS_OPTIONS
 from vhmpc_ros.core.json_values import finite_or_none
-from vhmpc_ros.core.lgl import barycentric_weights, interpolate
+from vhmpc_ros.core.lgl import barycentric_weights, interpolate, lgl_nodes
 from vhmpc_ros.core.model import dynamics_casadi, dynamics_numpy
 from vhmpc_ros.core.ocp import (
     NORM_SMOOTHING,
@@ -49,6 +57,14 @@ HAMILTONIAN_ESTIMATOR = (
     "knot continuity of the velocity, attitude and rate costates"
 )
 HAMILTONIAN_SPREAD_NODES = "interior nodes 1..N-1 of each phase (all nodes: hamiltonian_rel_spread_all)"
+HAMILTONIAN_SPREAD_NODES_KNOTTED = (
+    "interior nodes 1..N-1 of every interval of each phase: the end nodes of the intervals (the waypoint "
+    "and switch knots), where the LGL costate equations are not imposed, are left out (all nodes: "
+    "hamiltonian_rel_spread_all)"
+)
+DEFAULT_INTERVAL_NODES = 10  # N of each interval of the mesh refined at the thrust switches
+SWITCH_KNOT_MIN_TAU = 1e-3  # no switch knot closer than this to an interval's end (tau in [-1, 1])
+SWITCH_SEARCH_POINTS = 201  # samples of the thrust polynomial between two arcs, to find its crossing
 
 
 class PlanProgress(Protocol):
@@ -86,6 +102,38 @@ class PlanResult:
     hamiltonian_weighted_mean: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     hamiltonian_comparison: dict[str, dict[str, list[float | None]]] = dataclasses.field(default_factory=dict)
     thrust_bounds_n: tuple[float, float] = (0.0, 0.0)
+    # The mesh: the mission phase of each NLP interval (None: one interval per phase).
+    interval_phase: np.ndarray | None = None
+    switch_knots: bool = False  # the refinement at the thrust switches was asked for
+    mesh_passes: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # what the refinement did
+    # sum w H / sum w of each interval (raw multipliers): zero by each free duration's stationarity.
+    hamiltonian_weighted_mean_intervals: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    # Per interval with the thrust held at a bound: the minimum principle's sign check.
+    switching_check: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    @property
+    def phase_of_interval(self) -> np.ndarray:
+        """Return the mission phase of every interval of the NLP, shape (intervals,)."""
+        if self.interval_phase is not None:
+            return np.asarray(self.interval_phase, int)
+        return np.arange(self.mission.waypoints_m.shape[0] + 1)
+
+    @property
+    def phase_durations_s(self) -> np.ndarray:
+        """Return the duration of each mission phase (the sum of its intervals) [s]."""
+        traj = self.trajectory
+        if traj is None:
+            return np.array([])
+        ip = self.phase_of_interval
+        return np.array([np.sum(traj.durations_s[ip == k]) for k in range(int(ip[-1]) + 1)])
+
+    def per_phase(self, values: np.ndarray) -> list[np.ndarray]:
+        """Return, per mission phase, the node values of its intervals concatenated.
+
+        ``values`` has one row of N+1 node values per interval; a knot inside a phase
+        contributes both its nodes (the end of one interval, the start of the next).
+        """
+        return _group(values, self.phase_of_interval)
 
     @property
     def trajectory(self) -> Trajectory | None:
@@ -104,9 +152,10 @@ class PlanResult:
         if traj is None or not self.hamiltonian.size:
             return []
         lo, hi = self.thrust_bounds_n
+        ip = self.phase_of_interval
         return [
             [
-                dataclasses.asdict(a)
+                {**dataclasses.asdict(a), "phase": int(ip[k]), "interval": k}
                 for a in cst.bang_arcs(traj.controls[k][:, 0], lo, hi, self.hamiltonian[k])
             ]
             for k in range(self.hamiltonian.shape[0])
@@ -116,7 +165,9 @@ class PlanResult:
         """Return the JSON-ready summary (the ``plan.json`` contract plus extras)."""
         traj = self.trajectory
         sol = self.solution
-        durations = traj.durations_s if traj is not None else np.array([])
+        durations = self.phase_durations_s
+        ham_phases = self.per_phase(self.hamiltonian) if self.hamiltonian.size else []
+        knotted = self.interval_phase is not None
         return {
             "status": self.status.value,
             "phase_durations_s": _floats(durations),
@@ -124,8 +175,11 @@ class PlanResult:
             "waypoint_errors_m": _floats(self.waypoint_errors_m),
             "final_state_error": finite_or_none(self.final_state_error),
             "hamiltonian_rel_spread": _floats(self.hamiltonian_rel_spread),
-            "hamiltonian_spread_nodes": HAMILTONIAN_SPREAD_NODES,
+            "hamiltonian_spread_nodes": HAMILTONIAN_SPREAD_NODES_KNOTTED
+            if knotted
+            else HAMILTONIAN_SPREAD_NODES,
             "hamiltonian_weighted_mean": _floats(self.hamiltonian_weighted_mean),
+            "hamiltonian_weighted_mean_intervals": _floats(self.hamiltonian_weighted_mean_intervals),
             "phase_open_loop_errors_m": _floats(self.phase_open_loop_errors_m),
             "solve_time_s": finite_or_none(sol.solve_time_s),
             "iterations": int(sol.iterations),
@@ -139,21 +193,28 @@ class PlanResult:
             "build_time_s": finite_or_none(self.build_time_s),
             "phase_open_loop_errors_saturated_m": _floats(self.phase_open_loop_errors_saturated_m),
             "input_bound_overshoot": _floats(self.input_bound_overshoot),
-            "hamiltonian_mean": _floats(np.mean(self.hamiltonian, axis=1)) if self.hamiltonian.size else [],
-            "hamiltonian_rel_spread_all": _floats(relative_spread(self.hamiltonian))
-            if self.hamiltonian.size
-            else [],
-            "hamiltonian_interior_max_abs": _floats(np.max(np.abs(self.hamiltonian[:, 1:-1]), axis=1))
+            "hamiltonian_mean": _floats([np.mean(h) for h in ham_phases]),
+            "hamiltonian_rel_spread_all": _floats([relative_spread(h) for h in ham_phases]),
+            "hamiltonian_interior_max_abs": _floats(
+                [np.max(np.abs(h)) for h in self.per_phase(self.hamiltonian[:, 1:-1])]
+            )
             if self.hamiltonian.shape[-1] > 2
             else [],
             "hamiltonian_estimator": HAMILTONIAN_ESTIMATOR,
             "hamiltonian_thrust_arcs": self.thrust_arcs(),
             "hamiltonian_estimator_comparison": self.hamiltonian_comparison,
-            "hamiltonian": [_floats(row) for row in self.hamiltonian],
+            "hamiltonian": [_floats(row) for row in ham_phases],
             "hamiltonian_raw_rel_spread": _floats(relative_spread(self.hamiltonian_raw))
             if self.hamiltonian_raw.size
             else [],
-            "knot_times_s": _floats(traj.knot_times_s) if traj is not None else [],
+            "knot_times_s": _floats(np.concatenate([[0.0], np.cumsum(durations)]) + traj.t0_s)
+            if traj is not None
+            else [],
+            "switch_knots": bool(self.switch_knots),
+            "intervals_per_phase": [int(np.sum(self.phase_of_interval == k)) for k in range(len(durations))],
+            "interval_knot_times_s": _floats(traj.knot_times_s) if traj is not None else [],
+            "mesh_passes": self.mesh_passes,
+            "switching_function_check": self.switching_check,
             "waypoints_m": [_floats(p) for p in self.mission.waypoints_m],
             "final_state": _floats(self.mission.final_state()),
             "initial_state": _floats(self.initial_state),
@@ -168,6 +229,8 @@ def plan_mission(
     torque_regularization: float | None = None,
     initial_state: np.ndarray | None = None,
     progress: PlanProgress | None = None,
+    switch_knots: bool = False,
+    interval_nodes: int = DEFAULT_INTERVAL_NODES,
 ) -> PlanResult:
     """Solve the optimal trajectory through a mission and verify it.
 
@@ -188,6 +251,16 @@ def plan_mission(
         Start state; at rest at the origin by default.
     progress : PlanProgress, optional
         Receives the stages and every solver iteration.
+    switch_knots : bool
+        Refine the solution at its thrust switches (docs/theory.md, "Knots at the thrust
+        switches"): split every phase where its thrust crosses from one bound to the
+        other into intervals of ``interval_nodes`` + 1 nodes, hold the thrust of each
+        interval at the bound of its arc, leave the interval durations (the switching
+        times) and the position at the new knots free, and re-solve from the first
+        solution resampled. The result is the refined solve when it is usable
+        (``mesh_passes`` says what happened), else the first solve.
+    interval_nodes : int
+        N of each interval of the refined mesh.
 
     Returns
     -------
@@ -197,39 +270,232 @@ def plan_mission(
     Raises
     ------
     ValueError
-        On a malformed mission, N out of range or a negative or non-finite gamma.
+        On a malformed mission, N (or interval_nodes) out of range or a negative or
+        non-finite gamma.
     """
     mission = cfg.mission if mission is None else mission
     gamma = cfg.mpc.gamma if gamma is None else float(gamma)
     reg = cfg.mpc.torque_regularization if torque_regularization is None else float(torque_regularization)
     x0 = np.zeros(NX) if initial_state is None else np.asarray(initial_state, float).reshape(NX)
     _check_inputs(mission, nodes, gamma, reg, x0)
+    _check_nodes(interval_nodes, "nodes per interval")
     n_phases = mission.waypoints_m.shape[0] + 1
 
+    phase_of = np.arange(n_phases)
+    ocp, sol, build_time_s = _build_and_solve(cfg, mission, x0, nodes, gamma, reg, phase_of, None, progress)
+    passes: list[dict[str, Any]] = []
+    if switch_knots and sol.status is SolveStatus.OPTIMAL and sol.trajectory is not None:
+        refined = split_at_switches(sol.trajectory, phase_of, cfg.limits, interval_nodes)
+        if refined is None:
+            passes.append({"intervals": int(phase_of.size), "status": "no thrust switch to place a knot at"})
+        else:
+            guess, new_phase_of = refined
+            held = arc_thrust(guess, cfg.limits)
+            new = _build_and_solve(
+                cfg, mission, x0, interval_nodes, gamma, reg, new_phase_of, guess, progress, held
+            )
+            passes.append(
+                {
+                    "intervals": int(new_phase_of.size),
+                    "status": new[1].status.value,
+                    "solver_status": new[1].solver_status,
+                    "iterations": int(new[1].iterations),
+                    "coarse_total_time_s": float(np.sum(sol.trajectory.durations_s)),
+                }
+            )
+            if new[1].status.usable:
+                ocp, sol, build_time_s = new
+                phase_of, nodes = new_phase_of, interval_nodes
+
+    _stage(progress, "verify")
+    result = _verify(ocp, sol, cfg, mission, x0, nodes, gamma, reg, build_time_s, phase_of)
+    return dataclasses.replace(result, switch_knots=bool(switch_knots), mesh_passes=passes)
+
+
+def _build_and_solve(
+    cfg: Config,
+    mission: Mission,
+    x0: np.ndarray,
+    nodes: int,
+    gamma: float,
+    reg: float,
+    phase_of: np.ndarray,
+    guess: Trajectory | None,
+    progress: PlanProgress | None,
+    held_thrust_n: np.ndarray | None = None,
+) -> tuple[WaypointOcp, OcpSolution, float]:
+    """Build the NLP of one mesh (``phase_of``: the mission phase of each interval) and solve it."""
     _stage(progress, "build")
     start = time.perf_counter()
-    monitor = _IterationMonitor(n_phases, nodes) if progress is not None else None
+    n_int = int(phase_of.size)
+    monitor = _IterationMonitor(n_int, nodes) if progress is not None else None
     iteration_options = (("iteration_callback", monitor),) if monitor is not None else ()
     settings = OcpSettings.from_mpc(
         cfg.mpc,
-        n_phases,
+        n_int,
         nodes_per_phase=nodes,
         terminal="rest",
         torque_regularization=reg,
         extra_options=MUMPS_OPTIONS + iteration_options,  # the MPC's MUMPS settings: 1.4-3x faster here
     )
-    ocp = WaypointOcp(cfg.vehicle, cfg.limits, settings)
+    if n_int == mission.waypoints_m.shape[0] + 1:
+        ocp = WaypointOcp(cfg.vehicle, cfg.limits, settings)
+        targets = mission.waypoints_m
+    else:
+        ocp = _KnottedOcp(cfg.vehicle, cfg.limits, settings, phase_of, held_thrust_n)
+        targets = knot_targets(mission, phase_of, guess)
     build_time_s = time.perf_counter() - start
 
     _stage(progress, "solve")
     if monitor is not None:
         monitor.listener = progress
-    sol = ocp.solve(x0, mission.waypoints_m, mission.final_state(), gamma)
+    sol = ocp.solve(x0, targets, mission.final_state(), gamma, guess=guess)
     if monitor is not None:
         monitor.listener = None
+    return ocp, sol, build_time_s
 
-    _stage(progress, "verify")
-    return _verify(ocp, sol, cfg, mission, x0, nodes, gamma, reg, build_time_s)
+
+class _KnottedOcp(WaypointOcp):
+    """The mission NLP on a finer mesh: knots inside a phase leave the position free.
+
+    ``WaypointOcp`` pins the position at every knot between its phases; here only the
+    knots where the mission phase changes are waypoints, and the others (switch knots)
+    join two intervals of one phase with the whole state continuous and free.
+    """
+
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        limits: Limits,
+        settings: OcpSettings,
+        phase_of: np.ndarray,
+        thrust_n: np.ndarray | None = None,
+    ):
+        self.phase_of = np.asarray(phase_of, int)
+        if self.phase_of.size != settings.n_phases:
+            raise ValueError("phase_of needs one mission phase per interval")
+        self.thrust_n = None if thrust_n is None else np.asarray(thrust_n, float)
+        super().__init__(vehicle, limits, settings)
+
+    def bounds(
+        self,
+        x0: np.ndarray,
+        interior_targets: np.ndarray,
+        final_state: np.ndarray,
+        tilt_max_rad: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``WaypointOcp.bounds`` with the position free at the switch knots."""
+        lbx, ubx = super().bounds(x0, interior_targets, final_state, tilt_max_rad)
+        if self.thrust_n is not None:
+            first_u = self.settings.n_phases + NX * self.n_state_cols
+            for k, n in enumerate(self.phase_nodes):
+                if np.isfinite(self.thrust_n[k]):
+                    cols = first_u + NU * (int(self._u_start[k]) + np.arange(n + 1))
+                    lbx[cols] = ubx[cols] = self.thrust_n[k]
+        for k in np.nonzero(self.phase_of[1:] == self.phase_of[:-1])[0] + 1:
+            first = self.settings.n_phases + NX * int(self._x_start[k])
+            lbx[first : first + 3], ubx[first : first + 3] = -np.inf, np.inf
+        return lbx, ubx
+
+
+def arc_thrust(traj: Trajectory, limits: Limits) -> np.ndarray:
+    """Return the thrust bound each interval of a split trajectory is held at, nan where it stays free [N].
+
+    ``split_at_switches`` leaves bang arcs at one bound only in each interval: that
+    bound; an interval with no node at a bound keeps its thrust free. (Holding only the
+    intervals mostly at a bound was tried on the thesis mission: the free ones ring
+    again, H's spread doubles and the cost is higher.)
+    """
+    lo, hi = limits.thrust_min_n, limits.thrust_max_n
+    out = np.full(traj.n_phases, np.nan)
+    for k in range(traj.n_phases):
+        thrust = traj.controls[k][:, 0]
+        arcs = cst.bang_arcs(thrust, lo, hi, np.zeros_like(thrust))
+        if arcs:
+            out[k] = hi if arcs[0].at_upper else lo
+    return out
+
+
+def knot_targets(mission: Mission, phase_of: np.ndarray, guess: Trajectory | None) -> np.ndarray:
+    """Return the position at each interior knot of a mesh: its waypoint, or the guess's at a switch knot."""
+    rows = []
+    for k in range(1, phase_of.size):
+        if phase_of[k] != phase_of[k - 1]:
+            rows.append(mission.waypoints_m[phase_of[k - 1]])
+        else:
+            rows.append(guess.states[k, 0, 0:3] if guess is not None else np.zeros(3))
+    return np.array(rows, float).reshape(-1, 3)
+
+
+def switch_points(thrust_n: np.ndarray, tau: np.ndarray, lower_n: float, upper_n: float) -> list[float]:
+    """Return where a phase's thrust switches from one bound to the other, as tau in (-1, 1).
+
+    Parameters
+    ----------
+    thrust_n : (N+1,) thrust at the LGL nodes ``tau`` [N].
+    tau : (N+1,) the nodes.
+    lower_n, upper_n : the thrust bounds [N].
+
+    Returns
+    -------
+    list of float
+        For each pair of consecutive bang arcs (``costates.bang_arcs``) at opposite
+        bounds, where the interpolated thrust crosses mid-range between them (the
+        first crossing; the middle of the gap when the polynomial does not cross).
+        Arcs at the same bound (an unsaturated stretch between them) give none.
+    """
+    arcs = cst.bang_arcs(thrust_n, lower_n, upper_n, np.zeros_like(thrust_n))
+    bary = barycentric_weights(tau)
+    middle = 0.5 * (lower_n + upper_n)
+    out = []
+    for a, b in zip(arcs, arcs[1:]):
+        if a.at_upper == b.at_upper:
+            continue
+        grid = np.linspace(tau[a.last], tau[b.first], SWITCH_SEARCH_POINTS)
+        excess = interpolate(tau, thrust_n, grid, weights=bary) - middle
+        cross = np.nonzero(np.sign(excess[:-1]) != np.sign(excess[1:]))[0]
+        if cross.size:
+            i = int(cross[0])
+            point = grid[i] - excess[i] * (grid[i + 1] - grid[i]) / (excess[i + 1] - excess[i])
+        else:
+            point = 0.5 * (grid[0] + grid[-1])
+        if -1.0 + SWITCH_KNOT_MIN_TAU < point < 1.0 - SWITCH_KNOT_MIN_TAU:
+            out.append(float(point))
+    return out
+
+
+def split_at_switches(
+    traj: Trajectory, phase_of: np.ndarray, limits: Limits, nodes: int | None = None
+) -> tuple[Trajectory, np.ndarray] | None:
+    """Return the trajectory resampled on a mesh with a knot at each thrust switch, or None if none.
+
+    Each interval with switches (``switch_points``) becomes one interval per arc, each
+    with N+1 LGL nodes where the interval's polynomials are evaluated (controls clipped
+    to their bounds); the durations split in proportion. ``nodes``: N of the new
+    intervals (None: the trajectory's). Returns the new trajectory (the initial guess
+    of the refined NLP) and the mission phase of each new interval.
+    """
+    tau = traj.tau
+    new_tau = tau if nodes is None else lgl_nodes(nodes)
+    bary = barycentric_weights(tau)
+    u_lo, u_hi = limits.input_bounds()
+    durations, states, controls, phases = [], [], [], []
+    for j in range(traj.n_phases):
+        cuts = [
+            -1.0,
+            *switch_points(traj.controls[j][:, 0], tau, limits.thrust_min_n, limits.thrust_max_n),
+            1.0,
+        ]
+        for a, b in zip(cuts, cuts[1:]):
+            query = a + 0.5 * (b - a) * (new_tau + 1.0)
+            states.append(interpolate(tau, traj.states[j], query, weights=bary))
+            controls.append(np.clip(interpolate(tau, traj.controls[j], query, weights=bary), u_lo, u_hi))
+            durations.append(0.5 * (b - a) * traj.durations_s[j])
+            phases.append(int(phase_of[j]))
+    if len(durations) == traj.n_phases:
+        return None
+    refined = Trajectory(traj.t0_s, np.array(durations), np.stack(states), np.stack(controls))
+    return refined, np.array(phases, int)
 
 
 def waypoint_errors(traj: Trajectory, mission: Mission) -> np.ndarray:
@@ -353,12 +619,16 @@ def check_mission(mission: Mission, initial_position_m: np.ndarray | None = None
             raise ValueError(f"{names[i + 1]} coincides with {names[i]} at {_point_text(chain[i])}")
 
 
-def _check_inputs(mission: Mission, nodes: int, gamma: float, reg: float, x0: np.ndarray) -> None:
+def _check_nodes(nodes: int, name: str) -> None:
     if isinstance(nodes, bool) or not isinstance(nodes, (int, np.integer)):
-        raise ValueError(f"nodes per phase N must be an integer, got {nodes!r}")
+        raise ValueError(f"{name} N must be an integer, got {nodes!r}")
     lo, hi = NODES_RANGE
     if not lo <= nodes <= hi:
-        raise ValueError(f"nodes per phase N must be in [{lo}, {hi}], got {nodes}")
+        raise ValueError(f"{name} N must be in [{lo}, {hi}], got {nodes}")
+
+
+def _check_inputs(mission: Mission, nodes: int, gamma: float, reg: float, x0: np.ndarray) -> None:
+    _check_nodes(nodes, "nodes per phase")
     if not np.isfinite(gamma) or gamma < 0:
         raise ValueError(f"gamma must be finite and >= 0, got {gamma}")
     if not np.isfinite(reg) or reg < 0:
@@ -378,27 +648,40 @@ def _verify(
     gamma: float,
     reg: float,
     build_time_s: float,
+    phase_of: np.ndarray,
 ) -> PlanResult:
     traj = sol.trajectory
-    n_phases = ocp.settings.n_phases
+    n_phases = int(phase_of[-1]) + 1
+    knotted = phase_of.size != n_phases
     if traj is None or sol.lam_g is None:
         wp_err, final_err, ham = np.full(n_phases - 1, np.nan), np.nan, np.zeros((0, 0))
         lam, ham_raw, ham_wmean = np.zeros((0, 0, NX)), np.zeros((0, 0)), np.full(n_phases, np.nan)
+        interval_means = np.full(phase_of.size, np.nan)
+        switching = []
         comparison = {}
         spread = ol_err = ol_sat = np.full(n_phases, np.nan)
         overshoot = np.full(4, np.nan)
     else:
-        wp_err = waypoint_errors(traj, mission)
+        last = _last_intervals(phase_of)
+        wp_err = np.linalg.norm(traj.states[last[:-1], -1, 0:3] - mission.waypoints_m.reshape(-1, 3), axis=1)
         final_err = final_state_error(traj, mission)
         phases = phase_kkt(ocp, sol, gamma)
-        lam = np.stack(cst.fitted_costates(phases, KNOT_CONTINUOUS_STATES))
+        knots = knot_continuity(phase_of)
+        lam = np.stack(cst.fitted_costates(phases, knot_continuous=knots))
         ham = np.stack([cst.hamiltonian(p, lam_k) for p, lam_k in zip(phases, lam)])
         ham_raw = np.stack([cst.hamiltonian(p, cst.raw_costates(p)) for p in phases])
-        ham_wmean = np.array([cst.weighted_mean(p, h) for p, h in zip(phases, ham_raw)])
-        comparison = hamiltonian_comparison(phases, lam)
-        spread = relative_spread(ham[:, 1:-1]) if ham.shape[1] > 2 else relative_spread(ham)
-        ol_err = phase_open_loop_errors(traj, cfg.vehicle)
-        ol_sat = phase_open_loop_errors(traj, cfg.vehicle, saturate=cfg.limits)
+        interval_means = np.array([cst.weighted_mean(p, h) for p, h in zip(phases, ham_raw)])
+        switching = switching_check(ocp, phases, lam, phase_of)
+        ham_wmean = np.array(
+            [
+                np.average(interval_means[phase_of == k], weights=traj.durations_s[phase_of == k])
+                for k in range(n_phases)
+            ]
+        )
+        comparison = hamiltonian_comparison(phases, lam, phase_of)
+        spread = np.array([relative_spread(h) for h in _group(ham[:, 1:-1], phase_of)])
+        ol_err = _phase_max(phase_open_loop_errors(traj, cfg.vehicle), phase_of)
+        ol_sat = _phase_max(phase_open_loop_errors(traj, cfg.vehicle, saturate=cfg.limits), phase_of)
         overshoot = input_bound_overshoot(traj, cfg.limits)
     return PlanResult(
         status=sol.status,
@@ -422,19 +705,87 @@ def _verify(
         hamiltonian_weighted_mean=ham_wmean,
         hamiltonian_comparison=comparison,
         thrust_bounds_n=(cfg.limits.thrust_min_n, cfg.limits.thrust_max_n),
+        interval_phase=phase_of if knotted else None,
+        hamiltonian_weighted_mean_intervals=interval_means,
+        switching_check=switching,
     )
 
 
+def switching_check(
+    ocp: WaypointOcp, phases: list[cst.PhaseKkt], costates: np.ndarray, phase_of: np.ndarray
+) -> list[dict[str, Any]]:
+    """Return, per interval whose thrust is held at a bound, the minimum principle's sign check.
+
+    The switching function S = dH/dFz (``costates.switching_function``, fitted costates)
+    must be <= 0 where the thrust is held at its maximum and >= 0 at its minimum;
+    ``max_violation`` is the largest amount by which it has the wrong sign (0: the held
+    bound is what the minimum principle picks at every node), ``max_abs`` its size.
+    """
+    held = getattr(ocp, "thrust_n", None)
+    if held is None:
+        return []
+    upper = ocp.limits.thrust_max_n
+    out = []
+    for k, (p, lam) in enumerate(zip(phases, costates)):
+        if not np.isfinite(held[k]):
+            continue
+        sw = cst.switching_function(p, lam)
+        at_upper = bool(held[k] >= upper)
+        wrong = np.max(sw) if at_upper else -np.min(sw)
+        out.append(
+            {
+                "interval": k,
+                "phase": int(phase_of[k]),
+                "thrust": "max" if at_upper else "min",
+                "duration_s": float(p.duration_s),
+                "max_abs": float(np.max(np.abs(sw))),
+                "max_violation": float(max(wrong, 0.0)),
+                "interior_max_abs_h": float(np.max(np.abs(cst.hamiltonian(p, lam)[1:-1]))),
+            }
+        )
+    return out
+
+
+def knot_continuity(phase_of: np.ndarray) -> list[tuple[int, ...]]:
+    """Return, per interior knot of a mesh, the states whose costate is continuous there.
+
+    At a waypoint the position is pinned and its costate may jump; at a switch knot no
+    state is pinned, so all twelve are continuous.
+    """
+    return [
+        KNOT_CONTINUOUS_STATES if phase_of[k] != phase_of[k - 1] else tuple(range(NX))
+        for k in range(1, phase_of.size)
+    ]
+
+
+def _last_intervals(phase_of: np.ndarray) -> np.ndarray:
+    """Return the index of the last interval of every mission phase."""
+    return np.array([int(np.nonzero(phase_of == k)[0][-1]) for k in range(int(phase_of[-1]) + 1)])
+
+
+def _group(values: np.ndarray, phase_of: np.ndarray) -> list[np.ndarray]:
+    """Return, per mission phase, the node values of its intervals concatenated (rows: intervals)."""
+    return [np.concatenate(list(values[phase_of == k])) for k in range(int(phase_of[-1]) + 1)]
+
+
+def _phase_max(values: np.ndarray, phase_of: np.ndarray) -> np.ndarray:
+    """Return the largest of the per-interval values in each mission phase."""
+    return np.array([np.max(values[phase_of == k]) for k in range(int(phase_of[-1]) + 1)])
+
+
 def hamiltonian_comparison(
-    phases: list[cst.PhaseKkt], fitted: np.ndarray
+    phases: list[cst.PhaseKkt], fitted: np.ndarray, phase_of: np.ndarray | None = None
 ) -> dict[str, dict[str, list[float | None]]]:
     """Return, per costate estimator, H's spread over the interior nodes, over all nodes and max |H| inside.
 
     Estimators: ``raw`` (-nu/w), ``raw_smoothed`` (PSOPT's 1/4-1/2-1/4 average of it),
     ``fitted`` (the one reported), ``fitted_smoothed``, and the fit with the end-node
     equations weighted 10 times less or more against the stationarity rows
-    (``fitted_end_weight_0.1``, ``fitted_end_weight_10``).
+    (``fitted_end_weight_0.1``, ``fitted_end_weight_10``). ``phase_of`` gives the mission
+    phase of each interval (None: one interval per phase); the figures are per phase.
     """
+    phase_of = np.arange(len(phases)) if phase_of is None else np.asarray(phase_of, int)
+    knots = knot_continuity(phase_of)
     raw = [cst.raw_costates(p) for p in phases]
     families = {
         "raw": raw,
@@ -444,15 +795,16 @@ def hamiltonian_comparison(
     }
     for factor in (0.1, 10.0):
         families[f"fitted_end_weight_{factor:g}"] = cst.fitted_costates(
-            phases, KNOT_CONTINUOUS_STATES, end_weight=factor * cst.END_EQUATION_WEIGHT
+            phases, knot_continuous=knots, end_weight=factor * cst.END_EQUATION_WEIGHT
         )
     out: dict[str, dict[str, list[float | None]]] = {}
     for name, lams in families.items():
         ham = np.stack([cst.hamiltonian(p, lam) for p, lam in zip(phases, lams)])
+        inside = _group(ham[:, 1:-1], phase_of)  # the interior nodes of every interval
         out[name] = {
-            "interior_rel_spread": _floats(relative_spread(ham[:, 1:-1])),
-            "all_nodes_rel_spread": _floats(relative_spread(ham)),
-            "interior_max_abs": _floats(np.max(np.abs(ham[:, 1:-1]), axis=1)),
+            "interior_rel_spread": _floats([relative_spread(h) for h in inside]),
+            "all_nodes_rel_spread": _floats([relative_spread(h) for h in _group(ham, phase_of)]),
+            "interior_max_abs": _floats([np.max(np.abs(h)) for h in inside]),
         }
     return out
 
@@ -482,6 +834,9 @@ def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.Phas
     jac = ca.Function("f_jacobians", [x, u], [ca.jacobian(f(x, u), x), ca.jacobian(f(x, u), u)])
     out: list[cst.PhaseKkt] = []
     row = x_col = u_col = 0
+    held_thrust = getattr(
+        ocp, "thrust_n", None
+    )  # a _KnottedOcp: the thrust held on each interval (nan: free)
     for k, n in enumerate(nodes):
         xs, us = traj.states[k], traj.controls[k]
         jx = np.stack([np.asarray(jac(xs[i], us[i])[0]) for i in range(n + 1)])
@@ -503,6 +858,7 @@ def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.Phas
                 jac_u=ju,
                 running=running,
                 running_grad_u=grad_u,
+                held_inputs=(0,) if held_thrust is not None and np.isfinite(held_thrust[k]) else (),
             )
         )
         row += (n + 1) * NX

@@ -14,7 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from vhmpc_ros.core.ocp import SolveStatus
-from vhmpc_ros.core.planning import DEFAULT_PLAN_NODES, NODES_RANGE, PlanResult, plan_mission
+from vhmpc_ros.core.planning import (
+    DEFAULT_INTERVAL_NODES,
+    DEFAULT_PLAN_NODES,
+    NODES_RANGE,
+    PlanResult,
+    plan_mission,
+)
 from vhmpc_ros.tools.cli_common import (
     ProgressDisplay,
     add_config_argument,
@@ -56,6 +62,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="R",
         help="weight of the convex torque term (default: config mpc.torque_regularization; 0 = thesis cost)",
     )
+    parser.add_argument(
+        "--switch-knots",
+        action="store_true",
+        help="refine the plan at its thrust switches: a knot at each switch, the thrust held at its bound "
+        "between them, the switching times free (docs/theory.md)",
+    )
+    parser.add_argument(
+        "--interval-nodes",
+        type=int_in_range(*NODES_RANGE),
+        default=DEFAULT_INTERVAL_NODES,
+        metavar="M",
+        help=f"with --switch-knots: polynomial degree of each interval (default {DEFAULT_INTERVAL_NODES})",
+    )
     add_out_argument(parser, COMMAND)
     parser.add_argument("--no-figures", action="store_true", help="write plan.json only")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
@@ -80,6 +99,8 @@ def _run(argv: list[str]) -> int:
             gamma=args.gamma,
             torque_regularization=args.torque_regularization,
             progress=progress,
+            switch_knots=args.switch_knots,
+            interval_nodes=args.interval_nodes,
         )
         figures: dict[str, Path] = {}
         if result.trajectory is not None and not args.no_figures:
@@ -167,10 +188,15 @@ def report_markdown(summary: dict[str, Any], command: str) -> str:
     means = summary["hamiltonian_weighted_mean"]
     if not means or any(v is None for v in means):
         return "\n".join([*lines, "No Hamiltonian: the solve returned no multipliers.", ""])
+    knotted = bool(summary["switch_knots"])
+    if knotted:
+        means = summary["hamiltonian_weighted_mean_intervals"]
+        lines += [*_mesh_lines(summary), ""]
     worst = max(abs(v) for v in means)
+    per = "interval" if knotted else "phase"
     lines += [
-        f"Primary check, sum w H / sum w per phase (raw multipliers): |value| < {WEIGHTED_MEAN_CHECK:g} in "
-        f"every phase: {worst < WEIGHTED_MEAN_CHECK}.",
+        f"Primary check, sum w H / sum w per {per} (raw multipliers): |value| < {WEIGHTED_MEAN_CHECK:g} in "
+        f"every {per}: {worst < WEIGHTED_MEAN_CHECK}.",
         "",
         f"Spread = (max - min) / max(|mean|, 1); {summary['hamiltonian_spread_nodes']}.",
         "",
@@ -186,18 +212,72 @@ def report_markdown(summary: dict[str, Any], command: str) -> str:
         )
     lines += [
         "",
+        f"Each phase's polynomials integrated open loop from its first node, position error at its end [m]: "
+        f"{nums(summary['phase_open_loop_errors_m'], '.2g')}; largest excess of u*(t) over its bounds "
+        f"between the nodes (thrust, torques) [N, N m]: {nums(summary['input_bound_overshoot'], '.2g')}.",
+        "",
+    ]
+    lines += _switching_lines(summary) if knotted else _arc_lines(summary)
+    return "\n".join([*lines, ""])
+
+
+def _arc_lines(summary: dict[str, Any]) -> list[str]:
+    """Return the report's table of H's level on each thrust arc, per phase."""
+    lines = [
         "H of the fitted costates on each run of nodes with the thrust at a bound (nodes between the "
         "bounds are where the thrust switches):",
         "",
         "| phase | nodes | thrust | mean H | max abs deviation from the mean |",
         "|---|---|---|---|---|",
     ]
-    for k, arcs in enumerate(summary["hamiltonian_thrust_arcs"]):
+    arcs_by_phase: dict[int, list[dict[str, Any]]] = {}
+    for arcs in summary["hamiltonian_thrust_arcs"]:
+        for a in arcs:
+            arcs_by_phase.setdefault(a["phase"], []).append(a)
+    for k, arcs in sorted(arcs_by_phase.items()):
         for a in arcs:
             side = "max" if a["at_upper"] else "min"
             mean, dev = a["mean"], a["max_deviation"]
             lines.append(f"| {k + 1} | {a['first']}-{a['last']} | {side} | {mean:.3g} | {dev:.3g} |")
-    levels = [[a["mean"] for a in arcs] for arcs in summary["hamiltonian_thrust_arcs"]]
-    steps = [max(m) - min(m) if len(m) > 1 else 0.0 for m in levels]
-    lines += ["", f"Largest difference between two arcs' mean H, per phase: {nums(steps)}.", ""]
-    return "\n".join(lines)
+    levels = [[a["mean"] for a in arcs] for _, arcs in sorted(arcs_by_phase.items())]
+    steps = " ".join(format(max(m) - min(m) if len(m) > 1 else 0.0, ".3g") for m in levels)
+    return [*lines, "", f"Largest difference between two arcs' mean H, per phase: {steps}."]
+
+
+def _switching_lines(summary: dict[str, Any]) -> list[str]:
+    """Return the report's table of the held intervals: H and the minimum principle's sign check."""
+    lines = [
+        "Per interval with the thrust held at a bound (S = dH/dFz, the switching function of the fitted "
+        "costates: <= 0 at max, >= 0 at min by the minimum principle; 'S, wrong sign' is by how much it "
+        "is not):",
+        "",
+        "| phase | interval | thrust held | duration [s] | max abs H, interior | max abs S | S, wrong sign |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in summary["switching_function_check"]:
+        lines.append(
+            f"| {c['phase'] + 1} | {c['interval'] + 1} | {c['thrust']} | {c['duration_s']:.3g} | "
+            f"{c['interior_max_abs_h']:.3g} | {c['max_abs']:.3g} | {c['max_violation']:.3g} |"
+        )
+    return lines
+
+
+def _mesh_lines(summary: dict[str, Any]) -> list[str]:
+    """Return the report's lines on the mesh refined at the thrust switches."""
+    passes = summary["mesh_passes"]
+    if not passes:
+        return ["Knots at the thrust switches: not attempted (the first solve was not optimal)."]
+    p = passes[0]
+    if "iterations" not in p:
+        return [f"Knots at the thrust switches: {p['status']}."]
+    used = summary["intervals_per_phase"]
+    text = (
+        f"Knots at the thrust switches: {p['intervals']} intervals x N = {summary['nodes_per_phase']} "
+        f"(per phase: {' '.join(str(v) for v in used)}), the thrust held at its arc's bound in each, "
+        f"the switching times free; solve {p['status']} ({p['iterations']} iterations); total time "
+        f"{summary['total_time_s']:.4g} s against {p['coarse_total_time_s']:.4g} s with one polynomial "
+        "per phase."
+    )
+    if sum(used) != p["intervals"]:
+        text += " The refined solve was not usable: the figures below are the first solve's."
+    return [text]
