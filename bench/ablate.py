@@ -141,6 +141,7 @@ def fly_variant(
                 "stopped_cycles": sum(map(_stopped, warm)),
                 "tilt_resolves": ctrl.tilt_resolves,
                 "iterations_median": float(np.median([r.iterations for r in warm])) if warm else 0.0,
+                "iterations_total": int(sum(r.iterations for r in warm)),  # of the solve each cycle reports
                 "warm_solve_ms": summary["warm_solve_ms"],
                 "warm_cpu_ms": _percentiles(np.asarray([c for c, cold in cpu_ms if not cold])),
             }
@@ -167,6 +168,7 @@ def variant_rows(flights: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "cpu_median_ms": float(np.median([f["warm_cpu_ms"]["median"] for f in fl])),
             "cpu_p99_ms": float(np.median([f["warm_cpu_ms"]["p99"] for f in fl])),
             "iterations_median": float(np.median([f["iterations_median"] for f in fl])),
+            "iterations_total_mean": float(np.mean([f["iterations_total"] for f in fl])),
             "stopped_pct": 100.0 * sum(f["stopped_cycles"] for f in fl) / max(warm, 1),
             "fallbacks_mean": float(np.mean([f["fallbacks"] for f in fl])),
             "tilt_resolves_mean": float(np.mean([f["tilt_resolves"] for f in fl])),

@@ -12,7 +12,11 @@
 - ``warm_solve_profile``: where the thread CPU time of a budget-free thesis flight's
   warm cycles goes: the NLP function evaluations (IPOPT's ``t_proc_nlp_*`` statistics),
   the rest of the solver call (IPOPT and MUMPS), and the controller's Python around it
-  (guess, multipliers, bounds, unpacking, the tilt judge).
+  (guess, multipliers, bounds, unpacking, the tilt judge);
+- ``jit`` (with ``--jit``): one two-phase NLP of the thesis mission built with CasADi's
+  JIT (the system C compiler through ``compiler: shell``) against the interpreted
+  one: build time, and the CPU time of a solve from straight lines and of its function
+  evaluations.
 """
 
 from __future__ import annotations
@@ -132,6 +136,7 @@ def profile_warm_solves() -> dict[str, Any]:
     cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
     calls: list[dict[str, float]] = []
     cycles: list[tuple[float, int]] = []  # (thread CPU of the cycle [ms], solver calls in it)
+    replays: list[tuple[Any, tuple, dict]] = []  # the first warm solves, to replay with 0 and 1 iterations
     solve, cycle = ocp_module.WaypointOcp.solve, VhMpc.cycle
 
     def timed_solve(self: Any, *args: Any, **kwargs: Any) -> Any:
@@ -144,6 +149,8 @@ def profile_warm_solves() -> dict[str, Any]:
             return res
 
         calls.append({"warm": float(self.settings.warm_start)})
+        if self.settings.warm_start and len(replays) < 40:
+            replays.append((self.settings, args, kwargs))
         self._solver = call
         self._solver.stats = inner.stats  # type: ignore[attr-defined]
         start = time.thread_time()
@@ -192,9 +199,52 @@ def profile_warm_solves() -> dict[str, Any]:
     out["share_of_cycle_cpu"] = {
         k: out[k]["total"] / total for k in ("functions", "solver_rest", "around_solver", "controller")
     }
-    out["ms_per_iteration"] = (out["functions"]["total"] + out["solver_rest"]["total"]) / out["iterations"][
-        "total"
-    ]
+    solver_ms = out["functions"]["total"] + out["solver_rest"]["total"]
+    out["ms_per_iteration"] = solver_ms / out["iterations"]["total"]
+    # The same warm solves stopped after 0 and 1 iterations: what a solve costs before its
+    # first step (bounds, packing, IPOPT's set-up, the first evaluations, unpacking), and
+    # what the first step adds (the KKT matrix's first analysis and factorisation).
+    capped: dict[tuple[Any, int], Any] = {}
+    for cap in (0, 1):
+        cpu = []
+        for settings, args, kwargs in replays:
+            key = (settings, cap)
+            if key not in capped:
+                capped_settings = dataclasses.replace(settings, max_iter=cap)
+                capped[key] = ocp_module.WaypointOcp(cfg.vehicle, cfg.limits, capped_settings)
+            start = time.thread_time()
+            capped[key].solve(*args, **kwargs)
+            cpu.append((time.thread_time() - start) * 1e3)
+        out[f"solve_capped_at_{cap}_iterations_ms"] = {"median": float(np.median(cpu)), "solves": len(cpu)}
+    return out
+
+
+def time_jit(flags: str) -> dict[str, Any]:
+    """Return the build time [s] and solve and function CPU [ms] of one NLP, interpreted and JIT."""
+    from vhmpc_ros.core.backends import IpoptBackend
+    from vhmpc_ros.core.ocp import OcpSettings
+    from vhmpc_ros.core.params import load_config
+
+    cfg = load_config()
+    mission = cfg.mission
+    jit = (("jit", True), ("compiler", "shell"), ("jit_options", {"flags": flags.split(), "verbose": False}))
+    out: dict[str, Any] = {"flags": flags}
+    for name, options in (("interpreted", ()), ("jit", jit)):
+        settings = OcpSettings.from_mpc(cfg.mpc, 2, nodes_later_phases=5, extra_options=options)
+        start = time.perf_counter()
+        ocp = IpoptBackend().build(cfg, settings)
+        build_s = time.perf_counter() - start
+        start = time.thread_time()
+        sol = ocp.solve(np.zeros(12), mission.waypoints_m[:1], mission.final_state(), cfg.mpc.gamma)
+        solve_ms = (time.thread_time() - start) * 1e3
+        stats = ocp._solver.stats()
+        out[name] = {
+            "build_s": build_s,
+            "solve_cpu_ms": solve_ms,
+            "functions_cpu_ms": 1e3 * sum(v for k, v in stats.items() if k.startswith("t_proc_nlp_")),
+            "iterations": sol.iterations,
+            "cost": sol.cost,
+        }
     return out
 
 
@@ -203,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench.micro", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--repeats", type=int, default=1000)
+    parser.add_argument("--jit", metavar="FLAGS", help="also time a JIT-compiled NLP, e.g. --jit=-O1")
     args = parser.parse_args(argv)
     record: dict[str, Any] = {
         "load_average_start": list(os.getloadavg()),
@@ -210,8 +261,10 @@ def main(argv: list[str] | None = None) -> int:
         "decay_ms": time_decay(args.repeats),
         "tilt_judge_ms": time_tilt_judge(max(1, args.repeats // 100)),
         "warm_solve_profile": profile_warm_solves(),
-        "load_average_end": list(os.getloadavg()),
     }
+    if args.jit:
+        record["jit"] = time_jit(args.jit)
+    record["load_average_end"] = list(os.getloadavg())
     print(json.dumps(record, indent=1))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=1) + "\n")

@@ -40,6 +40,11 @@ def test_ablation_variants_parse_into_profile_overrides():
     assert name == "x" and over == {"carry_iterates": False, "max_iter": 9, "rescue_violation": 0.5}
     with pytest.raises(ValueError, match="not a SolverProfile field"):
         parse_variant("bad:no_such_field=1")
+    # Solver options go after the profile's own: IPOPT's by name, nlpsol's without the prefix.
+    name, over = parse_variant("o:ipopt.mu_init=1e-5,ipopt.nlp_scaling_method=none,nlp.jit=true,max_iter=9")
+    assert over["max_iter"] == 9
+    added = (("ipopt.mu_init", 1e-5), ("ipopt.nlp_scaling_method", "none"), ("jit", True))
+    assert over["extra_options"][-3:] == added
 
 
 def test_the_length_sweep_writes_its_json_and_figure(tmp_path):
