@@ -9,6 +9,9 @@ starts from (the same problem, a finer representation of a bang-bang input).
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -16,6 +19,7 @@ from vhmpc_ros.core.lgl import lgl_nodes
 from vhmpc_ros.core.params import Mission, load_config
 from vhmpc_ros.core.planning import plan_mission, split_at_switches, switch_points
 from vhmpc_ros.core.trajectory import Trajectory
+from vhmpc_ros.tools.commands import plan as plan_cmd
 
 
 def test_a_switch_point_lies_between_the_two_arcs_and_same_bound_arcs_give_none() -> None:
@@ -88,3 +92,28 @@ def test_the_held_thrust_is_the_minimum_principles_choice(knotted: tuple) -> Non
 def test_switch_knots_rejects_a_bad_interval_degree() -> None:
     with pytest.raises(ValueError, match="nodes per interval"):
         plan_mission(load_config(), nodes=8, switch_knots=True, interval_nodes=1)
+
+
+def test_the_plan_command_reports_the_refinement(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = [
+        "--switch-knots",
+        "--nodes",
+        "12",
+        "--interval-nodes",
+        "8",
+        "--waypoints",
+        "4,0,3",
+        "--final",
+        "8,0,0",
+    ]
+    code = plan_cmd.main([*argv, "--no-figures", "--out", str(tmp_path)])  # with the progress display
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert code == (0 if plan["status"] == "optimal" else 1) and plan["status"] in ("optimal", "acceptable")
+    assert "solve" in capsys.readouterr().err  # the progress display followed both solves
+    assert plan["switch_knots"] and plan["intervals_per_phase"] == [2, 2]
+    assert len(plan["interval_knot_times_s"]) == 5 and len(plan["knot_times_s"]) == 3
+    assert plan["knot_times_s"][-1] == pytest.approx(plan["interval_knot_times_s"][-1])
+    report = (tmp_path / "report.md").read_text()
+    assert report.startswith("# vhmpc plan") and "Command: `vhmpc plan --switch-knots --nodes 12" in report
+    assert "Knots at the thrust switches: 4 intervals x N = 8 (per phase: 2 2)" in report
+    assert report.count("| max |") + report.count("| min |") == 4  # one row per held interval
