@@ -143,6 +143,7 @@ def fly_variant(
                 "iterations_median": float(np.median([r.iterations for r in warm])) if warm else 0.0,
                 "iterations_total": int(sum(r.iterations for r in warm)),  # of the solve each cycle reports
                 "warm_solve_ms": summary["warm_solve_ms"],
+                "deadline_misses": summary["deadline_misses"],  # solves longer than a cycle period
                 "warm_cpu_ms": _percentiles(np.asarray([c for c, cold in cpu_ms if not cold])),
             }
         )
@@ -171,6 +172,7 @@ def variant_rows(flights: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "iterations_total_mean": float(np.mean([f["iterations_total"] for f in fl])),
             "stopped_pct": 100.0 * sum(f["stopped_cycles"] for f in fl) / max(warm, 1),
             "fallbacks_mean": float(np.mean([f["fallbacks"] for f in fl])),
+            "deadline_misses": int(sum(f["deadline_misses"] for f in fl)),
             "tilt_resolves_mean": float(np.mean([f["tilt_resolves"] for f in fl])),
         }
     return rows
@@ -186,16 +188,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-iter", type=int, default=14, help="warm iteration cap (0: the profile's)")
     parser.add_argument("--budget-s", type=float, default=0.0, help="warm solve budget [s] (0: none)")
     parser.add_argument("--cpu-budget", action="store_true", help="the budget counts CPU time, not wall time")
+    parser.add_argument("--tilt-resolves", type=int, help="controller.TILT_RESOLVES for every variant")
     parser.add_argument("--seeds", default="1,2,3,4")
     parser.add_argument("--bounds", default="0,1,2", help="disturbance bounds W flown")
     parser.add_argument("--repeats", type=int, default=1, help="flights per bound and seed")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.tilt_resolves is not None:
+        from vhmpc_ros.core import controller
+
+        controller.TILT_RESOLVES = args.tilt_resolves
     bounds = tuple(float(w) for w in args.bounds.split(","))
     record: dict[str, Any] = {
         "max_iter": args.max_iter,
         "budget_s": args.budget_s,
         "cpu_budget": args.cpu_budget,
+        "tilt_resolves": args.tilt_resolves,
         "seeds": seeds,
         "repeats": args.repeats,
         "machine": machine_info(),
@@ -219,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row['cpu_median_ms']:.1f} p99 {row['cpu_p99_ms']:.1f} ms, wall median "
                 f"{row['wall_median_ms']:.1f} p99 {row['wall_p99_ms']:.1f} ms, iterations "
                 f"{row['iterations_median']:.0f}, stopped {row['stopped_pct']:.1f} %, fallbacks "
-                f"{row['fallbacks_mean']:.1f}, tilt re-solves {row['tilt_resolves_mean']:.1f}",
+                f"{row['fallbacks_mean']:.1f}, tilt re-solves {row['tilt_resolves_mean']:.1f}, "
+                f"deadline misses {row['deadline_misses']}",
                 flush=True,
             )
     record["machine"]["load_average_end"] = list(os.getloadavg())

@@ -7,6 +7,7 @@ caps stand in for them, so every outcome here is deterministic.
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ import pytest
 from vhmpc_ros.core.controller import BUDGET_MARGIN_S, FAST_PROFILE, CommandSource, VhMpc
 from vhmpc_ros.core.lgl import lgl_diff_matrix
 from vhmpc_ros.core.model import dynamics_numpy
+from vhmpc_ros.core.ocp import SolveStatus
 from vhmpc_ros.core.params import Mission, load_config
 
 MISSION = Mission(np.array([[6.0, 0.0, 2.0]]), np.array([10.0, 4.0, 2.0]))
@@ -168,10 +170,6 @@ def _deadline_ocp(deadline_stop: bool):
 
 
 def test_a_solve_stops_at_its_deadline_and_is_otherwise_untouched_by_it():
-    import time
-
-    from vhmpc_ros.core.ocp import SolveStatus
-
     plain, cfg = _deadline_ocp(False)
     timed, _ = _deadline_ocp(True)
     args = (np.zeros(12), MISSION.waypoints_m, MISSION.final_state(), cfg.mpc.gamma)
@@ -217,10 +215,7 @@ def _tilt_controller(script: list, budget_s: float):
 
 
 def test_tilt_re_solves_spend_only_what_is_left_of_the_cycle_budget():
-    import time
-
     from test_mutation_controller import solution, tilted_plan
-    from vhmpc_ros.core.ocp import SolveStatus
 
     bound = load_config().limits.tilt_max_rad
 
@@ -250,3 +245,20 @@ def test_tilt_re_solves_spend_only_what_is_left_of_the_cycle_budget():
     interior, final = ctrl._targets(*ctrl._window())
     kept = ctrl._within_tilt(0.0, np.zeros(12), ocp, interior, final, sol, time.perf_counter())
     assert kept is sol and ctrl.tilt_resolves == 0 and ocp.calls == []
+
+
+def test_the_retry_after_a_passage_runs_within_the_cycle_budget():
+    from test_mutation_controller import failed, solved
+
+    script = [solved(), failed(SolveStatus.ITERATION_LIMIT, with_plan=True, violation=1.0), solved()]
+    ctrl = _tilt_controller(script, 0.03)
+    ctrl.cycle(0.0, np.zeros(12))  # the mission's first solve, cold
+    ctrl.active = 1  # the waypoint passed: the window slides to the last phase
+    retry_nlp = ctrl.solver(1, "rest", warm=False)
+    before = time.perf_counter()
+    report = ctrl.cycle(0.1, np.zeros(12))
+    (warm_call,) = ctrl.solver(1, "rest", warm=True).calls
+    (retry,) = retry_nlp.calls
+    assert report.source is CommandSource.SOLVED and warm_call["deadline_s"] is None
+    warm_s = 0.03 - BUDGET_MARGIN_S
+    assert before + warm_s <= retry["deadline_s"] <= time.perf_counter() + warm_s

@@ -51,9 +51,10 @@ TILT_EXCESS_TOL_RAD = 0.05
 TILT_RESOLVES = 2
 TILT_JUDGED_CYCLES = 3  # the part of a plan judged: this many cycle periods from its start
 TILT_NODE_BOUND_MIN = 0.5  # the node bound is never tightened below this fraction of the limit
-# With a budget, a re-solve runs only in what is left of the cycle's (the same deadline as the
-# solve's), and not when less than this is left: two iterations of a warm solve (measured).
-TILT_RESOLVE_MIN_S = 0.005
+# With a budget, a second solve in a cycle (the cold NLP's retry after a passage, a tilt
+# re-solve) runs only in what is left of the cycle's (``VhMpc._deadline``), and not when
+# less than this is left: about two iterations of a warm solve (docs/performance.md).
+RESOLVE_MIN_S = 0.005
 
 # Braking with no plan to fly: the hover LQR sees at most this velocity error. From the full
 # error (a reference at rest) it pitched a vehicle at 10 m/s to 2.59 rad and one at 8 m/s,
@@ -204,6 +205,11 @@ def _continuable(sol: OcpSolution) -> bool:
         and sol.trajectory is not None
         and all(v is not None and bool(np.all(np.isfinite(v))) for v in (sol.primal, sol.lam_g, sol.lam_x))
     )
+
+
+def _time_left(deadline_s: float | None) -> bool:
+    """Return True when a second solve may start: no deadline, or RESOLVE_MIN_S left before it."""
+    return deadline_s is None or deadline_s - time.perf_counter() >= RESOLVE_MIN_S
 
 
 class VhMpc:
@@ -507,14 +513,17 @@ class VhMpc:
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
         cold = self._solvers.get((k, terminal, False))
         slid = self._seed is not None and self._seed.first_target != self.active
-        if slid and not self._usable(sol) and cold is not None and cold is not ocp:
+        deadline = self._deadline(start, warm)
+        if slid and not self._usable(sol) and cold is not None and cold is not ocp and _time_left(deadline):
             # Just after a passage the warm start has a straight-line last phase, and its 30
             # iterations often cannot finish it (a 2 m survey: every third cycle, then braking
             # from a fast state, rolled over): carry on with the cold NLP's iteration limit
-            # (built already; never built in flight). If that fails too, the warm failure stands.
-            retry = cold.solve(x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s)
+            # (built already; never built in flight), within the cycle's budget (with its own
+            # 0.8-cycle limit it took cycles past 100 ms). If that fails too, the warm failure stands.
+            limit = {} if deadline is None else {"deadline_s": deadline}
+            retry = cold.solve(x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s, **limit)
             sol = retry if self._usable(retry) else sol
-        sol = self._within_tilt(t_s, x, ocp, interior, final, sol, self._deadline(start, warm))
+        sol = self._within_tilt(t_s, x, ocp, interior, final, sol, deadline)
         elapsed = time.perf_counter() - start
         # With no plan left to fly, a rougher iterate beats a hover and a cold restart.
         usable = self._usable(sol) or (not self._plan_young(t_s) and self._rescuable(sol))
@@ -602,7 +611,7 @@ class VhMpc:
         for _ in range(TILT_RESOLVES):
             if excess <= TILT_EXCESS_TOL_RAD:
                 break
-            if deadline_s is not None and deadline_s - time.perf_counter() < TILT_RESOLVE_MIN_S:
+            if not _time_left(deadline_s):
                 break
             bound = max(bound - excess, TILT_NODE_BOUND_MIN * limits.tilt_max_rad)
             self.tilt_resolves += 1
