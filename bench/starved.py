@@ -10,6 +10,12 @@ engagements, largest setpoint gap, the load average) goes to the JSON, with a fi
 
     .venv/bin/python -m bench.starved --hogs 0,2,4 --repeats 3 --out bench/results/faults/starved
 
+``--in-process`` flies the same stall deterministically instead, in simulated time
+(:mod:`vhmpc_ros.tools.stall_sim`: the planner on the CPU only at a repeating pattern
+of gaps), with and without the setpoints sent ahead (``command_ahead_s``)::
+
+    .venv/bin/python -m bench.starved --in-process --out bench/results/faults/starved
+
 With ``--record`` each flight is also recorded (``vhmpc demo --record``) and its
 handovers are judged from the odometry and the plant's log: who flew the vehicle
 (the planner or the plant's failsafe) when its tilt peaked, how long after the last
@@ -195,6 +201,45 @@ def figure(flights: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+# test/test_starved.py flies these too: stalls within the stall limit, and past it for the first 4 s.
+IN_PROCESS_SHORT_GAPS_S = (0.01, 0.02, 0.03, 0.04, 0.02, 0.03)
+IN_PROCESS_GAPS_S = (0.02, 0.04, 0.06, 0.08, 0.03, 0.10, 0.05)
+IN_PROCESS_STALLED_UNTIL_S = 4.0
+
+
+def in_process(out: Path, max_time_s: float = 30.0) -> int:
+    """Fly both stall patterns in simulated time, as the planner does now and with both fixes off."""
+    from vhmpc_ros.core.params import load_config
+    from vhmpc_ros.tools.stall_sim import fly_starved
+
+    cfg = load_config()
+    ahead_s = cfg.planner.command_ahead_s
+    cases = [
+        ("short stalls, one setpoint per turn", IN_PROCESS_SHORT_GAPS_S, 0.0, {}),
+        ("short stalls, setpoints ahead", IN_PROCESS_SHORT_GAPS_S, ahead_s, {}),
+        (
+            "long stalls to 4 s, one setpoint per turn, no stop",
+            IN_PROCESS_GAPS_S,
+            0.0,
+            {"command_stall_s": 10.0},
+        ),
+        ("long stalls to 4 s, setpoints ahead and the stop", IN_PROCESS_GAPS_S, ahead_s, {}),
+    ]
+    runs = []
+    for name, gaps, ahead, settings in cases:
+        until = IN_PROCESS_STALLED_UNTIL_S if gaps is IN_PROCESS_GAPS_S else math.inf
+        r = fly_starved(cfg, cfg.mission, gaps, ahead, max_time_s, stall_until_s=until, **settings)
+        runs.append({"case": name, "stall_until_s": until, **settings, **r})
+        print(
+            f"{name}: success {r['success']}, flight {r['flight_time_s']}, "
+            f"max tilt {r['max_tilt_rad']:.3f} rad, failsafe {r['failsafe_engagements']}, "
+            f"stalls {r['stream_stalls']}",
+            flush=True,
+        )
+    (out / "stall_sim.json").write_text(json.dumps({"max_time_s": max_time_s, "runs": runs}, indent=1))
+    return 0 if all(r["success"] and not r["flipped"] for r in runs[1::2]) else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--hogs", default="0,2,4", help="busy loops beside each flight, comma-separated")
@@ -204,8 +249,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout-s", type=float, default=120.0)
     p.add_argument("--out", type=Path, default=Path("bench/results/faults/starved"))
     p.add_argument("--record", action="store_true", help="record each flight (MCAP) and judge its handovers")
+    p.add_argument("--in-process", action="store_true", help="the stall in simulated time instead (no ROS)")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.in_process:
+        return in_process(args.out)
     flights = []
     for hogs in [int(h) for h in args.hogs.split(",")]:
         for r in range(args.repeats):

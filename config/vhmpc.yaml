@@ -54,6 +54,10 @@ planner:
     latency_compensation: true     # solve from the state predicted over the expected solve time
     latency_window: 20             # recent solves whose median is that expected solve time
     initial_latency_s: 0.05        # expected solve time before any solve was timed
+    plan_late_s: 0.05              # a plan handed over later than this after its start is not flown
+    command_stall_s: 0.05          # a tick this late: the process is starved, stop commanding (failsafe holds)
+    command_resume_s: 1.0          # ...until the ticks have been on time this long
+    command_ahead_s: 0.1           # each tick also sends the predicted setpoints of the next 0.1 s (a stalled planner)
     path_samples_per_phase: 10     # poses per phase in vhmpc/predicted_path
     max_waypoints: 500             # a longer waypoint list is refused, the flying mission kept
     workspace_radius_m: 1000.0     # a waypoint farther from the odom origin is refused

@@ -140,7 +140,8 @@ class PlantNode(Node):
         # Realtime: setpoints wait here for their stamp; the one applied last.
         self.schedule = SetpointSchedule(max_ahead_s=SCHEDULE_AHEAD_S)
         self._applied_stamp_s = -np.inf
-        self._stream_start_wall_s = 0.0  # realtime: first setpoint of the current unbroken stream
+        # Realtime: first setpoint of the current unbroken stream (None: none since the last stale step).
+        self._stream_start_wall_s: float | None = None
         self._answered_steps = 0  # lockstep: consecutive steps answered
         self.setpoints_received = 0
         self.rejected_setpoints = 0
@@ -248,7 +249,8 @@ class PlantNode(Node):
             return
         now = time.monotonic()
         hold = self._param("setpoint_hold_s")
-        if self._setpoint_wall_s is None or now - self._setpoint_wall_s - self._setpoint_ahead_s > hold:
+        stale = self._setpoint_wall_s is None or now - self._setpoint_wall_s - self._setpoint_ahead_s > hold
+        if stale or self._stream_start_wall_s is None:
             self._stream_start_wall_s = now
         self._setpoint_wall_s = now
         self._setpoint_stamp_s = max(stamp_s, self._setpoint_stamp_s)
@@ -329,9 +331,12 @@ class PlantNode(Node):
             return
         now = time.monotonic()
         if not self._setpoint_fresh(now):
+            # The stream counts as steady again only from the next setpoint on: a step can be stale by
+            # plant time (a late plant catching up) while the wall-time gap between arrivals is not.
+            self._stream_start_wall_s = None
             why = "no setpoint yet" if self._setpoint_wall_s is None else "setpoint older than"
             self._set_failsafe(True, f"{why} {hold:g} s" if self._setpoint_wall_s else why)
-        elif self.failsafe_active:
+        elif self.failsafe_active and self._stream_start_wall_s is not None:
             steady_s = now - self._stream_start_wall_s
             if steady_s >= self._release_s():
                 self._set_failsafe(False, f"setpoints steady for {steady_s:.2f} s")

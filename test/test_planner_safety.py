@@ -92,9 +92,11 @@ def test_stale_or_invalid_odometry_stops_the_setpoints_and_says_so(
 
     procs.wait_for(lambda: len([t for t in stale_reports() if t > last_odom_s]) >= 3, 10.0,
                    what="three stale reports", spin=ros_node)  # fmt: skip
-    # A setpoint is stamped with the time it applies: now + the link's lead (diagnostics).
+    # A setpoint is stamped with the time it applies: now + the link's lead (diagnostics), and each
+    # tick sends the schedule of the next command_ahead_s too.
     lead_s = max(float(v["setpoint_lead_ms"]) for _, _, v in rec.planner) * 1e-3
-    late = [t for t, _ in rec.commands if t > last_odom_s + ODOM_TIMEOUT_S + lead_s + 1e-3]
+    ahead_s = CFG.planner.command_ahead_s
+    late = [t for t, _ in rec.commands if t > last_odom_s + ODOM_TIMEOUT_S + lead_s + ahead_s + 1e-3]
     assert not late, f"{len(late)} setpoints computed more than {ODOM_TIMEOUT_S} s after the last odometry"
     # Invalid odometry: the same.
     procs.wait_for(lambda: pumping(lambda: reported("odometry invalid"), x * np.nan),
@@ -103,7 +105,7 @@ def test_stale_or_invalid_odometry_stops_the_setpoints_and_says_so(
     for _ in range(20):
         pumping(lambda: None, x * np.nan)
         ros_node.spin_once(0.01)
-    assert not [t for t, _ in rec.commands if t > invalid_s]
+    assert not [t for t, _ in rec.commands if t > invalid_s + lead_s + ahead_s + 1e-3]
     # Odometry back: setpoints again, closed loop.
     n_before = len(rec.commands)
     procs.wait_for(lambda: pumping(lambda: len(rec.commands) > n_before + 20), 10.0,

@@ -262,6 +262,20 @@ def test_schedule_applies_each_setpoint_at_its_stamp_and_the_newest_due_one():
     assert s.refused == 2 and s.newest_stamp_s == 1.04
 
 
+def test_a_newer_schedule_replaces_the_waiting_setpoints_from_its_first_stamp_on():
+    from vhmpc_ros.core.delay import SetpointSchedule
+
+    s = SetpointSchedule(max_ahead_s=1.0)
+    for k in range(5):  # a tick's schedule: 1.00 ... 1.04, from older odometry
+        s.push(1.0 + 0.01 * k, np.full(4, 1.0), now_s=0.99)
+    for k in range(3):  # the next tick's, on a grid 5 ms later
+        s.push(1.015 + 0.01 * k, np.full(4, 2.0), now_s=1.0)
+    assert s.waiting == 2 + 3 and s.superseded == 3  # 1.02, 1.03, 1.04 of the old one dropped
+    assert s.due(1.012)[1][0] == 1.0
+    assert s.due(1.029)[0] == pytest.approx(1.025) and s.due(1.029)[1][0] == 2.0  # never an old one again
+    assert s.due(1.06)[0] == pytest.approx(1.035)
+
+
 def test_sent_setpoints_are_flown_in_the_prediction_until_the_law_takes_over():
     from vhmpc_ros.core.delay import SentSetpoints
 

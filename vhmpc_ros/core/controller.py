@@ -688,6 +688,15 @@ class VhMpc:
         )  # fmt: skip
 
     # ---- between cycles
+    def abandon_plan(self) -> None:
+        """Stop flying the plan in use (it no longer fits the vehicle): brake in place until a cycle plans.
+
+        The next cycle solves cold (:meth:`restart`), and a failed solve cannot fall back to this plan.
+        """
+        self.plan = None
+        self.source = CommandSource.HOVER
+        self.restart()
+
     def restart(self) -> None:
         """Forget the warm start: the next cycle solves cold, from straight lines.
 

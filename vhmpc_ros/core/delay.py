@@ -102,6 +102,11 @@ class SentSetpoints:
         if old > 0:
             del self._stamps[:old], self._inputs[:old]
 
+    def forget(self) -> None:
+        """Forget every setpoint sent (the vehicle did not fly them): predictions use the law alone."""
+        self._stamps.clear()
+        self._inputs.clear()
+
     @property
     def newest_stamp_s(self) -> float:
         """Return the apply time of the newest setpoint sent (-inf before any) [s]."""
@@ -178,6 +183,11 @@ class LinkDelayEstimate:
 class SetpointSchedule:
     """Stamped setpoints held until their time; the newest one that is due is applied.
 
+    A planner may send a schedule at once (the setpoints of the next few steps, stamped
+    at their times); a setpoint replaces every waiting one stamped at or after it, as the
+    planner's own record of what was sent does (:meth:`SentSetpoints.record`): the
+    newer message was computed from newer odometry.
+
     Parameters
     ----------
     max_ahead_s : float
@@ -213,12 +223,11 @@ class SetpointSchedule:
         if self.current is not None and stamp_s <= self.current[0]:
             self.superseded += 1  # older than the one applied already: out of order, useless
             return True
-        k = bisect.bisect_right(self._stamps, stamp_s)
-        if k > 0 and self._stamps[k - 1] == stamp_s:
-            self._inputs[k - 1] = u.copy()  # the same instant again: the newer message wins
-        else:
-            self._stamps.insert(k, stamp_s)
-            self._inputs.insert(k, u.copy())
+        k = bisect.bisect_left(self._stamps, stamp_s)
+        self.superseded += len(self._stamps) - k  # from an older schedule: the newer message wins
+        del self._stamps[k:], self._inputs[k:]
+        self._stamps.append(stamp_s)
+        self._inputs.append(u.copy())
         if len(self._stamps) > self.capacity:
             del self._stamps[0], self._inputs[0]
             self.superseded += 1

@@ -310,6 +310,39 @@ class PlannerSettings:
     )
     latency_window: int = param(20, "recent solves whose median is the expected solve latency", "", 1, 1000)
     initial_latency_s: float = param(0.05, "expected solve latency before any solve was timed", "s", 0.0, 1.0)
+    plan_late_s: float = param(
+        0.05,
+        "realtime: a plan handed over this long after the start it was solved for (a solve the CPU "
+        "starved) is not flown: braking in place, the next cycle plans cold from where the vehicle is",
+        "s",
+        0.001,
+        10.0,
+        read_only=False,
+    )
+    command_stall_s: float = param(
+        0.05,
+        "realtime: a control tick this long after the previous one means this process is starved of "
+        "CPU (its feedback is too late to stabilise the attitude): no setpoint until the ticks have been "
+        "on time for command_resume_s, the autopilot's failsafe holds the vehicle meanwhile",
+        "s",
+        0.011,
+        10.0,
+        read_only=False,
+    )
+    command_resume_s: float = param(
+        1.0, "realtime: ticks on time for this long after a stall before commanding again", "s", 0.0, 60.0,
+        read_only=False,
+    )  # fmt: skip
+    command_ahead_s: float = param(
+        0.1,
+        "realtime: each control tick also sends the setpoints of this long ahead, one per 10 ms, "
+        "predicted under the law, so a planner process stalled that long leaves the vehicle a schedule "
+        "instead of one torque held; 0 sends one setpoint per tick",
+        "s",
+        0.0,
+        0.5,
+        read_only=False,
+    )
     path_samples_per_phase: int = param(10, "poses per phase in vhmpc/predicted_path", "", 2, 200)
     max_waypoints: int = param(500, "most poses (waypoints + final point) in one mission", "", 1, 100000)
     workspace_radius_m: float = param(

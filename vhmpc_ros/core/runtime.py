@@ -55,6 +55,7 @@ import numpy as np
 from vhmpc_ros.core.controller import CommandLaw, CommandSource, CycleReport, Phase, VhMpc, brake_state
 from vhmpc_ros.core.delay import PREDICTION_STEP_S as SETPOINT_STEP_S
 from vhmpc_ros.core.delay import LinkDelayEstimate, SentSetpoints, predict_state
+from vhmpc_ros.core.model import rk4_step
 from vhmpc_ros.core.params import Config, Mission, PlannerSettings
 from vhmpc_ros.core.trajectory import Trajectory
 
@@ -63,6 +64,8 @@ SETPOINT_GAP_WARN_S = 0.1  # a longer gap between setpoints is logged
 ERROR_LOG_PERIOD_S = 1.0  # a repeated error is logged at most this often
 THREAD_WAIT_S = 0.5  # idle threads look at the closing flag this often
 OBSERVATION_BUFFER = 2000  # odometry samples kept for the next cycle (20 s at 100 Hz)
+CHECK_FLOWN_MAX_SPAN_S = 0.05  # odometry samples further apart are not compared with the prediction
+CHECK_FLOWN_RATE_RADPS = 0.2  # body-rate slack of that comparison beyond half a full-torque step
 
 
 class Level(enum.IntEnum):
@@ -99,6 +102,12 @@ class RuntimeSettings:
     max_waypoints: int = _PLANNER.max_waypoints
     workspace_radius_m: float = _PLANNER.workspace_radius_m
     max_mission_time_s: float = _PLANNER.max_mission_time_s
+    command_ahead_s: float = _PLANNER.command_ahead_s
+    plan_late_s: float = _PLANNER.plan_late_s
+    # Off (inf) unless taken from the planner parameters: the stop needs a caller that ticks at the
+    # control rate, as the node's timer does, not one that asks for setpoints now and then.
+    command_stall_s: float = math.inf
+    command_resume_s: float = _PLANNER.command_resume_s
     # No setpoint before the caller has looked for another commander (``set_conflict`` with
     # settled=True): a second planner must not publish before discovery could show the first.
     await_graph: bool = False
@@ -107,7 +116,10 @@ class RuntimeSettings:
     def from_planner(cls, planner: PlannerSettings, lockstep: bool) -> RuntimeSettings:
         """Return the runtime's part of the planner parameters."""
         names = {f.name for f in dataclasses.fields(cls)} - {"lockstep", "await_graph"}
-        return cls(lockstep=lockstep, **{k: getattr(planner, k) for k in names})
+        values = {k: getattr(planner, k) for k in names}
+        # A stall is a tick late by more than three periods at least, whatever the control rate.
+        values["command_stall_s"] = max(planner.command_stall_s, 3.0 / planner.control_rate_hz)
+        return cls(lockstep=lockstep, **values)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,6 +328,9 @@ class PlannerRuntime:
         self._tick_wall_s: float | None = None
         self._tick_gap_max_s = 0.0
         self._blind_since_s: float | None = None
+        self._blind_what: set[str] = set()  # what the blind spell was for: odometry, a stalled stream
+        self._stall_wall_s: float | None = None  # wall time of the latest tick over command_stall_s late
+        self._stall_gap_s = 0.0
         self._gap_s = 0.0  # how long the latest odometry gap lasted [s]
         # The link: how old odometry arrives (the setpoints' lead) and the setpoints sent, by apply time.
         self._link = LinkDelayEstimate()
@@ -479,6 +494,8 @@ class PlannerRuntime:
                 self._link.observe(t_s, self._clock())  # realtime: how old the odometry arrives
             if previous is None or t_s > previous.t_s + STAMP_EPS_S:  # not a repeat or out of order
                 gap_s = t_s - previous.t_s if previous is not None else 0.0
+                if previous is not None and not self._settings.lockstep:
+                    self._check_flown(previous, t_s, x)
                 if self._settings.lockstep and gap_s > self._settings.odom_timeout_s:
                     # Simulated time went on without odometry (dropped on the way): the autopilot
                     # held the vehicle meanwhile. Brake where it is now and replan at once.
@@ -494,6 +511,28 @@ class PlannerRuntime:
                     self._idle_hold = brake_state(x)
                     if self._law.phase is Phase.IDLE:
                         self._law = dataclasses.replace(self._law, hold_state=self._idle_hold)
+
+    def _check_flown(self, previous: Measurement, t_s: float, x: np.ndarray) -> None:
+        """Forget the setpoints sent when odometry shows the vehicle did not fly them; call under _lock.
+
+        Realtime: the body rates measured at t are compared with those predicted from the previous
+        sample under the setpoints sent for that interval. Past half a full-torque step (plus
+        0.2 rad/s) apart, something else flew the vehicle (its autopilot's failsafe, during a
+        stalled stream): predicting on with those setpoints imagines a rotation the vehicle never
+        made, and the feedback then fights it with saturated torques that it does fly once the
+        autopilot hands back (that overturned a starved flight at rest). Predictions then start
+        from the odometry under the law alone until the next setpoints are sent.
+        """
+        span_s = t_s - previous.t_s
+        if span_s > CHECK_FLOWN_MAX_SPAN_S or self._sent.held_at(previous.t_s) is None:
+            return
+        command = self._sent.then(self._law.command, SETPOINT_STEP_S)
+        predicted = predict_state(command, self.cfg.vehicle, previous.x, previous.t_s, t_s)
+        limits, vehicle = self.cfg.limits, self.cfg.vehicle
+        alpha = limits.torque_xy_max_nm / max(vehicle.inertia_xx_kgm2, vehicle.inertia_yy_kgm2)
+        if np.linalg.norm(x[9:12] - predicted[9:12]) > 0.5 * alpha * span_s + CHECK_FLOWN_RATE_RADPS:
+            self._sent.forget()
+            self.counters["unflown_setpoints"] += 1
 
     def _log_gaps(self) -> None:
         with self._lock:
@@ -770,11 +809,27 @@ class PlannerRuntime:
     def setpoint_at(self, now_s: float) -> tuple[float, np.ndarray | None]:
         """Return (the time it applies, the setpoint) computed at time now [s]; None: publish nothing.
 
-        The setpoint applies at ``now + lead_s()``: it is the law's command for the state
+        The first of :meth:`setpoint_schedule` with no setpoints ahead.
+        """
+        schedule = self.setpoint_schedule(now_s, ahead_s=0.0)
+        return schedule[0] if schedule else (now_s, None)
+
+    def setpoint_schedule(self, now_s: float, ahead_s: float | None = None) -> list[tuple[float, np.ndarray]]:
+        """Return the setpoints to send at time now [s]: (the time each applies, u), in time order.
+
+        The first is the setpoint for ``now + lead_s()`` described below; then, every
+        10 ms for ``ahead_s`` (default: the ``command_ahead_s`` setting; realtime only),
+        the law's command for the state predicted under the ones before it. Sent at once
+        and held by the vehicle until their stamps, they keep it flown at 100 Hz through a
+        stall of this process up to ``ahead_s`` (a starved CPU), where one setpoint would
+        hold its torque for the whole stall (that swung the attitude into a flip). Empty:
+        publish nothing.
+
+        The first setpoint applies at ``now + lead_s()``: it is the law's command for the state
         predicted from the latest odometry (stamped when measured) to that time, under the
         setpoints already sent until they run out and the law after.
 
-        None: no odometry yet, odometry stale or invalid (the autopilot's failsafe
+        Nothing: no odometry yet, odometry stale or invalid (the autopilot's failsafe
         takes over), or leaving the command topic to another planner. When odometry
         comes back the vehicle brakes in place (hover LQR, closed loop) until a cycle
         has replanned from where it is; idle, it holds where it came back. A command
@@ -785,21 +840,26 @@ class PlannerRuntime:
         wall = self._wall()
         with self._lock:
             if self._suspended:
-                return now_s, None
+                return []
             if self._tick_wall_s is not None and not self._settings.lockstep:
                 gap = wall - self._tick_wall_s
                 self._tick_gap_max_s = max(self._tick_gap_max_s, gap)
             else:
                 gap = 0.0
             self._tick_wall_s = wall
-            problem = self._odom_problem(now_s)
+            odom_problem = self._odom_problem(now_s)
+            problem = odom_problem or self._stall_problem(wall, gap)
             latest, law = self._latest, self._law
             back_after_s = None
             if problem is not None and latest is not None:
                 self._needs_replan = True
                 if self._blind_since_s is None:
                     self._blind_since_s = now_s
-                    self.counters["odom_losses"] += 1
+                    self._blind_what = set()
+                what = "odometry" if odom_problem is not None else "setpoint stream"
+                if what not in self._blind_what:  # each cause counted once a spell, whichever came first
+                    self._blind_what.add(what)
+                    self.counters["odom_losses" if odom_problem is not None else "stream_stalls"] += 1
             elif problem is None and self._blind_since_s is not None:
                 back_after_s = now_s - self._blind_since_s
                 self._gap_s = back_after_s
@@ -808,18 +868,19 @@ class PlannerRuntime:
             yielding = self._yielding or (self._settings.await_graph and not self._graph_settled)
         if back_after_s is not None:
             what = "braking in place until the replan" if law.phase is Phase.FLYING else "holding"
-            self._log.info(f"odometry back after {back_after_s:.2f} s: {what}")
+            back = "odometry back" if "odometry" in self._blind_what else "setpoint stream on time again"
+            self._log.info(f"{back} after {back_after_s:.2f} s: {what}")
             self.request_cycle()
         if gap > SETPOINT_GAP_WARN_S and self._throttle.ready("gap"):
             self._log.warning(f"setpoint stream stalled for {gap * 1e3:.0f} ms")
         if latest is None:
-            return now_s, None
+            return []
         if problem is not None:
             if self._throttle.ready("blind"):
                 self._log.error(f"{problem}: not commanding (the autopilot's failsafe holds the vehicle)")
-            return now_s, None
+            return []
         if yielding:
-            return now_s, None
+            return []
         t_apply = now_s + self.lead_s()
         try:
             x = self._predicted(law, latest, t_apply)
@@ -829,11 +890,62 @@ class PlannerRuntime:
         else:
             why = "command not finite"
         if u is None or not np.all(np.isfinite(u)):
-            t_apply, u = now_s, self._command_fallback(now_s, latest, law, why)
-        if u is not None:
+            u = self._command_fallback(now_s, latest, law, why)
+            if u is None:
+                return []
             with self._lock:
-                self._sent.record(t_apply, u)
-        return t_apply, u
+                self._sent.record(now_s, u)
+            return [(now_s, u)]
+        if ahead_s is None:
+            ahead_s = 0.0 if self._settings.lockstep else self._settings.command_ahead_s
+        schedule = [(t_apply, u)] + self._ahead(law, t_apply, x, u, ahead_s)
+        with self._lock:
+            for t_s, u_s in schedule:
+                self._sent.record(t_s, u_s)
+        return schedule
+
+    def _stall_problem(self, wall_s: float, gap_s: float) -> str | None:
+        """Return why this process may not command now its ticks come late (None if it may); under _lock.
+
+        Realtime: a tick ``command_stall_s`` after the previous one means the process was starved
+        of CPU; its setpoints then act on feedback too old to stabilise the attitude (a starved
+        flight overturned that way under its own command), so it stops until its ticks have been
+        on time for ``command_resume_s`` and the autopilot's failsafe holds the vehicle meanwhile.
+        A slow link does not trigger this (its delay is in the stamps, not between ticks).
+        """
+        settings = self._settings
+        if settings.lockstep:
+            return None
+        if gap_s > settings.command_stall_s:
+            self._stall_wall_s, self._stall_gap_s = wall_s, gap_s
+        if self._stall_wall_s is None or wall_s - self._stall_wall_s >= settings.command_resume_s:
+            self._stall_wall_s = None
+            return None
+        return (
+            f"setpoint stream stalled ({self._stall_gap_s * 1e3:.0f} ms between ticks, limit "
+            f"{settings.command_stall_s * 1e3:.0f} ms: this process is starved of CPU); resuming once "
+            f"on time for {settings.command_resume_s:g} s"
+        )
+
+    def _ahead(
+        self, law: CommandLaw, t_s: float, x: np.ndarray, u: np.ndarray, ahead_s: float
+    ) -> list[tuple[float, np.ndarray]]:
+        """Return the law's setpoints every 10 ms after (t_s, x, u) for ahead_s [s], on the nominal model.
+
+        Stops at the first one that is not finite (the stream then relies on those before it).
+        """
+        out = []
+        for k in range(1, int(math.floor(ahead_s / SETPOINT_STEP_S + 1e-9)) + 1):
+            x = rk4_step(x, u, SETPOINT_STEP_S, self.cfg.vehicle)
+            t_k = t_s + k * SETPOINT_STEP_S
+            try:
+                u = law.command(t_k, x)
+            except Exception:  # noqa: BLE001 - the setpoints so far are still good
+                break
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+                break
+            out.append((t_k, u))
+        return out
 
     def _predicted(self, law: CommandLaw, latest: Measurement, t_s: float) -> np.ndarray:
         """Return the state predicted from the latest odometry to t under the setpoints sent, then law."""
@@ -946,6 +1058,7 @@ class PlannerRuntime:
                 t0, x0, latency = self._plan_start(now_s, first=False)
                 report = ctrl.cycle(t0, x0)
                 self._record(report, first=False)
+                self._refuse_late_plan(ctrl, report, t0)
             elif ctrl.phase is Phase.FLYING:
                 self._count("odom_fallbacks")
             law = self._checked_law(self._controller)
@@ -964,6 +1077,33 @@ class PlannerRuntime:
             self._log.info(f"replanned from the current state at t = {now_s:.3f} s")
         self._next_cycle_s = now_s + self.cfg.mpc.cycle_period_s
         return self._output(now_s, report, problem, latency, rejections)
+
+    def _refuse_late_plan(self, ctrl: VhMpc, report: CycleReport, t0_s: float) -> None:
+        """Realtime: do not fly a plan handed over ``plan_late_s`` after the start it was solved for.
+
+        The plan starts where the vehicle was predicted to be at ``t0_s``; a solve that took that
+        much longer than expected (the process starved of CPU) hands over a plan whose state at
+        "now" is a manoeuvre the vehicle never began. Tracking it from where the vehicle is
+        overturned it; braking in place and planning cold from there does not.
+        """
+        settings = self._settings
+        if settings.lockstep or not settings.latency_compensation or self._clock is None:
+            return
+        if report.source is not CommandSource.SOLVED or ctrl.plan is None:
+            return
+        late_s = self._clock() - t0_s
+        if late_s <= settings.plan_late_s:
+            return
+        ctrl.abandon_plan()
+        with self._lock:
+            self.counters["late_plans"] += 1
+            self._errors.append(f"plan handed over {late_s * 1e3:.0f} ms after its start: braking in place")
+        if self._throttle.ready("late_plan"):
+            self._log.error(
+                f"plan handed over {late_s * 1e3:.0f} ms after its start (limit {settings.plan_late_s:g} s; "
+                f"solve {report.solve_time_s * 1e3:.0f} ms): not flown, braking in place and planning cold "
+                f"from where the vehicle is ({self.counters['late_plans']} so far)"
+            )
 
     def _checked_law(self, ctrl: VhMpc) -> CommandLaw:
         """Return the controller's law, the idle hold point filled in; the brake law if its plan is broken."""
@@ -1193,11 +1333,14 @@ class PlannerRuntime:
             pending = self._requested or self._building or self._ready
             gap_max_s, self._tick_gap_max_s = self._tick_gap_max_s, 0.0
             counters = dict(self.counters)
+            stalled = self._stall_wall_s is not None
+            if stalled:  # an ERROR status for as long as it lasts
+                errors.append(f"setpoint stream stalled ({self._stall_gap_s * 1e3:.0f} ms): not commanding")
             last_rejection = self._last_rejection
             law = self._law
             held = None if self._held is None else self._held.copy()
         flying = ctrl.phase is Phase.FLYING
-        commanding = problem is None and not yielding
+        commanding = problem is None and not yielding and not stalled
         values = {
             "mission_id": self._mission_id,
             "phase": ctrl.phase.value,
@@ -1238,6 +1381,9 @@ class PlannerRuntime:
             "cycle_exceptions": counters.get("cycle_exceptions", 0),
             "command_fallbacks": counters.get("command_fallbacks", 0),
             "nonfinite_plans": counters.get("nonfinite_plans", 0),
+            "late_plans": counters.get("late_plans", 0),
+            "unflown_setpoints": counters.get("unflown_setpoints", 0),  # odometry showed another flew
+            "stream_stalls": counters.get("stream_stalls", 0),  # spells of not commanding: ticks late
             "thread_restarts": counters.get("thread_restarts", 0),
             "conflict": conflict or "",
             "held": held is not None,

@@ -82,7 +82,14 @@ SHUTDOWN_WAIT_S = 5.0
 CONFLICT_CHECK_PERIOD_S = 0.5  # wall time between looks at the graph for a second commander
 GRAPH_SETTLE_S = 2.0  # no setpoint before discovery (0.3-2 s) could show another commander
 QUATERNION_NORM_TOLERANCE = 1e-3  # a final orientation further from unit norm is normalised with a warning
-RUNTIME_PARAMETERS = ("odom_timeout_s", "latency_compensation")  # settable while running
+RUNTIME_PARAMETERS = (
+    "odom_timeout_s",
+    "latency_compensation",
+    "command_ahead_s",
+    "plan_late_s",
+    "command_stall_s",
+    "command_resume_s",
+)  # settable while running
 
 
 class PlannerNode(LifecycleNode):
@@ -233,9 +240,8 @@ class PlannerNode(LifecycleNode):
 
     # ---- outputs
     def _on_control_tick(self) -> None:
-        """Realtime: publish the setpoint for now, if the runtime has one."""
-        t_apply, u = self.runtime.setpoint_at(self._now_s())  # ahead of now over a slow link
-        if u is not None:
+        """Realtime: publish the setpoints for now and the next command_ahead_s, if the runtime has any."""
+        for t_apply, u in self.runtime.setpoint_schedule(self._now_s()):  # stamped when each applies
             self._publish_setpoint(t_apply, u)
 
     def _publish_setpoint(self, t_s: float, u: np.ndarray) -> None:

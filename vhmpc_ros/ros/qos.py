@@ -37,8 +37,9 @@ ODOM = _keep_last(5, ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)
 WAYPOINTS_SUBSCRIPTION = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 WAYPOINTS_PUBLISHER = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
-# cmd_wrench: only the latest setpoint is useful, but none may be dropped silently.
-CMD_WRENCH = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+# cmd_wrench: none may be dropped silently, and a control tick sends a schedule of stamped
+# setpoints at once (planner command_ahead_s: 11 at the default): the queue holds three ticks' worth.
+CMD_WRENCH = _keep_last(32, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 PREDICTED_PATH = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
