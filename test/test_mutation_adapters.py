@@ -424,3 +424,40 @@ def test_the_default_names_of_the_quaternion_and_the_mission_in_errors() -> None
 def test_a_missing_number_is_non_finite() -> None:
     with pytest.raises(AdapterError, match=r"^v: non-finite value nan at entry \(1,\)$"):
         require_finite([1.0, None], "v")
+
+
+# ---- survivors of the all-mutant run (adapters, 990 mutants)
+
+
+def test_a_stamp_of_exactly_1e9_nanoseconds_is_refused_with_the_range() -> None:
+    with pytest.raises(AdapterError, match=r"stamp: nanosec 1000000000 is outside \[0, 1e9\)"):
+        as_time(Time(sec=1, nanosec=1_000_000_000))
+    assert (as_time(Time(sec=1, nanosec=999_999_999)).nanosec) == 999_999_999
+
+
+def test_the_final_orientation_is_read_from_the_last_of_three_poses() -> None:
+    msg = poses([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [2.0, 0.0, 1.0]])
+    msg.poses[-1].orientation.w = 2.0  # the middle pose keeps the default (0, 0, 0, 1)
+    assert final_orientation_norm(msg) == 2.0
+
+
+def test_a_deletion_defaults_to_the_odom_frame() -> None:
+    (gone,) = deletions({("trail", 0)}, 1.0).markers
+    assert gone.header.frame_id == "odom" and gone.action == Marker.DELETE
+
+
+def test_a_non_finite_final_point_is_named_in_the_refusal() -> None:
+    mission = Mission(np.array([[1.0, 0.0, 1.0]]), np.array([math.nan, 0.0, 1.0]), 0.0)
+    with pytest.raises(AdapterError, match=r"^mission\.final_position_m"):
+        pose_array_from_mission(mission, 0.0)
+
+
+EMPTY_TARGETS = r"^markers: targets_m is empty \(need at least the final rest point\)$"
+
+
+def test_a_scene_without_targets_or_with_a_short_passed_list_is_refused_in_words() -> None:
+    with pytest.raises(AdapterError, match=EMPTY_TARGETS):
+        markers_from_scene(MissionScene(np.zeros((0, 3)), np.zeros(0, bool), 0, 0.5), 0.0)
+    targets = np.array([[1.0, 0.0, 1.0], [2.0, 0.0, 1.0]])
+    with pytest.raises(AdapterError, match=r"^markers: passed has 1 entries for 2 targets$"):
+        markers_from_scene(MissionScene(targets, np.array([True]), 0, 0.5), 0.0)
