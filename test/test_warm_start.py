@@ -234,10 +234,10 @@ def test_tilt_re_solves_spend_only_what_is_left_of_the_cycle_budget():
     ctrl = _tilt_controller([tilted(SolveStatus.TIME_LIMIT, 0.3), tilted(SolveStatus.OPTIMAL, 0.0)], 0.03)
     ctrl.cycle(0.0, np.zeros(12))
     assert ctrl.tilt_resolves == 0 and np.max(ctrl.plan.states[..., 6]) == pytest.approx(bound + 0.3)
-    # A converged plan is not replaced by a re-solve a limit stopped, however much flatter.
+    # A flatter re-solve that a limit stopped still replaces a converged plan (it is usable).
     ctrl = _tilt_controller([tilted(SolveStatus.OPTIMAL, 0.3), tilted(SolveStatus.ITERATION_LIMIT, 0.0)], 0.0)
     ctrl.cycle(0.0, np.zeros(12))
-    assert ctrl.tilt_resolves == 1 and np.max(ctrl.plan.states[..., 6]) == pytest.approx(bound + 0.3)
+    assert ctrl.tilt_resolves == 1 and np.max(ctrl.plan.states[..., 6]) == pytest.approx(bound)
     # Past the deadline (or too close to it) no re-solve starts.
     ctrl = _tilt_controller([], 0.03)
     ocp = ctrl.solver(*ctrl._window(), warm=True)

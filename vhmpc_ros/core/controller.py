@@ -27,7 +27,6 @@ from vhmpc_ros.core.backends import (
     make_backend,
 )
 from vhmpc_ros.core.feedback import TrackingFeedback
-from vhmpc_ros.core.lgl import barycentric_weights, interpolate
 from vhmpc_ros.core.model import hover_input
 from vhmpc_ros.core.ocp import OcpSettings, OcpSolution, SolveStatus, running_cost
 from vhmpc_ros.core.params import NU, NX, Config, Limits, Mission
@@ -590,7 +589,7 @@ class VhMpc:
     ) -> OcpSolution:
         """Return sol, or a re-solve with a tighter node tilt bound if sol leaves the box between nodes.
 
-        A re-solve never replaces a converged plan by an unconverged one. With a
+        A usable re-solve that leaves the box by less replaces sol, converged or not. With a
         deadline (``_deadline``) it runs only in the time left before it, and not at all
         after a solve the wall-time limit stopped: then no time is left.
         """
@@ -625,7 +624,10 @@ class VhMpc:
                     x, interior, final, self.mpc.gamma, guess=sol.trajectory,
                     multipliers=(sol.lam_g, sol.lam_x), t0_s=t_s, tilt_max_rad=bound, **limit,
                 )  # fmt: skip
-            if not self._usable(retry) or (sol.status.usable and not retry.status.usable):
+            # A usable re-solve that is flatter is kept even when a limit stopped it and the plan
+            # it replaces had converged: the budget-free flights (the fault sweeps, the Monte
+            # Carlo campaign) were measured with this rule.
+            if not self._usable(retry):
                 break
             retry_excess = judge(retry.trajectory)
             if retry_excess >= excess:
@@ -845,26 +847,11 @@ def plan_tilt_excess_rad(
     t_end = plan.t0_s + min(horizon_s, plan.end_time_s - plan.t0_s)
     times = np.append(np.arange(plan.t0_s, t_end, step_s), t_end)
     start_box = max(tilt_max_rad, float(np.max(np.abs(x0[6:8]))))
-    box = np.where(times < plan.t0_s + recover_s, start_box, tilt_max_rad)
-    return float(np.max(np.max(np.abs(_tilts_at(plan, times)), axis=1) - box))
-
-
-def _tilts_at(plan: Trajectory, times_s: np.ndarray) -> np.ndarray:
-    """Return (phi, theta) of the plan at each of times_s, shape (len(times_s), 2) [rad].
-
-    The same values as ``plan.state_at(t)[6:8]`` at each t, one interpolation per phase.
-    """
-    knots = plan.knot_times_s
-    phases = np.clip(np.searchsorted(knots, times_s, side="right") - 1, 0, plan.n_phases - 1)
-    out = np.empty((times_s.size, 2))
-    nodes, weights = plan.tau, barycentric_weights(plan.tau)
-    for k in np.unique(phases):
-        at = phases == k
-        t = np.clip(times_s[at], knots[k], knots[k + 1])
-        dur = plan.durations_s[k]
-        tau_q = 2.0 * (t - knots[k]) / dur - 1.0 if dur > 0 else np.full(t.size, -1.0)
-        out[at] = interpolate(nodes, plan.states[k, :, 6:8], tau_q, weights=weights)
-    return out
+    return max(
+        float(np.max(np.abs(plan.state_at(float(t))[6:8])))
+        - (start_box if t < plan.t0_s + recover_s else tilt_max_rad)
+        for t in times
+    )
 
 
 def brake_state(x: np.ndarray) -> np.ndarray:
