@@ -57,7 +57,7 @@ planner:
     plan_late_s: 0.05              # a plan handed over later than this after its start is not flown
     command_stall_s: 0.05          # a tick this late: the process is starved, stop commanding (failsafe holds)
     command_resume_s: 1.0          # ...until the ticks have been on time this long
-    command_ahead_s: 0.1           # each tick also sends the predicted setpoints of the next 0.1 s (a stalled planner)
+    command_ahead_s: 0.0           # > 0: each tick also sends the predicted setpoints this far ahead (costs solve time)
     path_samples_per_phase: 10     # poses per phase in vhmpc/predicted_path
     max_waypoints: 500             # a longer waypoint list is refused, the flying mission kept
     workspace_radius_m: 1000.0     # a waypoint farther from the odom origin is refused

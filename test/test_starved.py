@@ -29,20 +29,26 @@ STALLED_UNTIL_S = 4.0  # then the CPU is back (mid-mission: the vehicle is past 
 SHORT_STALLS_S = IN_PROCESS_SHORT_GAPS_S  # 10 to 40 ms: within the stall limit
 
 
+AHEAD_S = 0.1  # command_ahead_s of these flights (the default is 0: one setpoint per tick)
+
+
 def test_short_stalls_the_setpoints_sent_ahead_cover_and_the_mission_flies_as_on_time() -> None:
-    result = fly_starved(CFG, CFG.mission, SHORT_STALLS_S, CFG.planner.command_ahead_s, max_time_s=25.0)
+    result = fly_starved(CFG, CFG.mission, SHORT_STALLS_S, AHEAD_S, max_time_s=25.0)
     assert result["success"], result
     assert result["max_tilt_rad"] < math.pi / 2 - 0.05, result
     # The schedule covers every stall: the plant never had to take over, the planner never stopped.
     assert result["failsafe_engagements"] == 0 and result["stream_stalls"] == 0, result
 
 
-def test_long_stalls_the_planner_stops_the_failsafe_holds_and_the_mission_completes_after() -> None:
+@pytest.mark.parametrize("ahead_s", [0.0, AHEAD_S])  # the default, and with the schedule
+def test_long_stalls_the_planner_stops_the_failsafe_holds_and_the_mission_completes_after(
+    ahead_s: float,
+) -> None:
     result = fly_starved(
         CFG,
         CFG.mission,
         STALLS_S,
-        CFG.planner.command_ahead_s,
+        ahead_s,
         max_time_s=30.0,
         stall_until_s=STALLED_UNTIL_S,
     )

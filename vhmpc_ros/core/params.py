@@ -333,8 +333,11 @@ class PlannerSettings:
         1.0, "realtime: ticks on time for this long after a stall before commanding again", "s", 0.0, 60.0,
         read_only=False,
     )  # fmt: skip
+    # Off by default: at 0.1 s the prediction (ten setpoints a tick) slowed the solves beside it
+    # two-fold in the nominal realtime flight (warm median 31.7 ms against 11.9 ms, 13.45 s against
+    # 10.01 s); the command_stall_s stop alone kept starved flights upright (docs/faults.md).
     command_ahead_s: float = param(
-        0.1,
+        0.0,
         "realtime: each control tick also sends the setpoints of this long ahead, one per 10 ms, "
         "predicted under the law, so a planner process stalled that long leaves the vehicle a schedule "
         "instead of one torque held; 0 sends one setpoint per tick",

@@ -38,7 +38,8 @@ WAYPOINTS_SUBSCRIPTION = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPol
 WAYPOINTS_PUBLISHER = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
 # cmd_wrench: none may be dropped silently, and a control tick sends a schedule of stamped
-# setpoints at once (planner command_ahead_s: 11 at the default): the queue holds three ticks' worth.
+# setpoints at once (11 with planner command_ahead_s 0.1; one at the default 0): the queue holds
+# three ticks' worth of the longer schedule.
 CMD_WRENCH = _keep_last(32, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 PREDICTED_PATH = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
