@@ -239,7 +239,7 @@ class Flight:
 
         from vhmpc_ros.ros import qos
 
-        self.watcher.node.create_subscription(WrenchStamped, "cmd_wrench", self._count, qos.CMD_WRENCH)
+        self.watcher.node.create_subscription(WrenchStamped, "cmd_wrench", self._count, qos.CMD_WRENCH_STREAM)
 
     def _count(self, msg: Any) -> None:
         w = msg.wrench

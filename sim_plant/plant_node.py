@@ -170,7 +170,9 @@ class PlantNode(Node):
         self.clock_pub = (
             self.create_publisher(ClockMsg, "/clock", qos.CLOCK) if self.mode is ClockMode.LOCKSTEP else None
         )
-        self.create_subscription(WrenchStamped, section.cmd_topic, self._on_setpoint, qos.CMD_WRENCH)
+        lockstep = self.mode is ClockMode.LOCKSTEP
+        cmd_qos = qos.cmd_wrench(lockstep)
+        self.create_subscription(WrenchStamped, section.cmd_topic, self._on_setpoint, cmd_qos)
         self.create_subscription(PointStamped, section.target_topic, self._on_target, qos.PREDICTED_PATH)
         tick = self._realtime_tick if self.mode is ClockMode.REALTIME else self._lockstep_tick
         self.create_timer(self.step_s, tick, clock=self._wall)

@@ -153,7 +153,8 @@ class Recorder:
         self.reasons: dict[str, str] = {}
         self.waypoints_pub = node.create_publisher(PoseArray, "waypoints", qos.WAYPOINTS_PUBLISHER)
         node.create_subscription(Odometry, "odom", self._on_odom, _deep(qos.ODOM, 200))
-        node.create_subscription(WrenchStamped, "cmd_wrench", self._on_command, _deep(qos.CMD_WRENCH, 200))
+        commands_qos = _deep(qos.CMD_WRENCH_STREAM, 200)  # best effort: matches either writer
+        node.create_subscription(WrenchStamped, "cmd_wrench", self._on_command, commands_qos)
         node.create_subscription(Path, "vhmpc/predicted_path", self._on_path, _deep(qos.PREDICTED_PATH, 100))
         node.create_subscription(DiagnosticArray, "diagnostics", self._on_diag, _deep(qos.DIAGNOSTICS, 100))
 

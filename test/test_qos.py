@@ -39,6 +39,10 @@ def compatibility(publisher: QoSProfile, subscription: QoSProfile) -> QoSCompati
         (qos.WAYPOINTS_PUBLISHER, qos.WAYPOINTS_SUBSCRIPTION),
         (qos.ODOM, qos.ODOM),
         (qos.CMD_WRENCH, qos.CMD_WRENCH),
+        (qos.CMD_WRENCH_STREAM, qos.CMD_WRENCH_STREAM),
+        (qos.CMD_WRENCH, qos.CMD_WRENCH_STREAM),  # a reliable `ros2 topic pub` into a realtime plant
+        (qos.cmd_wrench(lockstep=True), qos.cmd_wrench(lockstep=True)),
+        (qos.cmd_wrench(lockstep=False), qos.cmd_wrench(lockstep=False)),
         (qos.PREDICTED_PATH, qos.PREDICTED_PATH),
         (qos.DIAGNOSTICS, qos.DIAGNOSTICS),
         (qos.CLOCK, qos.CLOCK),

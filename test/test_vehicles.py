@@ -103,7 +103,8 @@ def test_planner_in_a_namespace_accepts_its_frames_and_reports_on_diagnostics(
 
     commands: list[WrenchStamped] = []
     statuses: dict[str, str] = {}
-    ros_node.node.create_subscription(WrenchStamped, "/uav1/cmd_wrench", commands.append, qos.CMD_WRENCH)
+    commands_qos = qos.CMD_WRENCH_STREAM  # best effort: matches the realtime planner's writer
+    ros_node.node.create_subscription(WrenchStamped, "/uav1/cmd_wrench", commands.append, commands_qos)
     ros_node.node.create_subscription(
         DiagnosticArray, "/diagnostics", lambda m: statuses.update({s.name: s.message for s in m.status}),
         qos.DIAGNOSTICS,

@@ -690,6 +690,11 @@ class VhMpc:
         )  # fmt: skip
 
     # ---- between cycles
+    @property
+    def solves_cold(self) -> bool:
+        """True when the next cycle solves cold (no warm start: a mission's first, or after restart)."""
+        return self._seed is None
+
     def abandon_plan(self) -> None:
         """Stop flying the plan in use (it no longer fits the vehicle): brake in place until a cycle plans.
 

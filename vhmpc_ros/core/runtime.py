@@ -1055,9 +1055,13 @@ class PlannerRuntime:
             elif ctrl.phase is Phase.FLYING and problem is None:
                 if gap_s > self.cfg.mpc.plan_max_age_s:
                     ctrl.restart()  # the plan from before the gap is no warm start for where it is now
-                t0, x0, latency = self._plan_start(now_s, first=False)
+                # A cold solve (after a restart or a refused plan) takes as long as a mission's
+                # first: expecting a warm one's latency made every cold replan after a refused
+                # plan late, and refused again, for ever (over a 20 ms / 5 % link).
+                cold = ctrl.solves_cold
+                t0, x0, latency = self._plan_start(now_s, first=cold)
                 report = ctrl.cycle(t0, x0)
-                self._record(report, first=False)
+                self._record(report, first=cold)
                 self._refuse_late_plan(ctrl, report, t0)
             elif ctrl.phase is Phase.FLYING:
                 self._count("odom_fallbacks")

@@ -258,7 +258,9 @@ class PlannerNode(LifecycleNode):
     def open_command_stream(self) -> None:
         """Create the cmd_wrench publisher (activate)."""
         if self.cmd_pub is None:
-            self.cmd_pub = self.create_publisher(WrenchStamped, self.section.cmd_topic, qos.CMD_WRENCH)
+            self.cmd_pub = self.create_publisher(
+                WrenchStamped, self.section.cmd_topic, qos.cmd_wrench(self.mode is ClockMode.LOCKSTEP)
+            )
             self._check_conflict()  # what the graph shows now, not at the last periodic look
 
     def close_command_stream(self) -> None:

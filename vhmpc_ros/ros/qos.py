@@ -42,6 +42,20 @@ WAYPOINTS_PUBLISHER = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy
 # three ticks' worth of the longer schedule.
 CMD_WRENCH = _keep_last(32, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
+# cmd_wrench in real time: a stream, like odometry. A reliable writer delivers in order, so one
+# lost frame holds back every later setpoint until the writer repairs it: over a link losing
+# 10 % of frames the plant saw setpoints older than its 0.05 s hold, engaged its failsafe 36
+# times and handed back 2-3 s later, and the vehicle overturned at a handover. Best effort
+# loses only the lost setpoint, replaced 10 ms later. Lockstep keeps CMD_WRENCH: there each
+# answer is a step of simulated time and must arrive.
+CMD_WRENCH_STREAM = _keep_last(32, ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)
+
+
+def cmd_wrench(lockstep: bool) -> QoSProfile:
+    """Return the cmd_wrench profile of the planner's publisher and the plant's subscription."""
+    return CMD_WRENCH if lockstep else CMD_WRENCH_STREAM
+
+
 PREDICTED_PATH = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 # diagnostics and clock: the ROS default profile (keep last 10, reliable, volatile),

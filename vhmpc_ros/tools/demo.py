@@ -339,7 +339,7 @@ class Watcher:
         # (depth 5 lost odometry samples on a loaded machine).
         self.node.create_subscription(Odometry, topic("odom"), self.log.add_odom, _deeper(qos.ODOM))
         self.node.create_subscription(
-            WrenchStamped, topic("cmd_wrench"), self.log.add_command, _deeper(qos.CMD_WRENCH)
+            WrenchStamped, topic("cmd_wrench"), self.log.add_command, _deeper(qos.CMD_WRENCH_STREAM)
         )
         self.node.create_subscription(
             DiagnosticArray, DIAGNOSTICS_TOPIC, self.log.add_diagnostics, _deeper(qos.DIAGNOSTICS)
