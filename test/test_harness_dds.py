@@ -12,35 +12,30 @@ from ros_harness import ProbeNode, ProcessExited, ProcessGroup, executable, leas
 
 DISCOVERY_TIMEOUT_S = 30.0  # generous: discovery is 0.3-2 s, but a loaded 2-core machine is slow
 
+# The fixtures run under the product's own node runner (vhmpc_ros.ros.node_common.run_node):
+# the harness exists to start and stop the product's nodes, and their stop is what it must see.
 _NODE_MAIN = """
 import sys
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from std_msgs.msg import String
+
+from vhmpc_ros.ros.node_common import run_node
 
 QOS = QoSProfile(
     depth=10, reliability=QoSReliabilityPolicy.RELIABLE, durability=QoSDurabilityPolicy.VOLATILE
 )
 
 
-def main():
-    rclpy.init()
+def build():
     node = rclpy.create_node(NODE_NAME)
-    try:
-        setup(node)
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        # SIGINT shuts the context down from rclpy's handler; a spin between that and its own
-        # exit fails to build its wait set ("context is not valid"). That is the stop asked for.
-        if rclpy.ok():
-            raise
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    setup(node)
+    return node
+
+
+def main():
+    sys.exit(run_node(NODE_NAME, build, None))
 """
 
 TALKER = (

@@ -368,15 +368,17 @@ def test_a_solver_thread_that_dies_mid_flight_is_restarted(procs: ProcessGroup, 
 @pytest.mark.parametrize("count", [1, 3])
 def test_the_sigint_handler_only_raises_a_flag(count: int) -> None:
     """The handler a second signal can interrupt must hold no lock: it assigns one attribute."""
-    from vhmpc_ros.ros.node_common import quiet_sigint
+    from vhmpc_ros.ros.node_common import stop_on_signals
 
-    previous = signal.getsignal(signal.SIGINT)
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        stop = quiet_sigint()
-        handler = signal.getsignal(signal.SIGINT)
-        for _ in range(count):
-            signal.raise_signal(signal.SIGINT)
-        assert stop.is_set()
-        assert set(handler.__code__.co_names) == {"raised"}  # no call, so no lock taken
+        for sig in previous:
+            stop = stop_on_signals()
+            handler = signal.getsignal(sig)
+            for _ in range(count):
+                signal.raise_signal(sig)
+            assert stop.is_set(), sig
+            assert set(handler.__code__.co_names) == {"raised"}  # no call, so no lock taken
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)

@@ -142,6 +142,10 @@ def parameter_guard(
     return check
 
 
+# Longest single wait of run_node's executor: the latest a signal is seen after it arrived.
+SPIN_POLL_S = 0.1
+
+
 class StopFlag:
     """A flag that a signal handler sets by plain assignment.
 
@@ -163,15 +167,18 @@ class StopFlag:
         return self.raised
 
 
-def quiet_sigint() -> StopFlag:
-    """Make SIGINT raise a flag instead of KeyboardInterrupt; call before ``rclpy.init``.
+def stop_on_signals() -> StopFlag:
+    """Make SIGINT and SIGTERM raise a flag; call before ``rclpy.init``, which must not install its own.
 
-    rclpy's own handler, installed by ``rclpy.init``, shuts the context down on
-    SIGINT (the executor then raises ExternalShutdownException) and chains to the
-    handler found before it: this one, which only assigns an attribute. Python's
-    default one raises KeyboardInterrupt at an arbitrary point, also inside rclpy's
-    conversion of a message being taken, where it surfaces as a RuntimeError and
-    turns a clean stop into a crash.
+    The flag is polled by :func:`run_node` between bounded waits. rclpy's own handler
+    (``rclpy.init`` with the default options) shuts the context down from a helper
+    thread and wakes the executor through a guard condition: a signal that lands at
+    the wrong moment of a wait leaves the wait asleep for good (seen: a talker stuck
+    in ``wait_set.wait`` after SIGINT, 1 time in 4 in a start-and-interrupt loop),
+    and a SIGTERM then only repeats the shutdown. Python's default SIGINT handler
+    raises KeyboardInterrupt at an arbitrary point, also inside rclpy's conversion
+    of a message being taken, where it surfaces as a RuntimeError and turns a clean
+    stop into a crash. This handler only assigns an attribute.
     """
     stop = StopFlag()
 
@@ -179,14 +186,16 @@ def quiet_sigint() -> StopFlag:
         stop.raised = True  # no lock, no call that could take one
 
     signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
     return stop
 
 
 def dump_stacks_on_sigterm() -> None:
-    """On SIGTERM, print every thread's stack to stderr before rclpy's handler runs.
+    """On SIGTERM, print every thread's stack to stderr, then run the flag handler.
 
-    SIGINT stops a healthy node; a SIGTERM only arrives when it did not (the test
-    harness and ``vhmpc demo`` escalate), and the stacks then say where it hung.
+    SIGINT stops a healthy node; the test harness and ``vhmpc demo`` escalate to
+    SIGTERM only when it did not, and the stacks then say where it hung. Call after
+    :func:`stop_on_signals` so that the dump chains to its handler.
     """
     faulthandler.register(signal.SIGTERM, all_threads=True, chain=True)
 
@@ -194,35 +203,39 @@ def dump_stacks_on_sigterm() -> None:
 def run_node(
     name: str, build: Callable[[], Node], args: list[str] | None, shutdown_wait_s: float = 5.0
 ) -> int:
-    """Spin the node ``build()`` makes until shutdown; return the process exit status.
+    """Spin the node ``build()`` makes until SIGINT, SIGTERM or its context's shutdown; return the exit status.
 
-    0 after SIGINT, 2 on bad parameters (ConfigError), 1 when the node set its
-    ``crashed`` attribute. A node's ``close()``, if it has one, runs before it is
-    destroyed, with the executor still there for a bounded wait.
+    0 after a signal or a shutdown, 2 on bad parameters (ConfigError), 1 when the
+    node set its ``crashed`` attribute. The executor waits at most ``SPIN_POLL_S``
+    at a time and the loop looks at the signal flag between waits, so a stop never
+    depends on a wake-up reaching the wait. A node's ``close()``, if it has one,
+    runs before it is destroyed, with the context still up and the executor still
+    there for a bounded wait.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    stop = quiet_sigint()
-    rclpy.init(args=args)
+    stop = stop_on_signals()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     dump_stacks_on_sigterm()
-    if stop.is_set():  # interrupted before rclpy's handler was in place
-        rclpy.try_shutdown()
-        return 0
     node = None
     executor = SingleThreadedExecutor()
     try:
+        if stop.is_set():  # interrupted before the node was built
+            return 0
         node = build()
         executor.add_node(node)
-        executor.spin()
+        while not stop.is_set() and node.context.ok():
+            executor.spin_once(timeout_sec=SPIN_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ConfigError as exc:
         rclpy.logging.get_logger(name).fatal(f"bad parameters: {exc}")
         return 2
     except Exception:
-        if not stop.is_set():
-            raise  # an error of its own, not one of a callback cut short by the shutdown
+        if node is None or (node.context.ok() and not stop.is_set()):
+            raise  # an error of its own, not one of a callback cut short by a stop
     finally:
         if node is not None and hasattr(node, "close"):
             node.close()
