@@ -203,7 +203,7 @@ def dump_stacks_on_sigterm() -> None:
 def run_node(
     name: str, build: Callable[[], Node], args: list[str] | None, shutdown_wait_s: float = 5.0
 ) -> int:
-    """Spin the node ``build()`` makes until SIGINT, SIGTERM or its context's shutdown; return the exit status.
+    """Spin the node ``build()`` makes until SIGINT, SIGTERM or its shutdown; return the exit status.
 
     0 after a signal or a shutdown, 2 on bad parameters (ConfigError), 1 when the
     node set its ``crashed`` attribute. The executor waits at most ``SPIN_POLL_S``
