@@ -51,6 +51,7 @@ planner:
     clock_mode: realtime           # realtime | lockstep (lockstep: also use_sim_time:=true)
     control_rate_hz: 100.0         # cmd_wrench rate between solves (realtime mode)
     odom_timeout_s: 0.3            # older odometry is stale: no setpoint (autopilot failsafe), no plan
+    link_delay_max_s: 0.15         # realtime: odometry arriving older (median) stops commanding: link too slow
     latency_compensation: true     # solve from the state predicted over the expected solve time
     latency_window: 20             # recent solves whose median is that expected solve time
     initial_latency_s: 0.05        # expected solve time before any solve was timed

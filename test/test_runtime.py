@@ -337,6 +337,71 @@ def test_stale_odometry_stops_commanding_then_replans_from_the_current_state() -
     assert log.count("info", "replanned from the current state") == 1
 
 
+def test_a_link_too_slow_to_fly_over_stops_commanding_and_says_why_until_it_is_fast_again() -> None:
+    # Odometry arriving 200 ms old each time (a slow link: every sample is inside odom_timeout_s):
+    # the planner neither commands nor starts the mission; at 20 ms it does, and when the link
+    # slows down in flight it stops again within the median's window, then brakes and replans.
+    clock = {"t": 0.0}
+    rt, log = realtime_runtime(clock=lambda: clock["t"], latency_compensation=False)
+    assert rt.settings.link_delay_max_s == pytest.approx(0.15)  # the default
+    plant = Plant(CFG.vehicle, CFG.limits)
+
+    def sample(t_s: float, delay_s: float) -> None:
+        clock["t"] = t_s + delay_s
+        rt.on_odometry(t_s, plant.state)
+
+    rt.submit_mission(SHORT)
+    assert rt.build_pending()
+    for k in range(30):
+        sample(k * STEP_S, 0.2)
+    now = clock["t"]
+    assert rt.setpoint(now) is None
+    out = rt.run_cycle(now)
+    assert rt.mission_id == 0 and out.status.level is Level.ERROR  # not started over that link
+    assert "link too slow (odometry arrives 200 ms old" in out.status.message
+    assert out.status.values["commanding"] is False and out.status.values["link_too_slow"] == 1
+    assert log.count("error", "link too slow") == 1 and log.count("error", "not commanding") == 1
+
+    # The link gets fast: once the median of the last 50 is back under the limit it flies.
+    t = 30 * STEP_S
+    for _ in range(26):
+        t += STEP_S
+        sample(t, 0.02)
+    assert rt.link_delay_s() == pytest.approx(0.02)
+    assert rt.setpoint(clock["t"]) is not None
+    assert log.count("info", "link fast enough again") == 1
+    out = rt.run_cycle(clock["t"])
+    assert rt.mission_id == 1 and out.status.values["phase"] == "flying"
+    for k in range(1, 31):  # 0.3 s of flight over the fast link
+        t += STEP_S
+        sample(t, 0.02)
+        if k % 10 == 0:
+            rt.run_cycle(clock["t"])
+        plant.advance(rt.setpoint(clock["t"]), STEP_S)
+
+    # It slows down in flight: commanding stops as soon as the median passes the limit.
+    stopped_after = None
+    for k in range(1, 41):
+        t += STEP_S
+        sample(t, 0.2)
+        if rt.setpoint(clock["t"]) is None:
+            stopped_after = k
+            break
+    assert stopped_after == 26  # the first sample that tips the median of the last 50 over it
+    out = rt.run_cycle(clock["t"])
+    assert out.status.level is Level.ERROR and out.status.values["link_too_slow"] == 2
+    assert out.status.values["commanding"] is False
+
+    # Fast again: braking in place at once, then a plan from where the vehicle is.
+    for _ in range(26):
+        t += STEP_S
+        sample(t, 0.02)
+    assert rt.setpoint(clock["t"]) is not None and rt.law.source is CommandSource.HOVER
+    assert log.count("info", "link fast enough again") == 2
+    out = rt.run_cycle(clock["t"])
+    assert out.status.values["phase"] == "flying" and out.status.values["commanding"] is True
+
+
 def test_stale_odometry_is_an_error_while_idle_and_after_capture() -> None:
     rt, _ = realtime_runtime()
     rt.on_odometry(0.0, np.zeros(12))

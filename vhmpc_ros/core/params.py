@@ -303,6 +303,19 @@ class PlannerSettings:
         10.0,
         read_only=False,
     )
+    # 0.15 s sits between what the mission was measured to complete over and what overturned it:
+    # over two namespaces (docs/two_hosts.md) 100 ms one way completed and 200 ms overturned while
+    # the planner still commanded (the lead, 0.21 s, inside odom_timeout_s).
+    link_delay_max_s: float = param(
+        0.15,
+        "realtime: odometry arriving older than this (median of the last 50 on arrival: the link's "
+        "one-way delay) means the feedback comes too late to stabilise the vehicle: no setpoint, no "
+        "new plan, until the median is back under it; the autopilot's failsafe holds the vehicle",
+        "s",
+        0.001,
+        10.0,
+        read_only=False,
+    )
     latency_compensation: bool = param(
         True,
         "solve from the state predicted over the expected solve latency (realtime mode)",

@@ -96,6 +96,7 @@ class RuntimeSettings:
 
     lockstep: bool = False
     odom_timeout_s: float = _PLANNER.odom_timeout_s
+    link_delay_max_s: float = _PLANNER.link_delay_max_s
     latency_compensation: bool = _PLANNER.latency_compensation
     latency_window: int = _PLANNER.latency_window
     initial_latency_s: float = _PLANNER.initial_latency_s
@@ -768,6 +769,26 @@ class PlannerRuntime:
             return f"odometry stale ({age:.3f} s old, timeout {timeout:g} s)"
         return None
 
+    def _link_problem(self) -> str | None:
+        """Return why the link is too slow to fly over (None if it is not); call under _lock.
+
+        Realtime: the median age of odometry on arrival is the link's one-way delay, and a
+        setpoint takes as long back. Past ``link_delay_max_s`` the attitude feedback through
+        the link comes too late: over 200 ms each way the planner, still commanding, overturned
+        the vehicle, where the autopilot's own failsafe holds it upright.
+        """
+        limit = self._settings.link_delay_max_s
+        if self._settings.lockstep or self._link.samples == 0:
+            return None
+        one_way = self._link.one_way_s()
+        if one_way <= limit:
+            return None
+        return (
+            f"link too slow (odometry arrives {one_way * 1e3:.0f} ms old, median of the last "
+            f"{self._link.samples}; limit {limit * 1e3:.0f} ms): its feedback comes too late to "
+            "stabilise the vehicle"
+        )
+
     def _resume_law(self, latest: Measurement) -> CommandLaw:
         """Return the law to apply as odometry comes back after a gap; call under _lock."""
         law = self._law
@@ -848,7 +869,8 @@ class PlannerRuntime:
                 gap = 0.0
             self._tick_wall_s = wall
             odom_problem = self._odom_problem(now_s)
-            problem = odom_problem or self._stall_problem(wall, gap)
+            link_problem = None if odom_problem is not None else self._link_problem()
+            problem = odom_problem or link_problem or self._stall_problem(wall, gap)
             latest, law = self._latest, self._law
             back_after_s = None
             if problem is not None and latest is not None:
@@ -856,10 +878,15 @@ class PlannerRuntime:
                 if self._blind_since_s is None:
                     self._blind_since_s = now_s
                     self._blind_what = set()
-                what = "odometry" if odom_problem is not None else "setpoint stream"
+                if odom_problem is not None:
+                    what, counter = "odometry", "odom_losses"
+                elif link_problem is not None:
+                    what, counter = "link", "link_too_slow"
+                else:
+                    what, counter = "setpoint stream", "stream_stalls"
                 if what not in self._blind_what:  # each cause counted once a spell, whichever came first
                     self._blind_what.add(what)
-                    self.counters["odom_losses" if odom_problem is not None else "stream_stalls"] += 1
+                    self.counters[counter] += 1
             elif problem is None and self._blind_since_s is not None:
                 back_after_s = now_s - self._blind_since_s
                 self._gap_s = back_after_s
@@ -868,7 +895,12 @@ class PlannerRuntime:
             yielding = self._yielding or (self._settings.await_graph and not self._graph_settled)
         if back_after_s is not None:
             what = "braking in place until the replan" if law.phase is Phase.FLYING else "holding"
-            back = "odometry back" if "odometry" in self._blind_what else "setpoint stream on time again"
+            if "odometry" in self._blind_what:
+                back = "odometry back"
+            elif "link" in self._blind_what:
+                back = "link fast enough again"
+            else:
+                back = "setpoint stream on time again"
             self._log.info(f"{back} after {back_after_s:.2f} s: {what}")
             self.request_cycle()
         if gap > SETPOINT_GAP_WARN_S and self._throttle.ready("gap"):
@@ -1015,7 +1047,7 @@ class PlannerRuntime:
         with self._lock:
             observations = list(self._observations)
             self._observations.clear()
-            problem = self._odom_problem(now_s)
+            problem = self._odom_problem(now_s) or self._link_problem()
             request = self._requested if self.lockstep else None
             if request is not None:
                 self._requested = None
@@ -1388,6 +1420,7 @@ class PlannerRuntime:
             "late_plans": counters.get("late_plans", 0),
             "unflown_setpoints": counters.get("unflown_setpoints", 0),  # odometry showed another flew
             "stream_stalls": counters.get("stream_stalls", 0),  # spells of not commanding: ticks late
+            "link_too_slow": counters.get("link_too_slow", 0),  # spells of not commanding: link delay
             "thread_restarts": counters.get("thread_restarts", 0),
             "conflict": conflict or "",
             "held": held is not None,

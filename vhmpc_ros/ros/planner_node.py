@@ -84,6 +84,7 @@ GRAPH_SETTLE_S = 2.0  # no setpoint before discovery (0.3-2 s) could show anothe
 QUATERNION_NORM_TOLERANCE = 1e-3  # a final orientation further from unit norm is normalised with a warning
 RUNTIME_PARAMETERS = (
     "odom_timeout_s",
+    "link_delay_max_s",
     "latency_compensation",
     "command_ahead_s",
     "plan_late_s",
