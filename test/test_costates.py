@@ -144,3 +144,104 @@ def test_knot_continuity_needs_one_entry_per_knot() -> None:
     phase = _double_integrator_phase(4)
     with pytest.raises(ValueError, match="knot_continuous needs 1 entries"):
         cst.fitted_costates([phase, phase], knot_continuous=[(0,), (1,)])
+
+
+# A constrained arc in closed form: the same problem with |v| <= V_MAX. The optimum accelerates
+# for t1 = sqrt(2) V_MAX with u = sqrt(2) (1 - t / t1), rides v = V_MAX, and brakes
+# symmetrically. lambda_x = -1 / V_MAX everywhere, lambda_v = -u, and on the arc u = 0, so
+# lambda_v' = -lambda_x - d gives the bound's multiplier density d = 1 / V_MAX; H = 0.
+V_MAX = 0.5
+
+
+def _velocity_bounded_phases(n: int) -> list[cst.PhaseKkt]:
+    """Solve the velocity-bounded problem as three LGL intervals and return their KKT data.
+
+    The intervals' durations are free, the states continuous and free at the two knots, and
+    the middle interval is held on the bound (v = V_MAX at its nodes), so the discrete
+    optimum is the analytic one: the held bound's multipliers are then of either sign, and
+    they alternate from node to node as the tilt bound's do on the thesis mission.
+    """
+    d, w = lgl_diff_matrix(n), lgl_weights(n)
+    durations = ca.SX.sym("T", 3)
+    x = ca.SX.sym("x", 2, 3 * n + 1)  # the knot columns are shared
+    u = ca.SX.sym("u", 1, 3 * (n + 1))
+    g, cost = [], 0
+    for k in range(3):
+        xk, uk = x[:, k * n : k * n + n + 1], u[:, k * (n + 1) : (k + 1) * (n + 1)]
+        g.append(ca.vec(ca.mtimes(xk, ca.DM(d.T)) - 0.5 * durations[k] * ca.vertcat(xk[1, :], uk)))
+        cost += 0.5 * durations[k] * ca.dot(ca.DM(w), (1 + 0.5 * uk**2).T)
+    z = ca.vertcat(durations, ca.vec(x), ca.vec(u))
+    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-12}
+    solver = ca.nlpsol("vb", "ipopt", {"x": z, "f": cost, "g": ca.vertcat(*g)}, opts)
+    cols = 3 * n + 1
+    lbz, ubz = np.full(z.shape[0], -np.inf), np.full(z.shape[0], np.inf)
+    lbz[:3], ubz[:3] = 0.05, 10.0
+    ubz[4 : 3 + 2 * cols : 2] = V_MAX  # v <= V_MAX at every node
+    lbz[4 + 2 * n : 3 + 2 * (2 * n + 1) : 2] = V_MAX  # the middle interval on the bound
+    lbz[3:5] = ubz[3:5] = 0.0
+    end = 3 + 2 * (cols - 1)
+    lbz[end : end + 2] = ubz[end : end + 2] = [DISTANCE_M, 0.0]
+    guess = np.zeros(z.shape[0])
+    guess[:3] = 0.8
+    guess[3 : 3 + 2 * cols : 2] = np.linspace(0.0, DISTANCE_M, cols)
+    guess[4 : 3 + 2 * cols : 2] = 0.4
+    res = solver(x0=guess, lbx=lbz, ubx=ubz, lbg=0, ubg=0)
+    assert solver.stats()["success"]
+    zs, lam_x, lam_g = (np.asarray(res[key]).ravel() for key in ("x", "lam_x", "lam_g"))
+    states = zs[3 : 3 + 2 * cols].reshape(cols, 2)
+    mu = lam_x[3 : 3 + 2 * cols].reshape(cols, 2)
+    controls = zs[3 + 2 * cols :].reshape(3, n + 1)
+    phases = []
+    for k in range(3):
+        xs, us = states[k * n : k * n + n + 1], controls[k][:, None]
+        side = np.zeros((n + 1, 2), int)
+        side[:, 1] = xs[:, 1] >= V_MAX - 1e-6  # what planning.tilt_bound_side does for the tilt
+        phases.append(
+            cst.PhaseKkt(
+                duration_s=float(zs[k]),
+                states=xs,
+                controls=us,
+                collocation_mult=lam_g[k * 2 * (n + 1) : (k + 1) * 2 * (n + 1)].reshape(n + 1, 2),
+                state_bound_mult=mu[k * n : k * n + n + 1],
+                input_bound_mult=np.zeros((n + 1, 1)),
+                rhs=np.column_stack([xs[:, 1], us[:, 0]]),
+                jac_x=np.tile(np.array([[0.0, 1.0], [0.0, 0.0]]), (n + 1, 1, 1)),
+                jac_u=np.tile(np.array([[0.0], [1.0]]), (n + 1, 1, 1)),
+                running=1 + 0.5 * us[:, 0] ** 2,
+                running_grad_u=us.copy(),
+                bound_side=side,
+            )
+        )
+    return phases
+
+
+@pytest.mark.parametrize("n", [6, 10])
+def test_the_bound_multiplier_is_re_estimated_on_an_analytic_constrained_arc(n: int) -> None:
+    phases = _velocity_bounded_phases(n)
+    t1 = np.sqrt(2.0) * V_MAX
+    arc = (DISTANCE_M - 2 * (2 * np.sqrt(2.0) / 3) * V_MAX**2) / V_MAX
+    np.testing.assert_allclose([p.duration_s for p in phases], [t1, arc, t1], rtol=1e-4)
+    kkt = 2 * phases[1].state_bound_mult[1:-1, 1] / (phases[1].duration_s * phases[1].weights[1:-1])
+    assert np.min(kkt) < 0 < np.max(kkt)  # the held bound's multipliers alternate in sign
+    knots = [(0, 1), (0, 1)]  # no state pinned at the knots
+    fit = cst.fit_costates(phases, knot_continuous=knots)
+    assert fit.reestimated == n + 3  # the arc's nodes and the two knots' other sides
+    for p, lam in zip(phases, fit.costates):
+        exact = np.column_stack([np.full(n + 1, -1 / V_MAX), -p.controls[:, 0]])
+        np.testing.assert_allclose(lam, exact, atol=1e-4 / V_MAX)
+        assert np.max(np.abs(cst.hamiltonian(p, lam))) < 1e-4
+    np.testing.assert_allclose(fit.bound_density[1][:, 1], 1 / V_MAX, rtol=1e-3)
+    off_arc = np.concatenate([fit.bound_density[0][:-1], fit.bound_density[2][1:]])
+    assert np.max(np.abs(off_arc)) < 1e-6  # the KKT's, where the bound is inactive
+    # With the KKT's multipliers kept, the same fit is off: H alternates and lambda_x is wrong.
+    kept = cst.fitted_costates(phases, knot_continuous=knots, reestimate_bounds=False)
+    assert max(np.ptp(cst.hamiltonian(p, lam)[1:-1]) for p, lam in zip(phases, kept)) > 0.05
+    assert np.max(np.abs(kept[0][:, 0] + 1 / V_MAX)) > 0.5
+
+
+def test_a_density_is_re_estimated_only_with_the_bounds_sign() -> None:
+    # An upper bound's multiplier measure is >= 0: a fit that would want it negative gets 0.
+    phases = _velocity_bounded_phases(6)
+    flipped = [cst.PhaseKkt(**{**p.__dict__, "bound_side": -p.bound_side}) for p in phases]
+    fit = cst.fit_costates(flipped, knot_continuous=[(0, 1), (0, 1)])
+    assert np.max(fit.bound_density[1][:, 1]) <= 1e-12

@@ -16,6 +16,17 @@ LGL KKT system does not impose when the end states are pinned, would close it.
 ``fitted_costates`` picks from that family, by least squares, the member that best
 satisfies the end-node costate equations, dH/du = 0, sum_i w_i H_i = 0 and the
 continuity of the costates of the states not pinned at the knots between phases.
+
+On a constrained arc (a state riding its bound at consecutive nodes, ``PhaseKkt.
+bound_side``) the KKT's bound multipliers are as poorly determined as the costates: the
+bound is imposed at the nodes only, and their discrete density 2 mu_i / (T w_i)
+alternates from node to node (on the thesis mission's tilt-bound arcs, between 0 and 3
+at alternate nodes), dragging the costates and H along. There the fit re-estimates the
+density d_i of the bound's multiplier measure together with the costates: the interior
+equations then read (2/T)(D lambda)_i + f_x' lambda_i + L_x + d_i = 0 with d_i free but
+of the sign the bound asks for (>= 0 at an upper bound, <= 0 at a lower one, the
+continuous problem's multiplier measure), and the end-node equations of the arc get
+their d_i too. Nothing asks d to be smooth; that it comes out so is a check.
 ``raw_costates`` is -nu/w as it comes. ``hamiltonian`` evaluates H = L + lambda' f.
 Everything here is numpy on per-phase tables, so it is tested on problems whose
 costates are known in closed form.
@@ -25,8 +36,10 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+from scipy.optimize import lsq_linear
 
 from vhmpc_ros.core.lgl import lgl_diff_matrix, lgl_weights
 
@@ -36,6 +49,7 @@ STATIONARITY_WEIGHT = 1.0
 WEIGHTED_SUM_WEIGHT = 100.0  # sum w H = 0 holds for the raw multipliers to solver tolerance: keep it
 KNOT_CONTINUITY_WEIGHT = 1.0
 NULL_SPACE_RTOL = 1e-9  # singular values below this fraction of the largest span the family
+BOUNDED_FIT_TOL = 1e-12  # lsq_linear's tolerance when bound densities are re-estimated
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +76,10 @@ class PhaseKkt:
     # Inputs held fixed over the phase (e.g. the thrust at a bound on a bang arc): their
     # stationarity dH/du_j = 0 is no condition (the minimum principle asks only its sign).
     held_inputs: tuple[int, ...] = ()
+    # (N+1, nx): +1 where the node lies on an arc with the state at its upper bound, -1 at
+    # its lower bound, 0 elsewhere (None: nowhere). ``fit_costates`` re-estimates the bound
+    # multiplier's density there.
+    bound_side: np.ndarray | None = None
 
     @property
     def degree(self) -> int:
@@ -106,14 +124,32 @@ def costate_residual(phase: PhaseKkt, costates: np.ndarray, nodes: Sequence[int]
     return (matrix @ costates.ravel() - offset).reshape(-1, phase.nx)
 
 
-def fitted_costates(
+@dataclasses.dataclass(frozen=True)
+class CostateFit:
+    """The fitted costates of consecutive phases and the bound-multiplier densities behind them."""
+
+    costates: list[np.ndarray]  # per phase (N+1, nx)
+    # Per phase (N+1, nx): the density of the state-bound multiplier in the costate
+    # equations, 2 mu_i / (T w_i) from the KKT at the interior nodes, re-estimated where
+    # ``bound_side`` is set (end nodes included there), 0 elsewhere at the end nodes.
+    bound_density: list[np.ndarray]
+    reestimated: int  # how many (node, state) densities were re-estimated
+
+
+def fitted_costates(phases: Sequence[PhaseKkt], **options: Any) -> list[np.ndarray]:
+    """Return ``fit_costates(phases, **options).costates`` (the costates alone)."""
+    return fit_costates(phases, **options).costates
+
+
+def fit_costates(
     phases: Sequence[PhaseKkt],
     continuous: Sequence[int] = (),
     free_duration: bool = True,
     end_weight: float = END_EQUATION_WEIGHT,
     stationarity_weight: float = STATIONARITY_WEIGHT,
     knot_continuous: Sequence[Sequence[int]] | None = None,
-) -> list[np.ndarray]:
+    reestimate_bounds: bool = True,
+) -> CostateFit:
     """Return the costates of the interior-equation family that best close the system.
 
     Parameters
@@ -127,52 +163,120 @@ def fitted_costates(
     knot_continuous : per knot (len(phases) - 1 entries), the state indices continuous
         there; overrides ``continuous`` (a knot inside a phase of a mission, where no
         state is pinned, has all of them).
+    reestimate_bounds : re-estimate the bound multipliers' density where a phase's
+        ``bound_side`` is set (False: take the KKT's everywhere).
 
     Returns
     -------
-    list of (N+1, nx) arrays
-        lambda = lambda_raw + Z c per phase, Z spanning the null space of the interior
-        costate equations, with c minimising the weighted residuals of the end-node
-        costate equations, dH/du + mu_u = 0, sum w H = 0 and the knot continuity.
+    CostateFit
+        lambda = lambda_raw + Z c - C^+ E (d - d_kkt) per phase: Z spans the null space
+        of the interior costate equations C, E places the re-estimated densities d in
+        their rows (none without ``bound_side``). c and d minimise the weighted
+        residuals of the end-node costate equations, dH/du + mu_u = 0, sum w H = 0 and
+        the knot continuity, with d of the bound's sign (a bounded least-squares problem;
+        plain least squares when nothing is re-estimated).
     """
+    if knot_continuous is not None and len(knot_continuous) != len(phases) - 1:
+        raise ValueError(f"knot_continuous needs {len(phases) - 1} entries, got {len(knot_continuous)}")
     raws = [raw_costates(p).ravel() for p in phases]
-    bases = [_interior_null_space(p) for p in phases]
+    sides = [_bound_entries(p) if reestimate_bounds else np.zeros((0, 3), int) for p in phases]
+    bases = [_fit_basis(p, e) for p, e in zip(phases, sides)]
     offsets = np.concatenate([[0], np.cumsum([z.shape[1] for z in bases])]).astype(int)
+    n_var = int(offsets[-1])
+    lower, upper = np.full(n_var, -np.inf), np.full(n_var, np.inf)
+    kkt_density = [_kkt_density(p) for p in phases]
     rows: list[np.ndarray] = []
     rhs: list[np.ndarray] = []
 
     def add(k: int, matrix: np.ndarray, target: np.ndarray, weight: float) -> None:
-        block = np.zeros((matrix.shape[0], offsets[-1]))
+        block = np.zeros((matrix.shape[0], n_var))
         block[:, offsets[k] : offsets[k + 1]] = weight * matrix @ bases[k]
         rows.append(block)
         rhs.append(weight * (target - matrix @ raws[k]))
 
     for k, p in enumerate(phases):
+        n_free = bases[k].shape[1] - len(sides[k])  # the null-space coefficients come first
         end_m, end_b = _costate_rows(p, (0, p.degree))
-        add(k, end_m, end_b, end_weight)
+        end_block = np.zeros((end_m.shape[0], n_var))
+        end_block[:, offsets[k] : offsets[k + 1]] = end_m @ bases[k]
+        for j, (i, c, side) in enumerate(sides[k]):
+            col = offsets[k] + n_free + j
+            d0 = kkt_density[k][i, c]
+            # d = d0 + e, with e the variable: d >= 0 at an upper bound, <= 0 at a lower one.
+            if side > 0:
+                lower[col] = -d0
+            else:
+                upper[col] = -d0
+            if i in (0, p.degree):  # the end-node equation of the arc gets its density too
+                end_block[(0 if i == 0 else 1) * p.nx + c, col] += 1.0
+        rows.append(end_weight * end_block)
+        rhs.append(end_weight * (end_b - end_m @ raws[k]))
         stat_m, stat_b = _stationarity_rows(p)
         add(k, stat_m, stat_b, stationarity_weight)
         if free_duration:
             w = p.weights
             add(k, (w[:, None] * p.rhs).reshape(1, -1), np.array([-w @ p.running]), WEIGHTED_SUM_WEIGHT)
-    if knot_continuous is not None and len(knot_continuous) != len(phases) - 1:
-        raise ValueError(f"knot_continuous needs {len(phases) - 1} entries, got {len(knot_continuous)}")
     for k in range(len(phases) - 1):
         a = phases[k]
         for c in continuous if knot_continuous is None else knot_continuous[k]:
             end, start = a.degree * a.nx + c, c
-            row = np.zeros((1, offsets[-1]))
+            row = np.zeros((1, n_var))
             row[0, offsets[k] : offsets[k + 1]] = KNOT_CONTINUITY_WEIGHT * bases[k][end]
             row[0, offsets[k + 1] : offsets[k + 2]] = -KNOT_CONTINUITY_WEIGHT * bases[k + 1][start]
             rows.append(row)
             rhs.append(KNOT_CONTINUITY_WEIGHT * np.array([raws[k + 1][start] - raws[k][end]]))
-    if not rows or offsets[-1] == 0:
-        return [r.reshape(p.degree + 1, p.nx) for r, p in zip(raws, phases)]
-    coef, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
-    return [
-        (raw + z @ coef[offsets[k] : offsets[k + 1]]).reshape(p.degree + 1, p.nx)
-        for k, (raw, z, p) in enumerate(zip(raws, bases, phases))
-    ]
+    if not rows or n_var == 0:
+        coef = np.zeros(n_var)
+    elif np.all(np.isinf(lower)) and np.all(np.isinf(upper)):
+        coef, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    else:
+        coef = lsq_linear(
+            np.vstack(rows), np.concatenate(rhs), bounds=(lower, upper), method="bvls", tol=BOUNDED_FIT_TOL
+        ).x
+    costates, densities = [], []
+    for k, (raw, z, p) in enumerate(zip(raws, bases, phases)):
+        part = coef[offsets[k] : offsets[k + 1]]
+        costates.append((raw + z @ part).reshape(p.degree + 1, p.nx))
+        density = kkt_density[k].copy()
+        n_free = z.shape[1] - len(sides[k])
+        for j, (i, c, _) in enumerate(sides[k]):
+            density[i, c] += part[n_free + j]
+        densities.append(density)
+    return CostateFit(costates, densities, int(sum(len(e) for e in sides)))
+
+
+def _bound_entries(phase: PhaseKkt) -> np.ndarray:
+    """Return the (node, state, side) rows where ``phase.bound_side`` is set, shape (m, 3)."""
+    if phase.bound_side is None:
+        return np.zeros((0, 3), int)
+    side = np.asarray(phase.bound_side, int).reshape(phase.degree + 1, phase.nx)
+    nodes, states = np.nonzero(side)
+    return np.column_stack([nodes, states, side[nodes, states]]).astype(int)
+
+
+def _kkt_density(phase: PhaseKkt) -> np.ndarray:
+    """Return 2 mu_x,i / (T w_i) at the interior nodes and 0 at the end nodes, shape (N+1, nx)."""
+    density = 2.0 * phase.state_bound_mult / (phase.duration_s * phase.weights[:, None])
+    density[[0, -1]] = 0.0
+    return density
+
+
+def _fit_basis(phase: PhaseKkt, entries: np.ndarray) -> np.ndarray:
+    """Return [Z | P]: the interior null space and, per re-estimated density, the costate change it makes.
+
+    A density changed by e at an interior node's row changes the interior equations'
+    right-hand side by -e; P = -C^+ E gives the costate that absorbs it (C has full row
+    rank). At an end node the density enters no interior equation (its column is 0).
+    """
+    basis = _interior_null_space(phase)
+    if len(entries) == 0:
+        return basis
+    matrix, _ = _costate_rows(phase, range(1, phase.degree))
+    shift = np.zeros((matrix.shape[0], len(entries)))
+    for j, (i, c, _) in enumerate(entries):
+        if 0 < i < phase.degree:
+            shift[(i - 1) * phase.nx + c, j] = 1.0
+    return np.hstack([basis, -np.linalg.pinv(matrix) @ shift])
 
 
 def smoothed_costates(costates: np.ndarray) -> np.ndarray:

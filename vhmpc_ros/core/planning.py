@@ -54,8 +54,10 @@ KNOT_CONTINUOUS_STATES = tuple(range(3, NX))  # not pinned at a waypoint knot: t
 HAMILTONIAN_ESTIMATOR = (
     "least-squares member of the LGL costate family (raw -nu/w plus the null space of the interior "
     "costate equations) closing the end-node costate equations, dH/du = 0, sum w H = 0 and the "
-    "knot continuity of the velocity, attitude and rate costates"
+    "knot continuity of the velocity, attitude and rate costates; at the nodes on the tilt bound the "
+    "density of the bound's multiplier is re-estimated with them, of the bound's sign"
 )
+TILT_ARC_TOL_RAD = 1e-3  # a node within this of the tilt bound lies on the constrained arc
 HAMILTONIAN_SPREAD_NODES = "interior nodes 1..N-1 of each phase (all nodes: hamiltonian_rel_spread_all)"
 HAMILTONIAN_SPREAD_NODES_KNOTTED = (
     "interior nodes 1..N-1 of every interval of each phase: the end nodes of the intervals (the waypoint "
@@ -110,6 +112,8 @@ class PlanResult:
     hamiltonian_weighted_mean_intervals: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     # Per interval with the thrust held at a bound: the minimum principle's sign check.
     switching_check: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    # The tilt-bound multiplier on the constrained arcs: re-estimated by the costate fit.
+    tilt_bound_multiplier: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def phase_of_interval(self) -> np.ndarray:
@@ -215,6 +219,7 @@ class PlanResult:
             "interval_knot_times_s": _floats(traj.knot_times_s) if traj is not None else [],
             "mesh_passes": self.mesh_passes,
             "switching_function_check": self.switching_check,
+            "tilt_bound_multiplier": self.tilt_bound_multiplier,
             "waypoints_m": [_floats(p) for p in self.mission.waypoints_m],
             "final_state": _floats(self.mission.final_state()),
             "initial_state": _floats(self.initial_state),
@@ -659,6 +664,7 @@ def _verify(
         interval_means = np.full(phase_of.size, np.nan)
         switching = []
         comparison = {}
+        tilt_fit = {}
         spread = ol_err = ol_sat = np.full(n_phases, np.nan)
         overshoot = np.full(4, np.nan)
     else:
@@ -667,7 +673,9 @@ def _verify(
         final_err = final_state_error(traj, mission)
         phases = phase_kkt(ocp, sol, gamma)
         knots = knot_continuity(phase_of)
-        lam = np.stack(cst.fitted_costates(phases, knot_continuous=knots))
+        fit = cst.fit_costates(phases, knot_continuous=knots)
+        lam = np.stack(fit.costates)
+        tilt_fit = tilt_bound_multiplier(phases, fit)
         ham = np.stack([cst.hamiltonian(p, lam_k) for p, lam_k in zip(phases, lam)])
         ham_raw = np.stack([cst.hamiltonian(p, cst.raw_costates(p)) for p in phases])
         interval_means = np.array([cst.weighted_mean(p, h) for p, h in zip(phases, ham_raw)])
@@ -708,7 +716,49 @@ def _verify(
         interval_phase=phase_of if knotted else None,
         hamiltonian_weighted_mean_intervals=interval_means,
         switching_check=switching,
+        tilt_bound_multiplier=tilt_fit,
     )
+
+
+def tilt_bound_multiplier(phases: list[cst.PhaseKkt], fit: cst.CostateFit) -> dict[str, Any]:
+    """Return how the fit re-estimated the tilt bound's multiplier density on the constrained arcs.
+
+    ``entries``: the (node, angle) pairs re-estimated; ``largest``: the largest |density|
+    there; ``alternation`` and ``kkt_alternation``: per interval, ``density_alternation``
+    of the re-estimated density and of the KKT's (None: no three consecutive interior
+    nodes on the bound).
+    """
+    largest = 0.0
+    alternation, kkt_alternation = [], []
+    for p, density in zip(phases, fit.bound_density):
+        side = np.zeros((p.degree + 1, p.nx), int) if p.bound_side is None else np.asarray(p.bound_side)
+        if np.any(side != 0):
+            largest = max(largest, float(np.max(np.abs(density[side != 0]))))
+        kkt = 2.0 * p.state_bound_mult / (p.duration_s * p.weights[:, None])
+        alternation.append(density_alternation(density, side))
+        kkt_alternation.append(density_alternation(kkt, side))
+    return {
+        "entries": int(fit.reestimated),
+        "largest": largest,
+        "alternation": alternation,
+        "kkt_alternation": kkt_alternation,
+        "tolerance_rad": TILT_ARC_TOL_RAD,
+    }
+
+
+def density_alternation(density: np.ndarray, side: np.ndarray) -> float | None:
+    """Return max |d_i - (d_i-1 + d_i+1) / 2| over three consecutive interior nodes on a bound.
+
+    The node-to-node mode that PSOPT's 1/4-1/2-1/4 average removes. ``density``, ``side``:
+    (N+1, nx) as in ``CostateFit.bound_density`` and ``PhaseKkt.bound_side``. None when no
+    three consecutive interior nodes are on a bound.
+    """
+    on = np.asarray(side) != 0
+    triple = on[1:-3] & on[2:-2] & on[3:-1]  # nodes 1..N-1 only, centred on 2..N-2
+    if not np.any(triple):
+        return None
+    dev = np.abs(density[2:-2] - 0.5 * (density[1:-3] + density[3:-1]))
+    return float(np.max(dev[triple]))
 
 
 def switching_check(
@@ -741,6 +791,7 @@ def switching_check(
                 "max_abs": float(np.max(np.abs(sw))),
                 "max_violation": float(max(wrong, 0.0)),
                 "interior_max_abs_h": float(np.max(np.abs(cst.hamiltonian(p, lam)[1:-1]))),
+                "on_tilt_bound": bool(p.bound_side is not None and np.any(p.bound_side)),
             }
         )
     return out
@@ -779,7 +830,8 @@ def hamiltonian_comparison(
     """Return, per costate estimator, H's spread over the interior nodes, over all nodes and max |H| inside.
 
     Estimators: ``raw`` (-nu/w), ``raw_smoothed`` (PSOPT's 1/4-1/2-1/4 average of it),
-    ``fitted`` (the one reported), ``fitted_smoothed``, and the fit with the end-node
+    ``fitted`` (the one reported), ``fitted_smoothed``, ``fitted_kkt_bounds`` (the fit with
+    the KKT's tilt-bound multipliers kept, not re-estimated), and the fit with the end-node
     equations weighted 10 times less or more against the stationarity rows
     (``fitted_end_weight_0.1``, ``fitted_end_weight_10``). ``phase_of`` gives the mission
     phase of each interval (None: one interval per phase); the figures are per phase.
@@ -792,6 +844,7 @@ def hamiltonian_comparison(
         "raw_smoothed": [cst.smoothed_costates(lam) for lam in raw],
         "fitted": list(fitted),
         "fitted_smoothed": [cst.smoothed_costates(lam) for lam in fitted],
+        "fitted_kkt_bounds": cst.fitted_costates(phases, knot_continuous=knots, reestimate_bounds=False),
     }
     for factor in (0.1, 10.0):
         families[f"fitted_end_weight_{factor:g}"] = cst.fitted_costates(
@@ -859,12 +912,34 @@ def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.Phas
                 running=running,
                 running_grad_u=grad_u,
                 held_inputs=(0,) if held_thrust is not None and np.isfinite(held_thrust[k]) else (),
+                bound_side=tilt_bound_side(xs, lim.tilt_max_rad),
             )
         )
         row += (n + 1) * NX
         x_col += n
         u_col += n + 1
     return out
+
+
+def tilt_bound_side(states: np.ndarray, tilt_max_rad: float, tol_rad: float = TILT_ARC_TOL_RAD) -> np.ndarray:
+    """Return +1 / -1 where phi or theta lies within ``tol_rad`` of +/- ``tilt_max_rad``, else 0.
+
+    Parameters
+    ----------
+    states : (N+1, 12) the states at the nodes of one interval.
+    tilt_max_rad : the bound on |phi| and |theta| [rad].
+    tol_rad : how close to the bound a node counts as on the constrained arc [rad].
+
+    Returns
+    -------
+    (N+1, 12) int array
+        ``PhaseKkt.bound_side``: where the costate fit re-estimates the bound multiplier.
+    """
+    side = np.zeros(states.shape, int)
+    tilt = states[:, 6:8]
+    upper, lower = tilt >= tilt_max_rad - tol_rad, tilt <= -tilt_max_rad + tol_rad
+    side[:, 6:8] = np.where(upper, 1, np.where(lower, -1, 0))
+    return side
 
 
 class _IterationMonitor(IterationCallback):

@@ -164,6 +164,7 @@ ESTIMATORS = (
     ("raw_smoothed", "raw, PSOPT's 1/4-1/2-1/4 average"),
     ("fitted", "fitted (reported)"),
     ("fitted_smoothed", "fitted, then averaged"),
+    ("fitted_kkt_bounds", "fitted, the KKT's tilt-bound multipliers kept"),
     ("fitted_end_weight_0.1", "fitted, end equations weighted x0.1"),
     ("fitted_end_weight_10", "fitted, end equations weighted x10"),
 )
@@ -217,6 +218,22 @@ def report_markdown(summary: dict[str, Any], command: str) -> str:
         f"between the nodes (thrust, torques) [N, N m]: {nums(summary['input_bound_overshoot'], '.2g')}.",
         "",
     ]
+    tilt = summary.get("tilt_bound_multiplier") or {}
+    if tilt.get("entries"):
+        alt = [
+            (k, a, b)
+            for k, (a, b) in enumerate(zip(tilt["alternation"], tilt["kkt_alternation"]))
+            if a is not None
+        ]
+        per = "; ".join(f"{k + 1}: {a:.3g} against {b:.3g}" for k, a, b in alt) or "none"
+        lines += [
+            f"Tilt bound's multiplier density, re-estimated by the fit at {tilt['entries']} (node, angle) "
+            f"pairs within {tilt['tolerance_rad']:g} rad of the bound (of the bound's sign by construction), "
+            f"largest |density| {tilt['largest']:.3g}. Its node-to-node alternation, max |d_i - (d_i-1 + "
+            f"d_i+1)/2| over three interior nodes on the bound, re-estimated against the KKT's, per "
+            f"{'interval' if knotted else 'phase'}: {per}.",
+            "",
+        ]
     lines += _switching_lines(summary) if knotted else _arc_lines(summary)
     return "\n".join([*lines, ""])
 
