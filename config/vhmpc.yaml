@@ -51,7 +51,7 @@ planner:
     clock_mode: realtime           # realtime | lockstep (lockstep: also use_sim_time:=true)
     control_rate_hz: 100.0         # cmd_wrench rate between solves (realtime mode)
     odom_timeout_s: 0.3            # older odometry is stale: no setpoint (autopilot failsafe), no plan
-    link_delay_max_s: 0.15         # realtime: odometry arriving older (median) stops commanding: link too slow
+    link_delay_max_s: 0.18         # realtime: odometry arriving older (median) stops commanding: link too slow
     latency_compensation: true     # solve from the state predicted over the expected solve time
     latency_window: 20             # recent solves whose median is that expected solve time
     initial_latency_s: 0.05        # expected solve time before any solve was timed
@@ -79,6 +79,7 @@ plant:
     odom_rate_hz: 100.0            # odometry rate = setpoint sampling rate (lockstep step 10 ms)
     setpoint_hold_s: 0.05          # a setpoint is held at most this long, then the failsafe flies
     failsafe_release_s: 0.2        # the failsafe releases after this long of an unbroken setpoint stream
+    failsafe_tilt_rad: 1.7         # the failsafe takes over past this tilt, whatever the setpoints; back once upright
     failsafe_action: hold          # hold | land, once the failsafe has brought the vehicle to rest
     failsafe_land_speed_mps: 0.5   # land: descent speed
     failsafe_land_altitude_m: 0.0  # land: the ground's altitude in odom

@@ -98,6 +98,20 @@ def tilt_rad(x: np.ndarray) -> np.ndarray | float:
     return np.arccos(np.clip(np.cos(phi) * np.cos(theta), -1.0, 1.0))
 
 
+UPRIGHT_TILT_RAD = 0.5  # an attitude-guard engagement ends only this upright ...
+UPRIGHT_RATE_RADPS = 0.5  # ... and this still
+
+
+def attitude_guard_tripped(x: np.ndarray, tilt_max_rad: float) -> bool:
+    """Return True when state x (12,) tilts past ``tilt_max_rad``: the autopilot must take over."""
+    return bool(tilt_rad(x) > tilt_max_rad)
+
+
+def upright(x: np.ndarray) -> bool:
+    """Return True when state x (12,) is upright and still enough to hand back after a guard engagement."""
+    return bool(tilt_rad(x) <= UPRIGHT_TILT_RAD and np.linalg.norm(x[9:12]) <= UPRIGHT_RATE_RADPS)
+
+
 def _shaped_demand(error: float, gain: float, accel: float, cap: float) -> float:
     """Return a speed demand toward zero error that a deceleration ``accel`` can stop in time."""
     mag = min(gain * abs(error), math.sqrt(2.0 * accel * abs(error)), cap)

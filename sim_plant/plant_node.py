@@ -35,6 +35,11 @@ limits, arrests the velocity, then holds the position it came to rest at
 and parameters as an autopilot uses its estimator. It releases only after
 ``failsafe_release_s`` of an unbroken stream of setpoints (no gap longer than
 ``setpoint_hold_s``; in lockstep, that many consecutive answered steps).
+It also takes over, whatever the setpoints, when the vehicle tilts past
+``failsafe_tilt_rad`` (an autopilot's attitude failure detection: a planner
+whose feedback comes too late, over a slow link or starved of CPU, had swung it
+over); that engagement ends only once the vehicle is upright and still again,
+and the stream has been steady for ``failsafe_release_s`` since.
 
 Fault injection (``faults.*``, all off by default, :mod:`sim_plant.faults`):
 odometry lost in windows of simulated time, delayed (realtime only), with
@@ -65,7 +70,7 @@ from msg_adapters import (
     seconds_from_time,
     time_from_seconds,
 )
-from sim_plant.failsafe import Failsafe, tilt_rad
+from sim_plant.failsafe import Failsafe, attitude_guard_tripped, tilt_rad, upright
 from sim_plant.faults import OdometryFaults, SetpointFaults, windows_from_flat
 from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
 from vhmpc_ros.core.delay import SetpointSchedule
@@ -132,6 +137,8 @@ class PlantNode(Node):
         self.failsafe_releases = 0
         self.setpoint_losses = 0  # engagements after setpoints had arrived (not the wait for the first)
         self.failsafe_reason = ""
+        self.attitude_guard_trips = 0
+        self._guard_holding = False  # engaged by the attitude guard: hand back only once upright
         self.dropped_setpoints = 0
         self._target: np.ndarray | None = None
         self._setpoint_wall_s: float | None = None  # receipt of the last valid setpoint
@@ -318,8 +325,33 @@ class PlantNode(Node):
     def _release_s(self) -> float:
         return self._param("failsafe_release_s")
 
+    def _update_attitude_guard(self) -> None:
+        """Take over when the vehicle tilts past failsafe_tilt_rad; end that hold once upright again."""
+        x = self.plant.state
+        guard_rad = self._param("failsafe_tilt_rad")
+        if attitude_guard_tripped(x, guard_rad):
+            if not self._guard_holding:
+                self._guard_holding = True
+                self.attitude_guard_trips += 1
+            self._answered_steps = 0  # the steady stream that releases starts after the trip
+            self._stream_start_wall_s = None
+            self._set_failsafe(
+                True, f"tilt {np.degrees(tilt_rad(x)):.0f} deg past the attitude guard "
+                f"({np.degrees(guard_rad):.0f} deg)"
+            )  # fmt: skip
+        elif self._guard_holding and upright(x):
+            self._guard_holding = False
+            self._answered_steps = 0
+            self._stream_start_wall_s = None
+
     def _update_failsafe(self) -> None:
-        """Engage when the setpoint is older than the hold time; release after a steady stream."""
+        """Engage when the setpoint is older than the hold time or the vehicle tilts past the guard.
+
+        Release after a steady stream (and, after a guard engagement, once upright again).
+        """
+        self._update_attitude_guard()
+        if self._guard_holding:
+            return
         hold = self._param("setpoint_hold_s")
         if self.mode is ClockMode.LOCKSTEP:
             if not self._answered_once:
@@ -459,6 +491,7 @@ class PlantNode(Node):
             "failsafe_active": self.failsafe_active,
             "failsafe_engagements": self.failsafe_engagements,
             "failsafe_releases": self.failsafe_releases,
+            "attitude_guard_trips": self.attitude_guard_trips,
             "failsafe_phase": self.failsafe.phase.value if self.failsafe_active else "",
             "failsafe_action": self.failsafe.action.value,
             "dropped_setpoints": self.dropped_setpoints,

@@ -229,3 +229,58 @@ def test_fault_free_defaults_change_nothing() -> None:
     assert list(faults.odom_drop_windows_s) == [0.0, 0.0] == list(faults.setpoint_drop_windows_s)
     assert faults.odom_delay_s == 0.0 and list(faults.odom_noise_std) == [0.0] * 4
     assert math.isclose(CFG.plant.setpoint_hold_s, 0.05)
+
+
+def test_the_attitude_guard_takes_over_from_a_planner_that_rolls_the_vehicle_over(procs, ros_node) -> None:
+    """A commander that keeps rolling the vehicle (hover thrust, a fifth of the roll torque limit).
+
+    The plant's failsafe takes over as the tilt passes failsafe_tilt_rad, whatever the setpoints,
+    levels the vehicle, hands back only once it is upright and still, and catches it again. With
+    a constant torque tau from rest the roll rate at the guard is sqrt(2 (tau / I) theta_g); the
+    failsafe stops it at the full torque, so the overshoot is theta_g tau / tau_max (0.34 rad),
+    plus a step (5 ms) at that rate and 0.1 rad of margin.
+    """
+    from geometry_msgs.msg import WrenchStamped
+
+    from msg_adapters import time_from_seconds, wrench_from_control
+    from ros_harness import executable
+    from vhmpc_ros.core.model import hover_input
+    from vhmpc_ros.ros import qos
+
+    guard_rad = CFG.plant.failsafe_tilt_rad
+    torque_nm = 0.2 * CFG.limits.torque_xy_max_nm
+    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
+    rec = Recorder(ros_node)
+    pub = ros_node.node.create_publisher(WrenchStamped, "cmd_wrench", qos.CMD_WRENCH)
+    procs.wait_for(lambda: len(rec.odom) > 10 and pub.get_subscription_count() > 0, 60.0, "the plant",
+                   spin=ros_node)  # fmt: skip
+    hover = hover_input(CFG.vehicle)
+    roll = hover + np.array([0.0, torque_nm, 0.0, 0.0])
+    state = {"roll_from_s": None}
+
+    def send() -> None:
+        stamp = time_from_seconds(ros_node.node.get_clock().now().nanoseconds * 1e-9)
+        rolling = len(rec.odom) > 200  # a steady stream first: the failsafe releases
+        if rolling and state["roll_from_s"] is None:
+            state["roll_from_s"] = rec.odom[-1][0]
+        pub.publish(wrench_from_control(roll if rolling else hover, stamp))
+
+    def trips() -> int:
+        return int(rec.plant[-1][2]["attitude_guard_trips"]) if rec.plant else 0
+
+    timer = ros_node.node.create_timer(0.01, send)
+    try:
+        procs.wait_for(lambda: trips() >= 2, 60.0, "the guard tripping twice", ["plant"], ros_node)
+    finally:
+        ros_node.node.destroy_timer(timer)
+    t = np.array([s for s, _ in rec.odom])
+    x = np.array([v for _, v in rec.odom])
+    rolled = t >= state["roll_from_s"]
+    tilt = np.radians(_tilt_deg(x[rolled]))
+    rate_at_guard = math.sqrt(2.0 * torque_nm / CFG.vehicle.inertia_xx_kgm2 * guard_rad)
+    bound = guard_rad * (1.0 + torque_nm / CFG.limits.torque_xy_max_nm) + 0.005 * rate_at_guard + 0.1
+    assert guard_rad < np.max(tilt) <= bound, (np.max(tilt), bound)
+    values = rec.plant[-1][2]
+    assert int(values["failsafe_releases"]) >= 2  # the first stream, then once upright after the trip
+    procs.wait_for_output("plant", r"failsafe engaged: tilt \d+ deg past the attitude guard \(97 deg\)", 5.0)
+    assert procs.stop_all() == {"plant": 0}, procs.report()

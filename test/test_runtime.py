@@ -343,7 +343,7 @@ def test_a_link_too_slow_to_fly_over_stops_commanding_and_says_why_until_it_is_f
     # slows down in flight it stops again within the median's window, then brakes and replans.
     clock = {"t": 0.0}
     rt, log = realtime_runtime(clock=lambda: clock["t"], latency_compensation=False)
-    assert rt.settings.link_delay_max_s == pytest.approx(0.15)  # the default
+    assert rt.settings.link_delay_max_s == pytest.approx(0.18)  # the default
     plant = Plant(CFG.vehicle, CFG.limits)
 
     def sample(t_s: float, delay_s: float) -> None:
@@ -391,6 +391,13 @@ def test_a_link_too_slow_to_fly_over_stops_commanding_and_says_why_until_it_is_f
     out = rt.run_cycle(clock["t"])
     assert out.status.level is Level.ERROR and out.status.values["link_too_slow"] == 2
     assert out.status.values["commanding"] is False
+
+    # Under the limit but not well under it (0.8 of it): still not commanding, no flapping.
+    for _ in range(50):
+        t += STEP_S
+        sample(t, 0.16)
+        assert rt.setpoint(clock["t"]) is None
+    assert rt.link_delay_s() == pytest.approx(0.16)
 
     # Fast again: braking in place at once, then a plan from where the vehicle is.
     for _ in range(26):

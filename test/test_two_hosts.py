@@ -509,14 +509,15 @@ def test_the_demo_keeps_each_kind_of_warning_the_nodes_gave():
 @pytest.mark.ros
 @needs_namespaces
 def test_beyond_what_the_stamps_cover_the_planner_stops_commanding_and_says_why(procs, tmp_path):
-    # 400 ms one way: every odometry sample arrives older than odom_timeout_s (0.3 s), whatever
-    # the machine's load, so the planner refuses to command from it and the plant's failsafe holds.
+    # 200 ms one way: every odometry sample arrives that old, past link_delay_max_s (0.18 s) and
+    # inside odom_timeout_s (0.3 s), whatever the machine's load, so the planner refuses to command
+    # over the link and the plant's failsafe holds. Before that limit this link overturned the vehicle.
     import json
 
     from ros_harness import executable
 
     out = tmp_path / "demo"
-    argv = [executable("vhmpc"), "demo", "--two-hosts", "--link-delay-ms", "400", "--link-seed", "1",
+    argv = [executable("vhmpc"), "demo", "--two-hosts", "--link-delay-ms", "200", "--link-seed", "1",
             "--timeout-s", "8", "--out", str(out)]  # fmt: skip
     proc = procs.start("demo", argv)
     assert proc.wait(timeout=8.0 + STOP_MARGIN_S) == 1, procs.report()  # the mission failed, cleanly
@@ -526,9 +527,11 @@ def test_beyond_what_the_stamps_cover_the_planner_stops_commanding_and_says_why(
     assert summary["max_tilt_rad"] < 0.1 and summary["final_speed_mps"] < 0.1  # held, upright
     assert 5.0 < summary["flight_time_s"] < 30.0  # watched from the mission's publication
     said = {(w["node"], w["message"].split(" (")[0]) for w in summary["warnings"]}
-    assert ("planner", "odometry stale") in said
-    stale = next(w["message"] for w in summary["warnings"] if w["message"].startswith("odometry stale"))
-    assert "timeout 0.3 s" in stale and "not commanding" in stale
+    assert ("planner", "link too slow") in said, summary["warnings"]
+    slow = next(w["message"] for w in summary["warnings"] if w["message"].startswith("link too slow"))
+    assert "limit 180 ms" in slow and "not commanding" in slow
+    age_ms = float(slow.split("odometry arrives ")[1].split(" ms")[0])
+    assert 200.0 <= age_ms < 300.0  # the link's 200 ms, measured from the stamps
     assert any(node == "plant" and "failsafe" in message for node, message in said)
 
 

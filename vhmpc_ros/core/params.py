@@ -303,14 +303,15 @@ class PlannerSettings:
         10.0,
         read_only=False,
     )
-    # 0.15 s sits between what the mission was measured to complete over and what overturned it:
+    # 0.18 s sits between what the mission was measured to complete over and what overturned it:
     # over two namespaces (docs/two_hosts.md) 100 ms one way completed and 200 ms overturned while
-    # the planner still commanded (the lead, 0.21 s, inside odom_timeout_s).
+    # the planner still commanded (the lead, 0.21 s, inside odom_timeout_s). The age on arrival
+    # includes the planner's own queueing: 100 ms one way measured 150 ms at load 3-5, 200 ms 219 ms.
     link_delay_max_s: float = param(
-        0.15,
+        0.18,
         "realtime: odometry arriving older than this (median of the last 50 on arrival: the link's "
         "one-way delay) means the feedback comes too late to stabilise the vehicle: no setpoint, no "
-        "new plan, until the median is back under it; the autopilot's failsafe holds the vehicle",
+        "new plan, until the median is back under 0.8 of it; the autopilot's failsafe holds the vehicle",
         "s",
         0.001,
         10.0,
@@ -491,6 +492,19 @@ class PlantSettings:
         "s",
         0.0,
         60.0,
+        read_only=False,
+    )
+    # Above every tilt a healthy flight of the thesis mission reaches (1.41-1.55 rad measured,
+    # between collocation nodes) and short of what a planner fed late over a slow link did to
+    # the vehicle (1.70-3.10 rad): the autopilot's attitude failure detection.
+    failsafe_tilt_rad: float = param(
+        1.7,
+        "the failsafe takes over at once when the vehicle tilts past this (body z from up), whatever "
+        "the setpoints; it then releases only once upright (tilt <= 0.5 rad, body rates <= 0.5 rad/s) "
+        "and on a steady stream",
+        "rad",
+        0.1,
+        3.2,
         read_only=False,
     )
     failsafe_action: str = param(

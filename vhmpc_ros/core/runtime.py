@@ -66,6 +66,7 @@ THREAD_WAIT_S = 0.5  # idle threads look at the closing flag this often
 OBSERVATION_BUFFER = 2000  # odometry samples kept for the next cycle (20 s at 100 Hz)
 CHECK_FLOWN_MAX_SPAN_S = 0.05  # odometry samples further apart are not compared with the prediction
 CHECK_FLOWN_RATE_RADPS = 0.2  # body-rate slack of that comparison beyond half a full-torque step
+LINK_RESUME_FRACTION = 0.8  # a link found too slow is flown again below this fraction of the limit
 
 
 class Level(enum.IntEnum):
@@ -335,6 +336,7 @@ class PlannerRuntime:
         self._gap_s = 0.0  # how long the latest odometry gap lasted [s]
         # The link: how old odometry arrives (the setpoints' lead) and the setpoints sent, by apply time.
         self._link = LinkDelayEstimate()
+        self._link_slow = False  # the link delay is past link_delay_max_s (until well back under it)
         self._sent = SentSetpoints()
         self._gap_logs: list[float] = []  # lockstep gaps not logged yet
         self._errors: list[str] = []  # faults since the last report (exceptions, fallbacks, restarts)
@@ -781,7 +783,10 @@ class PlannerRuntime:
         if self._settings.lockstep or self._link.samples == 0:
             return None
         one_way = self._link.one_way_s()
-        if one_way <= limit:
+        # Back only well under the limit: at the limit itself the planner stopped and resumed
+        # every few tenths of a second (100 ms one way on a loaded machine, 150 ms measured).
+        self._link_slow = one_way > (LINK_RESUME_FRACTION * limit if self._link_slow else limit)
+        if not self._link_slow:
             return None
         return (
             f"link too slow (odometry arrives {one_way * 1e3:.0f} ms old, median of the last "

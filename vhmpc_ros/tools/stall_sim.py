@@ -6,7 +6,9 @@ milliseconds apart. Each time it runs it takes the odometry queued meanwhile, ru
 a cycle if one is due and sends what :meth:`PlannerRuntime.setpoint_schedule`
 returns. The plant holds the newest setpoint whose stamp is due for at most
 ``setpoint_hold_s`` and then flies its failsafe (:class:`sim_plant.failsafe.Failsafe`)
-until the stream has been steady for ``failsafe_release_s``, as the plant node does.
+until the stream has been steady for ``failsafe_release_s``, and takes over whenever
+the vehicle tilts past ``failsafe_tilt_rad`` until it is upright again, as the plant
+node does.
 
 Here the planner runs only at the instants of a repeating pattern of gaps, the
 runtime reads a simulated clock, solves have no wall-time budget and take no
@@ -24,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from sim_plant.failsafe import Failsafe, tilt_rad
+from sim_plant.failsafe import Failsafe, attitude_guard_tripped, tilt_rad, upright
 from sim_plant.plant import plant_from_config
 from vhmpc_ros.core.controller import VhMpc
 from vhmpc_ros.core.delay import SetpointSchedule
@@ -94,6 +96,7 @@ def fly_starved(
     judge = VhMpc(cfg, mission)  # observes the true path only
     failsafe = Failsafe(plant.vehicle, cfg.limits, cfg.plant.failsafe_action)
     hold_s, release_s = cfg.plant.setpoint_hold_s, cfg.plant.failsafe_release_s
+    guard_rad, guard_holding = cfg.plant.failsafe_tilt_rad, False
     schedule = SetpointSchedule()
     rt.on_odometry(0.0, plant.state)
     rt.submit_mission(mission)
@@ -123,7 +126,16 @@ def fly_starved(
             turn += 1
         due = schedule.due(now + STEP_S - STAMP_EPS_S)
         fresh = now - newest_s <= hold_s + STAMP_EPS_S
-        if not fresh:
+        if attitude_guard_tripped(plant.state, guard_rad):  # as the node: take over, hand back upright
+            guard_holding, steady_from_s = True, None
+            if not engaged:
+                engaged, engagements = True, engagements + 1
+                failsafe.reset(now)
+        elif guard_holding and upright(plant.state):
+            guard_holding, steady_from_s = False, None
+        if guard_holding:
+            pass  # the failsafe flies until the vehicle is upright and still again
+        elif not fresh:
             steady_from_s = None
             if not engaged:
                 engaged, engagements = True, engagements + 1
