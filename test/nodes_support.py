@@ -87,6 +87,23 @@ def set_plant_parameters(
     assert all(r.successful for r in results), [r.reason for r in results]
 
 
+def start_plant_with_commander(procs: ProcessGroup, probe: ProbeNode) -> tuple[Recorder, object]:
+    """Start a realtime plant alone; return a recorder and a cmd_wrench publisher once both are connected.
+
+    The test is the commander: what it publishes on the publisher is what the plant flies.
+    """
+    from geometry_msgs.msg import WrenchStamped
+
+    from vhmpc_ros.ros import qos
+
+    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
+    rec = Recorder(probe)
+    pub = probe.node.create_publisher(WrenchStamped, "cmd_wrench", qos.CMD_WRENCH)
+    procs.wait_for(lambda: len(rec.odom) > 10 and pub.get_subscription_count() > 0, 60.0, "the plant",
+                   spin=probe)  # fmt: skip
+    return rec, pub
+
+
 def planner_gone(probe: ProbeNode, procs: ProcessGroup, wait_s: float = PLANNER_GONE_WAIT_S) -> None:
     """Tell the lockstep plant to count the planner lost after ``wait_s`` of wall time without an answer.
 

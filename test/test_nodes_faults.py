@@ -31,6 +31,7 @@ from nodes_support import (
     planner_gone,
     set_plant_parameters,
     start_nodes,
+    start_plant_with_commander,
 )
 from ros_harness import ProbeNode, ProcessGroup
 
@@ -240,20 +241,13 @@ def test_the_attitude_guard_takes_over_from_a_planner_that_rolls_the_vehicle_ove
     failsafe stops it at the full torque, so the overshoot is theta_g tau / tau_max (0.34 rad),
     plus a step (5 ms) at that rate and 0.1 rad of margin.
     """
-    from geometry_msgs.msg import WrenchStamped
 
     from msg_adapters import time_from_seconds, wrench_from_control
-    from ros_harness import executable
     from vhmpc_ros.core.model import hover_input
-    from vhmpc_ros.ros import qos
 
     guard_rad = CFG.plant.failsafe_tilt_rad
     torque_nm = 0.2 * CFG.limits.torque_xy_max_nm
-    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
-    rec = Recorder(ros_node)
-    pub = ros_node.node.create_publisher(WrenchStamped, "cmd_wrench", qos.CMD_WRENCH)
-    procs.wait_for(lambda: len(rec.odom) > 10 and pub.get_subscription_count() > 0, 60.0, "the plant",
-                   spin=ros_node)  # fmt: skip
+    rec, pub = start_plant_with_commander(procs, ros_node)
     hover = hover_input(CFG.vehicle)
     roll = hover + np.array([0.0, torque_nm, 0.0, 0.0])
     state = {"roll_from_s": None}

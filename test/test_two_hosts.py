@@ -334,22 +334,14 @@ def test_without_the_stamps_fifty_milliseconds_upset_the_vehicle():
 
 @pytest.mark.ros
 def test_the_plant_applies_a_setpoint_sent_ahead_at_its_stamp_not_on_arrival(procs, ros_node):
-    from geometry_msgs.msg import WrenchStamped
-
     from msg_adapters import time_from_seconds, wrench_from_control
-    from nodes_support import REALTIME, Recorder
-    from ros_harness import executable
+    from nodes_support import start_plant_with_commander
     from vhmpc_ros.core.model import hover_input
     from vhmpc_ros.core.params import load_config
-    from vhmpc_ros.ros import qos
 
     ahead_s = 0.3
     cfg = load_config()
-    procs.start("plant", [executable("plant"), "--ros-args", *REALTIME])
-    rec = Recorder(ros_node)
-    pub = ros_node.node.create_publisher(WrenchStamped, "cmd_wrench", qos.CMD_WRENCH)
-    procs.wait_for(lambda: len(rec.odom) > 10 and pub.get_subscription_count() > 0, 60.0, "the plant",
-                   spin=ros_node)  # fmt: skip
+    rec, pub = start_plant_with_commander(procs, ros_node)
     hover = hover_input(cfg.vehicle)
     climb = hover + np.array([1.0, 0.0, 0.0, 0.0])
     state = {"climb_sent_s": None}
