@@ -461,3 +461,78 @@ def test_a_scene_without_targets_or_with_a_short_passed_list_is_refused_in_words
     targets = np.array([[1.0, 0.0, 1.0], [2.0, 0.0, 1.0]])
     with pytest.raises(AdapterError, match=r"^markers: passed has 1 entries for 2 targets$"):
         markers_from_scene(MissionScene(targets, np.array([True]), 0, 0.5), 0.0)
+
+
+# ---- the 27 survivors of the all-mutant run left unclassified (the others are listed equivalent)
+
+
+def test_every_marker_and_every_deletion_can_be_sent() -> None:
+    """A viewer receives what DDS can serialize: a marker with a field left unset (a type of None) is
+    accepted by the message class, which does not check its fields here, and fails only at publish."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    shown = {("waypoints", 7), ("trail", 0)}
+    drawn, _ = markers_from_scene(SCENE, 2.0, shown=shown)
+    for msg in (drawn, deletions(shown, 3.0)):
+        back = deserialize_message(serialize_message(msg), MarkerArray)
+        assert [(k.ns, k.id, k.type, k.action) for k in back.markers] == [
+            (k.ns, k.id, k.type, k.action) for k in msg.markers
+        ]
+    gone = deletions(shown, 3.0).markers
+    assert [(k.ns, k.id, k.action) for k in gone] == [
+        ("trail", 0, Marker.DELETE), ("waypoints", 7, Marker.DELETE),
+    ]  # fmt: skip
+
+
+def test_an_empty_trail_or_plan_given_as_plain_lists_draws_neither() -> None:
+    """Before the first odometry and the first plan a caller may pass [] for both: no line, no knots."""
+    import dataclasses
+
+    scene = dataclasses.replace(SCENE, trail_m=[], knots_m=[])
+    msg, drawn = markers_from_scene(scene, 0.0, shown={("trail", 0), ("plan_knots", 0)})
+    assert ("trail", 0) not in drawn and ("plan_knots", 0) not in drawn
+    assert [(k.ns, k.action) for k in msg.markers if k.ns in ("trail", "plan_knots")] == [
+        ("plan_knots", Marker.DELETE), ("trail", Marker.DELETE),
+    ]  # fmt: skip
+    with pytest.raises(AdapterError, match=r"^markers: trail_m: expected shape nx3, got \(1,\)$"):
+        markers_from_scene(dataclasses.replace(SCENE, trail_m=[5.0]), 0.0)
+
+
+def test_the_passed_flags_may_come_as_a_column() -> None:
+    """passed is read as n + 1 flags in order whatever its shape: a column draws the flat list's colours."""
+    import dataclasses
+
+    column = dataclasses.replace(SCENE, passed=np.array([[True], [False], [False]]))
+    flat_msg, flat_drawn = markers_from_scene(SCENE, 0.0)
+    msg, drawn = markers_from_scene(column, 0.0)
+    assert drawn == flat_drawn
+    assert [rgba(k.color) for k in msg.markers] == [rgba(k.color) for k in flat_msg.markers]
+    assert [k.text for k in msg.markers][:4] == ["", "1 passed", "", "2 active"]
+
+
+def test_the_knots_of_a_hand_written_integer_plan_are_float_positions() -> None:
+    xs = np.zeros((2, 3, 12), dtype=int)
+    xs[0, 0, 0:3], xs[1, 0, 0:3], xs[1, -1, 0:3] = [1, 2, 3], [4, 5, 6], [7, 8, 9]
+    knots = scene_knots(xs)
+    assert knots.dtype == np.float64
+    np.testing.assert_array_equal(knots, [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+    knots /= 2  # a float result takes an in-place scaling; an integer one would refuse it
+    np.testing.assert_array_equal(knots[0], [0.5, 1.0, 1.5])
+
+
+def test_a_missing_angle_or_quaternion_component_is_refused_as_non_finite() -> None:
+    """None reads as nan (as in require_finite): refused with the adapters' words, not a TypeError."""
+    from msg_adapters.rotations import quaternion_from_euler
+
+    with pytest.raises(AdapterError, match=r"^euler angles: non-finite value in \[0.0, nan, 0.0\]$"):
+        quaternion_from_euler(0.0, None, 0.0)
+    with pytest.raises(AdapterError, match=r"^q: non-finite component in \[0.0, 0.0, nan, 1.0\]$"):
+        normalized_quaternion([0.0, 0.0, None, 1.0], "q")
+    assert quaternion_from_euler("0", "0", "0") == (0.0, 0.0, 0.0, 1.0)  # numbers as text are numbers
+
+
+def test_a_float32_quaternion_is_normalised_in_double_precision() -> None:
+    q = normalized_quaternion(np.array([0.1, 0.2, 0.3, 0.9], dtype=np.float32))
+    assert q.dtype == np.float64
+    assert abs(float(np.linalg.norm(q)) - 1.0) < 4e-16  # float32 arithmetic: about 6e-8 off
