@@ -101,8 +101,18 @@ def euler_from_quaternion(q: Sequence[float]) -> tuple[float, float, float]:
 
 
 def wrap_angle(angle_rad: float) -> float:
-    """Return ``angle_rad`` wrapped to ``[-pi, pi)``."""
-    return (float(angle_rad) + math.pi) % (2 * math.pi) - math.pi
+    """Return ``angle_rad`` wrapped to ``[-pi, pi)``; a non-finite angle gives nan.
+
+    ``math.remainder`` is exact (IEEE remainder by the float 2 pi): an angle already in
+    ``[-pi, pi)`` comes back unchanged and the result never leaves ``[-pi, pi)`` (its ``pi``
+    end is read as ``-pi``). ``(a + pi) % (2 pi) - pi`` rounds twice, moving in-range
+    angles by up to 4.4e-16 rad and returning ``pi`` for the double just below ``-pi``.
+    """
+    a = float(angle_rad)
+    if not math.isfinite(a):
+        return math.nan
+    r = math.remainder(a, 2 * math.pi)
+    return -math.pi if r >= math.pi else r
 
 
 def unwrap_near(angle_rad: float, reference_rad: float) -> float:

@@ -536,3 +536,34 @@ def test_a_float32_quaternion_is_normalised_in_double_precision() -> None:
     q = normalized_quaternion(np.array([0.1, 0.2, 0.3, 0.9], dtype=np.float32))
     assert q.dtype == np.float64
     assert abs(float(np.linalg.norm(q)) - 1.0) < 4e-16  # float32 arithmetic: about 6e-8 off
+
+
+# 60 digits of pi: the oracle below wraps exactly, with no floating point.
+PI_EXACT = __import__("fractions").Fraction("3.14159265358979323846264338327950288419716939937510582097494")
+
+
+def test_wrap_angle_keeps_an_angle_in_range_bit_for_bit_and_never_leaves_the_range() -> None:
+    """An angle already in [-pi, pi) is returned unchanged (a yaw re-wrapped must not move); every result
+    is in [-pi, pi); a large angle lands within one float-2-pi error per turn of the exact wrap."""
+    from fractions import Fraction
+
+    rng = np.random.default_rng(7)
+    mantissa, exponent = rng.uniform(1.0, 2.0, 4000), rng.integers(-40, 2, 4000)
+    signed = rng.choice([-1.0, 1.0], 4000) * mantissa * 2.0**exponent
+    inside = [float(a) for a in signed if -math.pi <= a < math.pi]
+    inside += [-math.pi, float(np.nextafter(math.pi, 0.0)), 0.001, -0.0, 5e-324, 0.1, -3.0]
+    for a in inside:
+        assert -math.pi <= a < math.pi
+        assert wrap_angle(a) == a, a
+    edges = [math.pi, float(np.nextafter(-math.pi, -4.0)), 3 * math.pi, -3 * math.pi, 2 * math.pi, 1e6]
+    large = edges + list(rng.uniform(-1e4, 1e4, 2000))
+    for a in large:
+        out = wrap_angle(a)
+        assert -math.pi <= out < math.pi, (a, out)
+        turns = math.floor((Fraction(a) + PI_EXACT) / (2 * PI_EXACT))
+        exact = Fraction(a) - 2 * PI_EXACT * turns
+        miss = abs(Fraction(out) - exact)
+        miss = min(miss, abs(miss - 2 * PI_EXACT))  # the same angle across the +-pi cut
+        assert float(miss) <= (abs(turns) + 1) * 2.5e-16, (a, out)  # |2 pi - float 2 pi| = 2.45e-16
+    assert math.isnan(wrap_angle(math.inf)) and math.isnan(wrap_angle(-math.inf))
+    assert math.isnan(wrap_angle(math.nan))
