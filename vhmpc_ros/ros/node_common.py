@@ -172,10 +172,10 @@ def stop_on_signals() -> StopFlag:
 
     The flag is polled by :func:`run_node` between bounded waits. rclpy's own handler
     (``rclpy.init`` with the default options) shuts the context down from a helper
-    thread and wakes the executor through a guard condition: a signal that lands at
-    the wrong moment of a wait leaves the wait asleep for good (seen: a talker stuck
-    in ``wait_set.wait`` after SIGINT, 1 time in 4 in a start-and-interrupt loop),
-    and a SIGTERM then only repeats the shutdown. Python's default SIGINT handler
+    thread and wakes the executor through a guard condition, so a stop depends on
+    that thread and that wake-up (a test process under it once ignored SIGINT for 20 s
+    and SIGTERM for 5 s; 60 start-and-interrupt cycles did not reproduce it). Here the
+    main thread alone shuts down, after its loop saw the flag. Python's default SIGINT handler
     raises KeyboardInterrupt at an arbitrary point, also inside rclpy's conversion
     of a message being taken, where it surfaces as a RuntimeError and turns a clean
     stop into a crash. This handler only assigns an attribute.
