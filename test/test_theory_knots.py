@@ -17,7 +17,7 @@ import pytest
 
 from vhmpc_ros.core.lgl import lgl_nodes
 from vhmpc_ros.core.params import Mission, load_config
-from vhmpc_ros.core.planning import plan_mission, split_at_switches, switch_points
+from vhmpc_ros.core.planning import plan_mission, split_at_switches, switch_points, tilt_bound_side
 from vhmpc_ros.core.trajectory import Trajectory
 from vhmpc_ros.tools.commands import plan as plan_cmd
 
@@ -92,6 +92,19 @@ def test_the_held_thrust_is_the_minimum_principles_choice(knotted: tuple) -> Non
 def test_switch_knots_rejects_a_bad_interval_degree() -> None:
     with pytest.raises(ValueError, match="nodes per interval"):
         plan_mission(load_config(), nodes=8, switch_knots=True, interval_nodes=1)
+    with pytest.raises(ValueError, match="tilt_arc_tol_rad"):
+        plan_mission(load_config(), nodes=8, tilt_arc_tol_rad=float("nan"))
+
+
+def test_the_nodes_on_the_tilt_bound_are_marked_with_its_side() -> None:
+    states = np.zeros((5, 12))
+    states[:, 6] = [1.2, 1.1995, 1.19, -1.2, 0.0]  # phi
+    states[:, 7] = [-1.2, -1.2, 0.0, 1.2 - 2e-3, 1.2]  # theta
+    states[:, 3] = 1.2  # a velocity of 1.2 m/s is no tilt
+    side = tilt_bound_side(states, 1.2, 1e-3)
+    assert side[:, 6].tolist() == [1, 1, 0, -1, 0]
+    assert side[:, 7].tolist() == [-1, -1, 0, 0, 1]
+    assert not np.any(np.delete(side, [6, 7], axis=1))
 
 
 def test_the_plan_command_reports_the_refinement(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -6,14 +6,15 @@ Two checks keep them from going stale:
   block of docs/theory.md appears verbatim in that committed report (the default-settings
   reports take minutes, so they are quoted, not re-run here);
 - the reduced-settings reports (``*_reduced.md``, written by the commands stated at their
-  top) and the offline plan's Hamiltonian report (``plan_hamiltonian.md``, ten seconds at
-  its default settings) are re-run and must match the committed ones: the same text, every
-  number within ``REL_TOL`` (printed to 3-4 significant digits; the solves are
-  deterministic, IPOPT without a wall-time budget, seeded samples). Only the wall-time
-  line is skipped.
+  top) and the offline plan's Hamiltonian reports (``plan_hamiltonian.md``, ten seconds at
+  its default settings, and ``plan_hamiltonian_knots.md``, knots at the thrust switches,
+  about 25 s) are re-run and must match the committed ones: the same text, every number
+  within ``REL_TOL`` (printed to 3-4 significant digits; the solves are deterministic,
+  IPOPT without a wall-time budget, seeded samples). Only the wall-time line is skipped.
 
-The fresh plan's ``plan.json`` is also checked for what docs/theory.md says of it: which
-nodes the spread covers, sum w H = 0, the spread goal, H flat on every thrust arc.
+The fresh plans' ``plan.json`` are also checked for what docs/theory.md says of them: which
+nodes the spread covers, sum w H = 0, the spread goal, H flat on every thrust arc, and with
+knots at the switches the goal of interior |H| <= 0.05 and spread <= 0.2 in every phase.
 """
 
 from __future__ import annotations
@@ -117,6 +118,35 @@ def test_plan_json_says_which_nodes_and_passes_the_primary_check(plan_dir: Path)
     assert len(arcs) == len(plan["phase_durations_s"]) and all(arcs)
     # docs/theory.md: H is flat on every thrust arc; what is left steps at the switches.
     assert max(a["max_deviation"] for phase in arcs for a in phase) < 0.02
+
+
+@pytest.fixture(scope="module")
+def knots_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("plan_knots")
+    argv = _command((REPORTS / "plan_hamiltonian_knots.md").read_text())
+    code = plan_cmd.main([*argv, "--no-figures", "--out", str(out), "--quiet"])
+    assert code == (0 if json.loads((out / "plan.json").read_text())["status"] == "optimal" else 1)
+    return out
+
+
+def test_knots_report_matches_a_fresh_run(knots_dir: Path) -> None:
+    committed = (REPORTS / "plan_hamiltonian_knots.md").read_text()
+    bad = _numbers_match((knots_dir / "report.md").read_text(), committed)
+    assert not bad, "docs/theory_reports/plan_hamiltonian_knots.md is stale\n" + "\n".join(bad[:20])
+
+
+def test_the_knotted_thesis_plan_meets_the_hamiltonian_goal(knots_dir: Path) -> None:
+    plan = json.loads((knots_dir / "plan.json").read_text())
+    assert plan["status"] in ("optimal", "acceptable") and plan["switch_knots"]
+    assert plan["hamiltonian_spread_nodes"].startswith("interior nodes 1..N-1 of every interval")
+    assert len(plan["hamiltonian_interior_max_abs"]) == len(plan["phase_durations_s"]) == 5
+    assert max(plan["hamiltonian_interior_max_abs"]) <= 0.05  # the goal, in every phase
+    assert max(plan["hamiltonian_rel_spread"]) <= 0.2
+    assert max(abs(v) for v in plan["hamiltonian_weighted_mean_intervals"]) < 1e-6  # the primary check
+    # docs/theory.md: with the KKT's tilt-bound multipliers kept the goal is missed in phase 3.
+    kept = plan["hamiltonian_estimator_comparison"]["fitted_kkt_bounds"]["interior_max_abs"]
+    assert kept[2] > 0.05
+    assert plan["tilt_bound_multiplier"]["entries"] > 0
 
 
 def test_the_comparison_catches_a_changed_figure() -> None:

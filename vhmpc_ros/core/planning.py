@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import casadi as ca
@@ -236,6 +237,7 @@ def plan_mission(
     progress: PlanProgress | None = None,
     switch_knots: bool = False,
     interval_nodes: int = DEFAULT_INTERVAL_NODES,
+    tilt_arc_tol_rad: float = TILT_ARC_TOL_RAD,
 ) -> PlanResult:
     """Solve the optimal trajectory through a mission and verify it.
 
@@ -266,6 +268,9 @@ def plan_mission(
         (``mesh_passes`` says what happened), else the first solve.
     interval_nodes : int
         N of each interval of the refined mesh.
+    tilt_arc_tol_rad : float
+        The costate fit re-estimates the tilt bound's multiplier at the nodes within this
+        of the bound [rad] (``tilt_bound_side``; 0: only at nodes exactly on it).
 
     Returns
     -------
@@ -275,8 +280,8 @@ def plan_mission(
     Raises
     ------
     ValueError
-        On a malformed mission, N (or interval_nodes) out of range or a negative or
-        non-finite gamma.
+        On a malformed mission, N (or interval_nodes) out of range, a negative or
+        non-finite gamma or tilt_arc_tol_rad.
     """
     mission = cfg.mission if mission is None else mission
     gamma = cfg.mpc.gamma if gamma is None else float(gamma)
@@ -284,6 +289,8 @@ def plan_mission(
     x0 = np.zeros(NX) if initial_state is None else np.asarray(initial_state, float).reshape(NX)
     _check_inputs(mission, nodes, gamma, reg, x0)
     _check_nodes(interval_nodes, "nodes per interval")
+    if not (np.isfinite(tilt_arc_tol_rad) and tilt_arc_tol_rad >= 0.0):
+        raise ValueError(f"tilt_arc_tol_rad must be finite and >= 0, got {tilt_arc_tol_rad}")
     n_phases = mission.waypoints_m.shape[0] + 1
 
     phase_of = np.arange(n_phases)
@@ -313,7 +320,7 @@ def plan_mission(
                 phase_of, nodes = new_phase_of, interval_nodes
 
     _stage(progress, "verify")
-    result = _verify(ocp, sol, cfg, mission, x0, nodes, gamma, reg, build_time_s, phase_of)
+    result = _verify(ocp, sol, cfg, mission, x0, nodes, gamma, reg, build_time_s, phase_of, tilt_arc_tol_rad)
     return dataclasses.replace(result, switch_knots=bool(switch_knots), mesh_passes=passes)
 
 
@@ -654,6 +661,7 @@ def _verify(
     reg: float,
     build_time_s: float,
     phase_of: np.ndarray,
+    tilt_arc_tol_rad: float = TILT_ARC_TOL_RAD,
 ) -> PlanResult:
     traj = sol.trajectory
     n_phases = int(phase_of[-1]) + 1
@@ -671,11 +679,11 @@ def _verify(
         last = _last_intervals(phase_of)
         wp_err = np.linalg.norm(traj.states[last[:-1], -1, 0:3] - mission.waypoints_m.reshape(-1, 3), axis=1)
         final_err = final_state_error(traj, mission)
-        phases = phase_kkt(ocp, sol, gamma)
+        phases = phase_kkt(ocp, sol, gamma, tilt_arc_tol_rad)
         knots = knot_continuity(phase_of)
         fit = cst.fit_costates(phases, knot_continuous=knots)
         lam = np.stack(fit.costates)
-        tilt_fit = tilt_bound_multiplier(phases, fit)
+        tilt_fit = {**tilt_bound_multiplier(phases, fit), "tolerance_rad": float(tilt_arc_tol_rad)}
         ham = np.stack([cst.hamiltonian(p, lam_k) for p, lam_k in zip(phases, lam)])
         ham_raw = np.stack([cst.hamiltonian(p, cst.raw_costates(p)) for p in phases])
         interval_means = np.array([cst.weighted_mean(p, h) for p, h in zip(phases, ham_raw)])
@@ -726,7 +734,7 @@ def tilt_bound_multiplier(phases: list[cst.PhaseKkt], fit: cst.CostateFit) -> di
     ``entries``: the (node, angle) pairs re-estimated; ``largest``: the largest |density|
     there; ``alternation`` and ``kkt_alternation``: per interval, ``density_alternation``
     of the re-estimated density and of the KKT's (None: no three consecutive interior
-    nodes on the bound).
+    nodes on the bound). ``_verify`` adds ``tolerance_rad``.
     """
     largest = 0.0
     alternation, kkt_alternation = [], []
@@ -742,7 +750,6 @@ def tilt_bound_multiplier(phases: list[cst.PhaseKkt], fit: cst.CostateFit) -> di
         "largest": largest,
         "alternation": alternation,
         "kkt_alternation": kkt_alternation,
-        "tolerance_rad": TILT_ARC_TOL_RAD,
     }
 
 
@@ -858,12 +865,39 @@ def hamiltonian_comparison(
             "interior_rel_spread": _floats([relative_spread(h) for h in inside]),
             "all_nodes_rel_spread": _floats([relative_spread(h) for h in _group(ham, phase_of)]),
             "interior_max_abs": _floats([np.max(np.abs(h)) for h in inside]),
+            "knot_jump_max": knot_jumps(lams, phase_of, knots),
         }
     return out
 
 
-def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.PhaseKkt]:
+def knot_jumps(
+    costates: Sequence[np.ndarray], phase_of: np.ndarray, knots: Sequence[Sequence[int]]
+) -> list[float | None]:
+    """Return, per mission phase, the largest jump of a costate that is continuous at a knot.
+
+    The knots counted for a phase are those at the end of its intervals (its switch knots
+    and the waypoint knot that ends it; the final phase ends at no knot). ``knots``: per
+    interior knot, the states continuous there (``knot_continuity``). The fit imposes that
+    continuity in the least-squares sense only, so this is a check of the fit. None for a
+    phase with no knot.
+    """
+    out: list[float | None] = []
+    for phase in range(int(phase_of[-1]) + 1):
+        jumps = [
+            float(np.max(np.abs(costates[k + 1][0, list(c)] - costates[k][-1, list(c)])))
+            for k, c in enumerate(knots)
+            if phase_of[k] == phase and len(c)
+        ]
+        out.append(max(jumps) if jumps else None)
+    return out
+
+
+def phase_kkt(
+    ocp: WaypointOcp, sol: OcpSolution, gamma: float, tilt_arc_tol_rad: float = TILT_ARC_TOL_RAD
+) -> list[cst.PhaseKkt]:
     """Return the per-phase primal values and multipliers of a solved ``WaypointOcp``.
+
+    ``bound_side`` marks the nodes within ``tilt_arc_tol_rad`` of the tilt bound.
 
     The running cost is the one the NLP minimised: 1 + gamma sqrt(||u||^2 + eps^2)
     plus the torque regularisation R ||tau / tau_max||^2.
@@ -912,7 +946,7 @@ def phase_kkt(ocp: WaypointOcp, sol: OcpSolution, gamma: float) -> list[cst.Phas
                 running=running,
                 running_grad_u=grad_u,
                 held_inputs=(0,) if held_thrust is not None and np.isfinite(held_thrust[k]) else (),
-                bound_side=tilt_bound_side(xs, lim.tilt_max_rad),
+                bound_side=tilt_bound_side(xs, lim.tilt_max_rad, tilt_arc_tol_rad),
             )
         )
         row += (n + 1) * NX

@@ -18,6 +18,7 @@ from vhmpc_ros.core.planning import (
     DEFAULT_INTERVAL_NODES,
     DEFAULT_PLAN_NODES,
     NODES_RANGE,
+    TILT_ARC_TOL_RAD,
     PlanResult,
     plan_mission,
 )
@@ -75,6 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M",
         help=f"with --switch-knots: polynomial degree of each interval (default {DEFAULT_INTERVAL_NODES})",
     )
+    parser.add_argument(
+        "--tilt-arc-tol",
+        type=nonnegative_float,
+        default=TILT_ARC_TOL_RAD,
+        metavar="RAD",
+        help="the costate fit re-estimates the tilt bound's multiplier at the nodes within this of the bound "
+        f"(default {TILT_ARC_TOL_RAD:g} rad; docs/theory.md)",
+    )
     add_out_argument(parser, COMMAND)
     parser.add_argument("--no-figures", action="store_true", help="write plan.json only")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
@@ -101,6 +110,7 @@ def _run(argv: list[str]) -> int:
             progress=progress,
             switch_knots=args.switch_knots,
             interval_nodes=args.interval_nodes,
+            tilt_arc_tol_rad=args.tilt_arc_tol,
         )
         figures: dict[str, Path] = {}
         if result.trajectory is not None and not args.no_figures:
@@ -218,6 +228,14 @@ def report_markdown(summary: dict[str, Any], command: str) -> str:
         f"between the nodes (thrust, torques) [N, N m]: {nums(summary['input_bound_overshoot'], '.2g')}.",
         "",
     ]
+    jumps = {key: comparison[key]["knot_jump_max"] for key in ("fitted", "fitted_kkt_bounds")}
+    if any(v is not None for v in jumps["fitted"]):
+        lines += [
+            "Largest jump of a costate that is continuous at a knot (imposed by least squares), per phase, "
+            f"over the knots that end its intervals: {nums(jumps['fitted'])} (reported); "
+            f"{nums(jumps['fitted_kkt_bounds'])} (the KKT's tilt-bound multipliers kept).",
+            "",
+        ]
     tilt = summary.get("tilt_bound_multiplier") or {}
     if tilt.get("entries"):
         alt = [
