@@ -37,6 +37,7 @@
       phase_duration_max_s: 30.0
       solve_budget_s: 0.03         # wall-time budget of one warm solve, guess to plan; a cold one gets 0.8 cycle (README, Performance)
       plan_max_age_s: 0.5          # a previous plan is reused while younger than this
+      delay_tilt_rate_radps: 2.5   # realtime: node tilt bound shrinks by 2 x this x (link delay - 30 ms)
       tracking_feedback: true      # LQR on the deviation from the plan's x*(t)
       capture_speed_mps: 0.5       # final state captured within rho and below this speed
       capture_hold_s: 1.0          # in-process runs keep flying this long after capture

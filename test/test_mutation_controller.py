@@ -602,6 +602,30 @@ def test_a_plan_leaving_the_tilt_box_is_re_solved_with_a_tighter_node_bound() ->
     assert untilted.tilt_resolves == 0  # a backend without the bound is not re-solved
 
 
+def test_a_slow_link_tightens_the_node_tilt_bound_by_the_round_trip_at_the_attitude_rate() -> None:
+    limit = CFG.limits.tilt_max_rad
+    rate = CFG.mpc.delay_tilt_rate_radps
+    inside = [lambda t0, k: solution(SolveStatus.OPTIMAL, tilted_plan(0.5 * limit, k, t0))] * 3
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION, backend=TiltBackend(inside))
+    ctrl.set_link_delay(0.03)  # up to 30 ms: the bound as it is
+    assert ctrl.tilt_limit_rad() == limit
+    ctrl.set_link_delay(0.1)
+    assert ctrl.tilt_limit_rad() == pytest.approx(limit - 2 * rate * 0.07)  # 0.85 rad
+    ctrl.cycle(0.0, np.zeros(12))
+    ctrl.set_link_delay(5.0)  # never below half the limit
+    assert ctrl.tilt_limit_rad() == pytest.approx(0.5 * limit)
+    ctrl.set_link_delay(float("nan"))  # no estimate: none
+    assert ctrl.tilt_limit_rad() == limit
+    calls = ctrl.solver(3, "rest", warm=False).calls
+    assert [c["tilt"] for c in calls] == [pytest.approx(limit - 2 * rate * 0.07)]
+    # The plan is judged against the tightened box: 0.95 rad at the nodes is past 0.85, so re-solved.
+    past = [lambda t0, k: solution(SolveStatus.OPTIMAL, tilted_plan(0.95, k, t0))] * 3
+    ctrl = VhMpc(cfg(solve_budget_s=0.0), MISSION, backend=TiltBackend(past))
+    ctrl.set_link_delay(0.1)
+    ctrl.cycle(0.0, np.zeros(12))
+    assert ctrl.tilt_resolves >= 1
+
+
 def test_without_cold_first_only_a_solve_is_cold_until_there_is_a_seed_and_after_a_new_mission() -> None:
     ctrl = ctrl_with([solved(), solved(), failed(), solved()], profile=REFERENCE_PROFILE)
     assert ctrl.mission is not None and ctrl_with([], None).mission is None

@@ -530,8 +530,9 @@ def test_beyond_what_the_stamps_cover_the_planner_stops_commanding_and_says_why(
 def test_the_thesis_mission_completes_over_a_hundred_milliseconds_in_simulated_time():
     """At 100 ms one way the tilt re-solve's plans fail warm for a while; the brake keeps it upright.
 
-    Measured: 12.91 s, 29 fallbacks, tilt 1.229 rad (10.21 s before the tilt re-solve; with it and
-    the brake toward rest at once, the vehicle overturned at 2.7 s).
+    Measured: 12.98 s, tilt 1.151 rad with the node tilt bound tightened for the delay (0.85 rad;
+    12.91 s, 1.229 rad without; 10.21 s before the tilt re-solve; with it and the brake toward
+    rest at once, the vehicle overturned at 2.7 s).
     """
     from vhmpc_ros.core.params import load_config
     from vhmpc_ros.tools.link_sim import fly_over_link

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import math
 import time
 
 import numpy as np
@@ -50,6 +51,7 @@ TILT_EXCESS_TOL_RAD = 0.05
 TILT_RESOLVES = 2
 TILT_JUDGED_CYCLES = 3  # the part of a plan judged: this many cycle periods from its start
 TILT_NODE_BOUND_MIN = 0.5  # the node bound is never tightened below this fraction of the limit
+DELAY_TILT_FREE_S = 0.03  # a one-way link delay up to this leaves the node tilt bound as it is
 # With a budget, a second solve in a cycle (the cold NLP's retry after a passage, a tilt
 # re-solve) runs only in what is left of the cycle's (``VhMpc._deadline``), and not when
 # less than this is left: about two iterations of a warm solve (docs/performance.md).
@@ -250,6 +252,7 @@ class VhMpc:
         self.fallbacks = 0
         self.solver_failures = 0
         self.tilt_resolves = 0  # re-solves with a tighter node tilt bound (TILT_EXCESS_TOL_RAD)
+        self.link_delay_s = 0.0  # the link's one-way delay the node tilt bound allows for (set_link_delay)
         self.capture_time_s: float | None = None
         if mission is not None:
             self.set_mission(mission)
@@ -488,6 +491,20 @@ class VhMpc:
         return ocp.carry_multipliers(seed.ocp, *seed.multipliers, first_phase=j)
 
     # ---- one MPC cycle
+    def set_link_delay(self, one_way_s: float) -> None:
+        """Fly the next cycles for feedback this late [s] (the link's one-way delay; 0: none)."""
+        self.link_delay_s = max(float(one_way_s), 0.0) if math.isfinite(one_way_s) else 0.0
+
+    def tilt_limit_rad(self) -> float:
+        """Return the node tilt bound for the link delay: shrunk by 2 rate (delay - DELAY_TILT_FREE_S).
+
+        A correction through the link acts a round trip late; an attitude turning at
+        ``mpc.delay_tilt_rate_radps`` meanwhile tilts by that much more than planned.
+        """
+        tilt_max = self.cfg.limits.tilt_max_rad
+        late_s = max(self.link_delay_s - DELAY_TILT_FREE_S, 0.0)
+        return max(tilt_max - 2.0 * self.mpc.delay_tilt_rate_radps * late_s, TILT_NODE_BOUND_MIN * tilt_max)
+
     def cycle(self, t_s: float, x: np.ndarray) -> CycleReport:
         """Re-plan from the measured state x at time t; never raises on solver trouble."""
         if self.phase is not Phase.FLYING:
@@ -509,7 +526,11 @@ class VhMpc:
         start = time.perf_counter()
         guess = self._guess(t_s, ocp, x) if warm and self.backend.uses_warm_start else None
         mult = self._warm_multipliers(ocp) if guess is not None else None
-        sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s)
+        tightened = self.backend.takes_tilt_bound and self.tilt_limit_rad() < self.cfg.limits.tilt_max_rad
+        tilt = self.tilt_limit_rad() if tightened else None  # None: the limit's
+        sol = ocp.solve(
+            x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s, tilt_max_rad=tilt
+        )
         cold = self._solvers.get((k, terminal, False))
         slid = self._seed is not None and self._seed.first_target != self.active
         deadline = self._deadline(start, warm)
@@ -520,7 +541,9 @@ class VhMpc:
             # (built already; never built in flight), within the cycle's budget (with its own
             # 0.8-cycle limit it took cycles past 100 ms). If that fails too, the warm failure stands.
             limit = {} if deadline is None else {"deadline_s": deadline}
-            retry = cold.solve(x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s, **limit)
+            retry = cold.solve(
+                x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s, tilt_max_rad=tilt, **limit
+            )
             sol = retry if self._usable(retry) else sol
         sol = self._within_tilt(t_s, x, ocp, interior, final, sol, deadline)
         elapsed = time.perf_counter() - start
@@ -595,13 +618,13 @@ class VhMpc:
         """
         if not self.backend.takes_tilt_bound or not self._usable(sol) or sol.status is SolveStatus.TIME_LIMIT:
             return sol
-        limits, horizon_s = self.cfg.limits, TILT_JUDGED_CYCLES * self.mpc.cycle_period_s
+        limit_rad, horizon_s = self.tilt_limit_rad(), TILT_JUDGED_CYCLES * self.mpc.cycle_period_s
         judge = functools.partial(
-            plan_tilt_excess_rad, x0=x, tilt_max_rad=limits.tilt_max_rad, horizon_s=horizon_s,
+            plan_tilt_excess_rad, x0=x, tilt_max_rad=limit_rad, horizon_s=horizon_s,
             recover_s=self.mpc.cycle_period_s,
         )  # fmt: skip
         excess = judge(sol.trajectory)
-        bound = limits.tilt_max_rad
+        bound = limit_rad
         # From the plan just found, with the cold NLP's iteration limit when this window's is built
         # (a mission's first; none is built here, in flight): moving the node bound moves the
         # solution further than a warm start's 30 iterations reach (measured).
@@ -612,7 +635,7 @@ class VhMpc:
                 break
             if not _time_left(deadline_s):
                 break
-            bound = max(bound - excess, TILT_NODE_BOUND_MIN * limits.tilt_max_rad)
+            bound = max(bound - excess, TILT_NODE_BOUND_MIN * self.cfg.limits.tilt_max_rad)
             self.tilt_resolves += 1
             if cold is not None:
                 retry = cold.solve(

@@ -264,6 +264,16 @@ class MpcParams:
     plan_max_age_s: float = param(
         0.5, "a previous plan is reused after a failed solve while younger than this", "s", 0.0, 10.0
     )
+    # Over two namespaces at 100 ms one way the vehicle passed 90 deg of tilt (1.74-2.08 rad) with
+    # the full bound: a correction acts a round trip late, while the attitude runs on.
+    delay_tilt_rate_radps: float = param(
+        2.5,
+        "realtime: the node tilt bound shrinks by 2 x this x (the link's one-way delay - 30 ms), the tilt "
+        "an attitude turning at this rate adds over the round trip (never below half the limit); 0 = off",
+        "rad/s",
+        0.0,
+        100.0,
+    )
     tracking_feedback: bool = param(True, "add LQR feedback toward the plan's x*(t) between solves")
     capture_speed_mps: float = param(
         0.5, "final state captured within rho and below this speed", "m/s", 0.0, 100.0

@@ -827,6 +827,10 @@ class PlannerRuntime:
             on = not self._settings.lockstep and self._settings.latency_compensation
             return self._link.lead_s() if on else 0.0
 
+    def _feedback_delay_s(self) -> float:
+        """Return the one-way delay a plan must allow for: the link's in realtime, none in lockstep."""
+        return 0.0 if self.lockstep else self.link_delay_s()
+
     def link_delay_s(self) -> float:
         """Return the median age of odometry on arrival [s] (realtime; 0 before any)."""
         with self._lock:
@@ -1097,6 +1101,7 @@ class PlannerRuntime:
                 # plan late, and refused again, for ever (over a 20 ms / 5 % link).
                 cold = ctrl.solves_cold
                 t0, x0, latency = self._plan_start(now_s, first=cold)
+                ctrl.set_link_delay(self._feedback_delay_s())
                 report = ctrl.cycle(t0, x0)
                 self._record(report, first=cold)
                 self._refuse_late_plan(ctrl, report, t0)
@@ -1225,6 +1230,7 @@ class PlannerRuntime:
         if not self.lockstep and self._clock is not None:
             now_s = max(now_s, self._clock())
         t0, x0, latency = self._plan_start(now_s, first=True)
+        new.set_link_delay(self._feedback_delay_s())
         report = new.cycle(t0, x0)
         self._record(report, first=True)
         limit = self._settings.max_mission_time_s

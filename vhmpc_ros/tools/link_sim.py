@@ -114,6 +114,7 @@ def fly_over_link(
                     x0 = predict_state(law, cfg.vehicle, latest[1], latest[0], t + lead)
                 else:
                     x0 = latest[1]
+                ctrl.set_link_delay(estimate.one_way_s() if compensate else 0.0)  # as the runtime does
                 ctrl.cycle(t + lead, x0)
                 next_cycle_s = t + cfg.mpc.cycle_period_s
             if compensate:
