@@ -142,7 +142,10 @@ def test_the_knotted_thesis_plan_meets_the_hamiltonian_goal(knots_dir: Path) -> 
     assert len(plan["hamiltonian_interior_max_abs"]) == len(plan["phase_durations_s"]) == 5
     assert max(plan["hamiltonian_interior_max_abs"]) <= 0.05  # the goal, in every phase
     assert max(plan["hamiltonian_rel_spread"]) <= 0.2
-    assert max(abs(v) for v in plan["hamiltonian_weighted_mean_intervals"]) < 1e-6  # the primary check
+    # The primary check: sum w H = 0 where a duration is free; on its lower bound, >= 0.
+    means, at_bound = plan["hamiltonian_weighted_mean_intervals"], plan["interval_duration_at_bound"]
+    assert max(abs(v) for v, b in zip(means, at_bound) if b == 0) < 1e-7
+    assert all(v * -b >= 0 for v, b in zip(means, at_bound))
     # docs/theory.md: with the KKT's tilt-bound multipliers kept the goal is missed in phase 3.
     kept = plan["hamiltonian_estimator_comparison"]["fitted_kkt_bounds"]["interior_max_abs"]
     assert kept[2] > 0.05

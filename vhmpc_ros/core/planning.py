@@ -67,6 +67,10 @@ HAMILTONIAN_SPREAD_NODES_KNOTTED = (
 )
 DEFAULT_INTERVAL_NODES = 10  # N of each interval of the mesh refined at the thrust switches
 SWITCH_KNOT_MIN_TAU = 1e-3  # no switch knot closer than this to an interval's end (tau in [-1, 1])
+# The refined solve runs to IPOPT's tolerance: the MPC's rule of ending at a few acceptable
+# iterates in a row is for its cycle budget (0 disables it; the offline plan has no budget).
+REFINED_ACCEPTABLE_ITER = 0
+DURATION_BOUND_RTOL = 1e-3  # an interval this close to a duration bound (relative) is on it (IPOPT: 2e-4)
 SWITCH_SEARCH_POINTS = 201  # samples of the thrust polynomial between two arcs, to find its crossing
 
 
@@ -115,6 +119,10 @@ class PlanResult:
     switching_check: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     # The tilt-bound multiplier on the constrained arcs: re-estimated by the costate fit.
     tilt_bound_multiplier: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # Per interval: -1 at its duration's lower bound, +1 at its upper bound, 0 inside. There
+    # the duration's stationarity has the bound's multiplier: sum w H >= 0 at the lower bound
+    # (a shorter interval would be cheaper), <= 0 at the upper one, instead of = 0.
+    duration_at_bound: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, int))
 
     @property
     def phase_of_interval(self) -> np.ndarray:
@@ -185,6 +193,7 @@ class PlanResult:
             else HAMILTONIAN_SPREAD_NODES,
             "hamiltonian_weighted_mean": _floats(self.hamiltonian_weighted_mean),
             "hamiltonian_weighted_mean_intervals": _floats(self.hamiltonian_weighted_mean_intervals),
+            "interval_duration_at_bound": [int(v) for v in self.duration_at_bound],
             "phase_open_loop_errors_m": _floats(self.phase_open_loop_errors_m),
             "solve_time_s": finite_or_none(sol.solve_time_s),
             "iterations": int(sol.iterations),
@@ -304,7 +313,17 @@ def plan_mission(
             guess, new_phase_of = refined
             held = arc_thrust(guess, cfg.limits)
             new = _build_and_solve(
-                cfg, mission, x0, interval_nodes, gamma, reg, new_phase_of, guess, progress, held
+                cfg,
+                mission,
+                x0,
+                interval_nodes,
+                gamma,
+                reg,
+                new_phase_of,
+                guess,
+                progress,
+                held,
+                acceptable_iter=REFINED_ACCEPTABLE_ITER,
             )
             passes.append(
                 {
@@ -335,8 +354,12 @@ def _build_and_solve(
     guess: Trajectory | None,
     progress: PlanProgress | None,
     held_thrust_n: np.ndarray | None = None,
+    acceptable_iter: int | None = None,
 ) -> tuple[WaypointOcp, OcpSolution, float]:
-    """Build the NLP of one mesh (``phase_of``: the mission phase of each interval) and solve it."""
+    """Build the NLP of one mesh (``phase_of``: the mission phase of each interval) and solve it.
+
+    ``acceptable_iter``: IPOPT's acceptable-iterate rule (None: the MPC's setting).
+    """
     _stage(progress, "build")
     start = time.perf_counter()
     n_int = int(phase_of.size)
@@ -349,6 +372,7 @@ def _build_and_solve(
         terminal="rest",
         torque_regularization=reg,
         extra_options=MUMPS_OPTIONS + iteration_options,  # the MPC's MUMPS settings: 1.4-3x faster here
+        **({} if acceptable_iter is None else {"acceptable_iter": int(acceptable_iter)}),
     )
     if n_int == mission.waypoints_m.shape[0] + 1:
         ocp = WaypointOcp(cfg.vehicle, cfg.limits, settings)
@@ -723,8 +747,20 @@ def _verify(
         thrust_bounds_n=(cfg.limits.thrust_min_n, cfg.limits.thrust_max_n),
         interval_phase=phase_of if knotted else None,
         hamiltonian_weighted_mean_intervals=interval_means,
+        duration_at_bound=duration_at_bound(ocp, traj),
         switching_check=switching,
         tilt_bound_multiplier=tilt_fit,
+    )
+
+
+def duration_at_bound(ocp: WaypointOcp, traj: Trajectory | None) -> np.ndarray:
+    """Return, per interval, -1 / +1 where its duration is on its lower / upper bound, else 0."""
+    if traj is None:
+        return np.zeros(0, int)
+    lo, hi = ocp.settings.duration_min_s, ocp.settings.duration_max_s
+    t = np.asarray(traj.durations_s, float)
+    return np.where(
+        t <= lo * (1 + DURATION_BOUND_RTOL), -1, np.where(t >= hi * (1 - DURATION_BOUND_RTOL), 1, 0)
     )
 
 

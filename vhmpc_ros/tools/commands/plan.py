@@ -203,12 +203,29 @@ def report_markdown(summary: dict[str, Any], command: str) -> str:
     if knotted:
         means = summary["hamiltonian_weighted_mean_intervals"]
         lines += [*_mesh_lines(summary), ""]
-    worst = max(abs(v) for v in means)
     per = "interval" if knotted else "phase"
+    at_bound = summary.get("interval_duration_at_bound") if knotted else None
+    at_bound = at_bound if at_bound and len(at_bound) == len(means) else [0] * len(means)
+    free = [abs(v) for v, b in zip(means, at_bound) if b == 0]
+    worst = max(free, default=0.0)
     lines += [
         f"Primary check, sum w H / sum w per {per} (raw multipliers): |value| < {WEIGHTED_MEAN_CHECK:g} in "
-        f"every {per}: {worst < WEIGHTED_MEAN_CHECK}.",
+        f"every {per}{' off its duration bounds' if any(at_bound) else ''}: {worst < WEIGHTED_MEAN_CHECK} "
+        f"(largest {worst:.2g}).",
         "",
+    ]
+    bounded = [(k, v, b) for k, (v, b) in enumerate(zip(means, at_bound)) if b != 0]
+    if bounded:
+        rows = "; ".join(
+            f"{per} {k + 1} at its {'lower' if b < 0 else 'upper'} bound, {v:+.3g}" for k, v, b in bounded
+        )
+        signs = all(v * -b >= 0 for _, v, b in bounded)
+        lines += [
+            "On a duration bound the stationarity has the bound's multiplier: sum w H >= 0 at the lower "
+            f"bound (shorter would be cheaper), <= 0 at the upper: {rows}; of that sign: {signs}.",
+            "",
+        ]
+    lines += [
         f"Spread = (max - min) / max(|mean|, 1); {summary['hamiltonian_spread_nodes']}.",
         "",
         "| estimator | spread, interior nodes | spread, all nodes | max abs H, interior |",
