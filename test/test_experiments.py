@@ -52,6 +52,8 @@ def test_bounds_mark_certified_values_and_the_certified_box_holds_the_flight(bou
     assert status["sup_u"] == "certified" and status["L_f_certified"] == "certified"
     assert status["M_certified"] == status["L_H_certified"] == status["w_max_certified"] == "certified"
     assert status["L_f"] == status["M"] == status["L_H"] == status["L_t"] == status["L_J"] == "estimate"
+    for name in ("L_t", "L_J"):  # bounds.json says why they stay estimates
+        assert "certified" in doc[name]["details"]["not_certified"], name
     assert status["t_max_certified_s"] == "certified"
     assert doc["t_max_s"]["value"] <= doc["t_max_certified_s"]["value"]  # J(feasible) >= J* >= t_f*
     assert doc["L_f_certified"]["value"] >= doc["L_f"]["value"]

@@ -76,6 +76,22 @@ PLAN_DENSE_SAMPLES = 60  # per phase, where the sampled plans are checked betwee
 Dynamics = Any  # ca.Function f(x, u) -> xdot, or a numpy callable on column batches
 
 
+# Why L_t and L_J stay estimates (bounds.json details.not_certified; docs/theory.md, "Not certified").
+NOT_CERTIFIED_L_T = (
+    "a certified L_t needs, from every state near the visited set, a certified trajectory whose time is "
+    "within O(||x' - x||) of the optimal one (a certified steering onto the optimal solution); the optimum "
+    "is known only numerically at the nodes, its thrust is at a bound on most arcs (no certified margin "
+    "for a correction), and near a rest target t_f* grows like the square root of the distance (no "
+    "finite constant there). A feasible trajectory (t_max_certified_s) bounds t_f* at one state, not its "
+    "differences: its gap to the optimum does not shrink with the perturbation"
+)
+NOT_CERTIFIED_L_J = (
+    "grad J*(x) is the initial costate of the optimal solution from x: a certified L_J is a certified "
+    "bound of that costate over every state of the visited set, which needs the same certified steering "
+    "as L_t; not attempted"
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class Estimate:
     """One estimated constant: its value, how it was obtained, and supporting numbers."""
@@ -1198,6 +1214,7 @@ def _final_time_estimates(
             "failed_solves": failed,
             "median_gradient_norm": float(np.nanmedian(grads)) if grads else None,
             "one_sided_coordinates": one_sided,
+            "not_certified": NOT_CERTIFIED_L_T,
         },
     )
     t_max = Estimate(
@@ -1215,7 +1232,10 @@ def _final_time_estimates(
         float(np.nanmax(cost_grads)) if cost_grads else math.nan,
         "max over the same cycle states of the 2-norm of the finite-difference gradient of the optimal "
         "cost J*(x) (the NLP objective: time, gamma ||u|| and the torque term), from the re-solves of L_t",
-        {"median_gradient_norm": float(np.nanmedian(cost_grads)) if cost_grads else None},
+        {
+            "median_gradient_norm": float(np.nanmedian(cost_grads)) if cost_grads else None,
+            "not_certified": NOT_CERTIFIED_L_J,
+        },
     )
     return l_t, t_max, l_h_replan, l_j
 
