@@ -526,11 +526,10 @@ class VhMpc:
         start = time.perf_counter()
         guess = self._guess(t_s, ocp, x) if warm and self.backend.uses_warm_start else None
         mult = self._warm_multipliers(ocp) if guess is not None else None
+        # Only a tightened bound is passed: problems of a backend without the bound take no such argument.
         tightened = self.backend.takes_tilt_bound and self.tilt_limit_rad() < self.cfg.limits.tilt_max_rad
-        tilt = self.tilt_limit_rad() if tightened else None  # None: the limit's
-        sol = ocp.solve(
-            x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s, tilt_max_rad=tilt
-        )
+        tilt = {"tilt_max_rad": self.tilt_limit_rad()} if tightened else {}
+        sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s, **tilt)
         cold = self._solvers.get((k, terminal, False))
         slid = self._seed is not None and self._seed.first_target != self.active
         deadline = self._deadline(start, warm)
@@ -541,9 +540,7 @@ class VhMpc:
             # (built already; never built in flight), within the cycle's budget (with its own
             # 0.8-cycle limit it took cycles past 100 ms). If that fails too, the warm failure stands.
             limit = {} if deadline is None else {"deadline_s": deadline}
-            retry = cold.solve(
-                x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s, tilt_max_rad=tilt, **limit
-            )
+            retry = cold.solve(x, interior, final, self.mpc.gamma, guess=guess, t0_s=t_s, **tilt, **limit)
             sol = retry if self._usable(retry) else sol
         sol = self._within_tilt(t_s, x, ocp, interior, final, sol, deadline)
         elapsed = time.perf_counter() - start
