@@ -245,3 +245,20 @@ def test_a_density_is_re_estimated_only_with_the_bounds_sign() -> None:
     flipped = [cst.PhaseKkt(**{**p.__dict__, "bound_side": -p.bound_side}) for p in phases]
     fit = cst.fit_costates(flipped, knot_continuous=[(0, 1), (0, 1)])
     assert np.max(fit.bound_density[1][:, 1]) <= 1e-12
+
+
+def test_a_bounded_fit_that_fails_keeps_the_kkt_densities_and_says_so(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    phases = _velocity_bounded_phases(6)
+    knots = [(0, 1), (0, 1)]
+
+    class Failed:
+        success, message, x = False, "the iteration limit was reached", None
+
+    monkeypatch.setattr(cst, "lsq_linear", lambda *args, **kwargs: Failed())
+    fit = cst.fit_costates(phases, knot_continuous=knots)
+    assert fit.reestimated == 0 and "iteration limit" in fit.note
+    kept = cst.fitted_costates(phases, knot_continuous=knots, reestimate_bounds=False)
+    for lam, ref in zip(fit.costates, kept):
+        np.testing.assert_array_equal(lam, ref)

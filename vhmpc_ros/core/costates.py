@@ -20,16 +20,19 @@ continuity of the costates of the states not pinned at the knots between phases.
 On a constrained arc (a state riding its bound at consecutive nodes, ``PhaseKkt.
 bound_side``) the KKT's bound multipliers are as poorly determined as the costates: the
 bound is imposed at the nodes only, and their discrete density 2 mu_i / (T w_i)
-alternates from node to node (on the thesis mission's tilt-bound arcs, between 0 and 3
-at alternate nodes), dragging the costates and H along. There the fit re-estimates the
+alternates from node to node (on the thesis mission's tilt-bound arcs, between about 0.1
+and 1.4 at alternate nodes), dragging the costates and H along. There the fit re-estimates the
 density d_i of the bound's multiplier measure together with the costates: the interior
 equations then read (2/T)(D lambda)_i + f_x' lambda_i + L_x + d_i = 0 with d_i free but
 of the sign the bound asks for (>= 0 at an upper bound, <= 0 at a lower one, the
 continuous problem's multiplier measure), and the end-node equations of the arc get
-their d_i too. Nothing asks d to be smooth; that it comes out so is a check.
+their d_i too (a bounded least-squares problem). Nothing asks d to be smooth: on the
+mission's long arcs it comes out 3-10 times less alternating than the KKT's
+(``planning.tilt_bound_multiplier``), on an analytic constrained arc it is the exact
+density (test/test_costates.py).
 ``raw_costates`` is -nu/w as it comes. ``hamiltonian`` evaluates H = L + lambda' f.
-Everything here is numpy on per-phase tables, so it is tested on problems whose
-costates are known in closed form.
+Everything here is numpy (and scipy's lsq_linear) on per-phase tables, so it is tested
+on problems whose costates are known in closed form.
 """
 
 from __future__ import annotations
@@ -134,6 +137,7 @@ class CostateFit:
     # ``bound_side`` is set (end nodes included there), 0 elsewhere at the end nodes.
     bound_density: list[np.ndarray]
     reestimated: int  # how many (node, state) densities were re-estimated
+    note: str = ""  # why nothing was re-estimated although bounds were marked (empty: it was, or none were)
 
 
 def fitted_costates(phases: Sequence[PhaseKkt], **options: Any) -> list[np.ndarray]:
@@ -230,9 +234,17 @@ def fit_costates(
     elif np.all(np.isinf(lower)) and np.all(np.isinf(upper)):
         coef, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
     else:
-        coef = lsq_linear(
+        bounded = lsq_linear(
             np.vstack(rows), np.concatenate(rhs), bounds=(lower, upper), method="bvls", tol=BOUNDED_FIT_TOL
-        ).x
+        )
+        if not bounded.success:  # keep the KKT's densities rather than an unconverged fit
+            kept = fit_costates(
+                phases, continuous, free_duration, end_weight, stationarity_weight, knot_continuous, False
+            )
+            return dataclasses.replace(
+                kept, note=f"bounded fit failed ({bounded.message}): KKT densities kept"
+            )
+        coef = bounded.x
     costates, densities = [], []
     for k, (raw, z, p) in enumerate(zip(raws, bases, phases)):
         part = coef[offsets[k] : offsets[k + 1]]

@@ -783,6 +783,7 @@ def tilt_bound_multiplier(phases: list[cst.PhaseKkt], fit: cst.CostateFit) -> di
         kkt_alternation.append(density_alternation(kkt, side))
     return {
         "entries": int(fit.reestimated),
+        "note": fit.note,
         "largest": largest,
         "alternation": alternation,
         "kkt_alternation": kkt_alternation,
