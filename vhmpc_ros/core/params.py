@@ -504,8 +504,8 @@ class PlantSettings:
         60.0,
         read_only=False,
     )
-    # Above every tilt a healthy flight of the thesis mission reaches (1.41-1.55 rad measured,
-    # between collocation nodes) and short of what a planner fed late over a slow link did to
+    # Above every tilt a healthy flight of the thesis mission reaches (1.41-1.66 rad measured in
+    # real time, between collocation nodes) and short of what a planner fed late over a slow link did to
     # the vehicle (1.70-3.10 rad): the autopilot's attitude failure detection.
     failsafe_tilt_rad: float = param(
         1.7,
