@@ -102,14 +102,37 @@ UPRIGHT_TILT_RAD = 0.5  # an attitude-guard engagement ends only this upright ..
 UPRIGHT_RATE_RADPS = 0.5  # ... and this still
 
 
-def attitude_guard_tripped(x: np.ndarray, tilt_max_rad: float) -> bool:
-    """Return True when state x (12,) tilts past ``tilt_max_rad``: the autopilot must take over."""
-    return bool(tilt_rad(x) > tilt_max_rad)
+class GuardStep(enum.Enum):
+    """What :meth:`AttitudeGuard.update` found at one step."""
+
+    CLEAR = "clear"  # not holding
+    PAST = "past"  # tilted past the limit now: the failsafe takes over
+    HOLDING = "holding"  # took over, not yet upright and still
+    RELEASED = "released"  # upright and still again: the steady stream that hands back starts now
 
 
-def upright(x: np.ndarray) -> bool:
-    """Return True when state x (12,) is upright and still enough to hand back after a guard engagement."""
-    return bool(tilt_rad(x) <= UPRIGHT_TILT_RAD and np.linalg.norm(x[9:12]) <= UPRIGHT_RATE_RADPS)
+class AttitudeGuard:
+    """The autopilot's attitude failure detection, as the plant node and its models run it.
+
+    Past the tilt limit the failsafe takes over whatever the setpoints, and holds until the
+    vehicle is upright (tilt <= UPRIGHT_TILT_RAD) and still (rates <= UPRIGHT_RATE_RADPS).
+    """
+
+    def __init__(self) -> None:
+        self.holding = False
+        self.trips = 0  # engagements from a clear state
+
+    def update(self, x: np.ndarray, tilt_max_rad: float) -> GuardStep:
+        """Advance on the true state x (12,) with the tilt limit [rad]; return what this step is."""
+        if tilt_rad(x) > tilt_max_rad:
+            if not self.holding:
+                self.holding = True
+                self.trips += 1
+            return GuardStep.PAST
+        if self.holding and tilt_rad(x) <= UPRIGHT_TILT_RAD and np.linalg.norm(x[9:12]) <= UPRIGHT_RATE_RADPS:
+            self.holding = False
+            return GuardStep.RELEASED
+        return GuardStep.HOLDING if self.holding else GuardStep.CLEAR
 
 
 def _shaped_demand(error: float, gain: float, accel: float, cap: float) -> float:

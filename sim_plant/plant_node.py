@@ -70,7 +70,7 @@ from msg_adapters import (
     seconds_from_time,
     time_from_seconds,
 )
-from sim_plant.failsafe import Failsafe, attitude_guard_tripped, tilt_rad, upright
+from sim_plant.failsafe import AttitudeGuard, Failsafe, GuardStep, tilt_rad
 from sim_plant.faults import OdometryFaults, SetpointFaults, windows_from_flat
 from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
 from vhmpc_ros.core.delay import SetpointSchedule
@@ -137,8 +137,7 @@ class PlantNode(Node):
         self.failsafe_releases = 0
         self.setpoint_losses = 0  # engagements after setpoints had arrived (not the wait for the first)
         self.failsafe_reason = ""
-        self.attitude_guard_trips = 0
-        self._guard_holding = False  # engaged by the attitude guard: hand back only once upright
+        self.guard = AttitudeGuard()  # engaged by it, the failsafe hands back only once upright
         self.dropped_setpoints = 0
         self._target: np.ndarray | None = None
         self._setpoint_wall_s: float | None = None  # receipt of the last valid setpoint
@@ -329,20 +328,15 @@ class PlantNode(Node):
         """Take over when the vehicle tilts past failsafe_tilt_rad; end that hold once upright again."""
         x = self.plant.state
         guard_rad = self._param("failsafe_tilt_rad")
-        if attitude_guard_tripped(x, guard_rad):
-            if not self._guard_holding:
-                self._guard_holding = True
-                self.attitude_guard_trips += 1
+        step = self.guard.update(x, guard_rad)
+        if step in (GuardStep.PAST, GuardStep.RELEASED):
             self._answered_steps = 0  # the steady stream that releases starts after the trip
             self._stream_start_wall_s = None
+        if step is GuardStep.PAST:
             self._set_failsafe(
                 True, f"tilt {np.degrees(tilt_rad(x)):.0f} deg past the attitude guard "
                 f"({np.degrees(guard_rad):.0f} deg)"
             )  # fmt: skip
-        elif self._guard_holding and upright(x):
-            self._guard_holding = False
-            self._answered_steps = 0
-            self._stream_start_wall_s = None
 
     def _update_failsafe(self) -> None:
         """Engage when the setpoint is older than the hold time or the vehicle tilts past the guard.
@@ -350,7 +344,7 @@ class PlantNode(Node):
         Release after a steady stream (and, after a guard engagement, once upright again).
         """
         self._update_attitude_guard()
-        if self._guard_holding:
+        if self.guard.holding:
             return
         hold = self._param("setpoint_hold_s")
         if self.mode is ClockMode.LOCKSTEP:
@@ -491,7 +485,7 @@ class PlantNode(Node):
             "failsafe_active": self.failsafe_active,
             "failsafe_engagements": self.failsafe_engagements,
             "failsafe_releases": self.failsafe_releases,
-            "attitude_guard_trips": self.attitude_guard_trips,
+            "attitude_guard_trips": self.guard.trips,
             "failsafe_phase": self.failsafe.phase.value if self.failsafe_active else "",
             "failsafe_action": self.failsafe.action.value,
             "dropped_setpoints": self.dropped_setpoints,

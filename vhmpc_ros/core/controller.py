@@ -527,8 +527,9 @@ class VhMpc:
         guess = self._guess(t_s, ocp, x) if warm and self.backend.uses_warm_start else None
         mult = self._warm_multipliers(ocp) if guess is not None else None
         # Only a tightened bound is passed: problems of a backend without the bound take no such argument.
-        tightened = self.backend.takes_tilt_bound and self.tilt_limit_rad() < self.cfg.limits.tilt_max_rad
-        tilt = {"tilt_max_rad": self.tilt_limit_rad()} if tightened else {}
+        limit_rad = self.tilt_limit_rad()
+        tightened = self.backend.takes_tilt_bound and limit_rad < self.cfg.limits.tilt_max_rad
+        tilt = {"tilt_max_rad": limit_rad} if tightened else {}
         sol = ocp.solve(x, interior, final, self.mpc.gamma, guess=guess, multipliers=mult, t0_s=t_s, **tilt)
         cold = self._solvers.get((k, terminal, False))
         slid = self._seed is not None and self._seed.first_target != self.active

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from sim_plant.failsafe import Failsafe, attitude_guard_tripped, tilt_rad, upright
+from sim_plant.failsafe import AttitudeGuard, Failsafe, GuardStep, tilt_rad
 from sim_plant.plant import plant_from_config
 from vhmpc_ros.core.controller import VhMpc
 from vhmpc_ros.core.delay import SetpointSchedule
@@ -96,7 +96,7 @@ def fly_starved(
     judge = VhMpc(cfg, mission)  # observes the true path only
     failsafe = Failsafe(plant.vehicle, cfg.limits, cfg.plant.failsafe_action)
     hold_s, release_s = cfg.plant.setpoint_hold_s, cfg.plant.failsafe_release_s
-    guard_rad, guard_holding = cfg.plant.failsafe_tilt_rad, False
+    guard = AttitudeGuard()
     schedule = SetpointSchedule()
     rt.on_odometry(0.0, plant.state)
     rt.submit_mission(mission)
@@ -126,14 +126,13 @@ def fly_starved(
             turn += 1
         due = schedule.due(now + STEP_S - STAMP_EPS_S)
         fresh = now - newest_s <= hold_s + STAMP_EPS_S
-        if attitude_guard_tripped(plant.state, guard_rad):  # as the node: take over, hand back upright
-            guard_holding, steady_from_s = True, None
-            if not engaged:
-                engaged, engagements = True, engagements + 1
-                failsafe.reset(now)
-        elif guard_holding and upright(plant.state):
-            guard_holding, steady_from_s = False, None
-        if guard_holding:
+        step = guard.update(plant.state, cfg.plant.failsafe_tilt_rad)  # as the node: hand back upright
+        if step in (GuardStep.PAST, GuardStep.RELEASED):
+            steady_from_s = None
+        if step is GuardStep.PAST and not engaged:
+            engaged, engagements = True, engagements + 1
+            failsafe.reset(now)
+        if guard.holding:
             pass  # the failsafe flies until the vehicle is upright and still again
         elif not fresh:
             steady_from_s = None
