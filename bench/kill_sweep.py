@@ -10,7 +10,9 @@ kill is judged against:
 - altitude loss below the kill altitude <= 1 m + v_z^2 / (2 a) + 0.5 s |v_z|
   when descending, <= 1 m otherwise;
 - horizontal distance from the kill point <= 2 m + v_h^2 / (2 g) + 0.5 s v_h;
-- at rest (speed < 0.3 m/s, body rates < 0.2 rad/s) within 5 s, and staying so.
+- at rest (speed < 0.3 m/s, body rates < 0.2 rad/s) within 5 s, and staying so. At W > 0 rest
+  is judged over the ground: the 1 s mean ground velocity (from the recorded positions) below
+  0.3 m/s, staying so (see :func:`judge`); the strict figures are reported beside it.
 
 Modes:
 
@@ -54,6 +56,8 @@ REST_WITHIN_S = 5.0
 LATE_TILT_AFTER_S = 1.5
 LATE_TILT_MAX_DEG = 30.0
 OBSERVE_S = 6.0  # flown after the kill
+REST_STRICT = "instantaneous speed and body rate"  # W = 0
+REST_GROUND = "1 s mean ground velocity (displacement of the positions over the trailing 1 s)"  # W > 0
 
 
 def limits_for(
@@ -84,6 +88,34 @@ def _moving_mean(t: np.ndarray, v: np.ndarray, window_s: float) -> np.ndarray:
     return (c[idx + 1] - c[start]) / (idx + 1 - start)
 
 
+def ground_velocity_1s_mps(t: np.ndarray, positions_m: np.ndarray, window_s: float = 1.0) -> np.ndarray:
+    """Return the magnitude of the mean ground velocity over the trailing window at every sample [m/s].
+
+    Parameters
+    ----------
+    t : (n,) array
+        Sample times [s], increasing.
+    positions_m : (n, 3) array
+        Positions at those times [m].
+    window_s : float
+        Trailing window [s]; shorter at the start of the record.
+
+    Returns
+    -------
+    (n,) array
+        |p(t) - p(t - window)| / window: the displacement over the ground, whatever moved the
+        vehicle (its velocity state or a disturbance on the position rows). ``inf`` where the
+        window holds a single sample (nothing to judge from).
+    """
+    t = np.asarray(t, float)
+    p = np.asarray(positions_m, float)
+    start = np.searchsorted(t, t - window_s + 1e-12)
+    span = t - t[start]
+    disp = np.linalg.norm(p - p[start], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(span > 0, disp / np.where(span > 0, span, 1.0), np.inf)
+
+
 def judge(
     times_s: np.ndarray, states: np.ndarray, t_kill_s: float, thrust_max_n: float, mass_kg: float,
     gravity_mps2: float, disturbed: bool = False,
@@ -97,11 +129,14 @@ def judge(
     states : (n, 12) array
         States at those times.
     disturbed : bool
-        W > 0: judge rest on the 1 s mean speed alone ("settled": the position is held). The
-        random profile changes w every 0.5 s, by about W; the vehicle must re-tilt by about
-        |dw| / g (~0.15 rad at W = 2) to answer each change, so over any 1 s the body rates
-        integrate to ~0.3 rad whatever the controller: no controller keeps them under 0.2 rad/s,
-        not even on average. Both strict and mean figures are reported.
+        W > 0: judge rest on the ground: the magnitude of the 1 s mean ground velocity (the
+        displacement of the recorded positions over the trailing 1 s) below the rest speed,
+        staying so (``REST_GROUND``). With w on the position rows, p' = v + w_p: the
+        velocity state is not the ground velocity, and holding a point takes v = -w_p. The
+        random profile also changes w every 0.5 s by about W, so the vehicle must re-tilt by
+        about |dw| / g (~0.15 rad at W = 2) to answer each change: no controller keeps the
+        body rates under 0.2 rad/s. The strict figures (instantaneous |v| and body rates) and
+        the 1 s mean |v| are reported beside it. W = 0 is judged strictly.
     """
     times_s = np.asarray(times_s, float)
     states = np.asarray(states, float)
@@ -117,7 +152,10 @@ def judge(
     strict_rest_s = _rest_time_s(t, speed, rate)
     mean_speed = _moving_mean(t, speed, 1.0)
     settled_s = _rest_time_s(t, mean_speed, np.zeros_like(rate))
-    rest_s = settled_s if disturbed else strict_rest_s
+    ground = ground_velocity_1s_mps(t, x[:, 0:3])
+    ground_rest_s = _rest_time_s(t, ground, np.zeros_like(rate))
+    rest_s = ground_rest_s if disturbed else strict_rest_s
+    last_2s = t >= t[-1] - 2.0
     out = {
         "t_kill_s": float(t_kill_s),
         "vz_at_kill_mps": float(x_kill[5]),
@@ -130,9 +168,13 @@ def judge(
         "time_to_rest_s": rest_s,
         "time_to_strict_rest_s": strict_rest_s,
         "time_to_settled_s": settled_s,
-        "rest_judged_on": "1 s mean speed" if disturbed else "instantaneous speed and body rate",
-        "mean_rate_last_2s_radps": float(np.mean(rate[t >= t[-1] - 2.0])),
-        "max_mean_speed_last_2s_mps": float(np.max(mean_speed[t >= t[-1] - 2.0])),
+        "time_to_ground_rest_s": ground_rest_s,
+        "rest_judged_on": REST_GROUND if disturbed else REST_STRICT,
+        "mean_rate_last_2s_radps": float(np.mean(rate[last_2s])),
+        "max_mean_speed_last_2s_mps": float(np.max(mean_speed[last_2s])),
+        "max_ground_velocity_1s_last_2s_mps": float(np.max(ground[last_2s])),
+        "max_speed_last_2s_mps": float(np.max(speed[last_2s])),
+        "max_rate_last_2s_radps": float(np.max(rate[last_2s])),
         "observed_s": float(t[-1]),
         **lim,
     }
@@ -406,6 +448,12 @@ def worst(results: list[dict[str, Any]]) -> dict[str, Any]:
             margin(r, "horizontal_distance_m", "horizontal_max_m") for r in results
         ),
         "time_to_rest_s": None if any(v is None for v in rest) else max(rest),
+        "rest_judged_on": sorted({r["rest_judged_on"] for r in results}),
+        "max_ground_velocity_1s_last_2s_mps": max(r["max_ground_velocity_1s_last_2s_mps"] for r in results),
+        "strict_rest_within_5s": sum(
+            r["time_to_strict_rest_s"] is not None and r["time_to_strict_rest_s"] <= REST_WITHIN_S
+            for r in results
+        ),
     }
 
 

@@ -264,3 +264,47 @@ def test_killed_mid_mission_the_failsafe_meets_the_kill_limits(thesis_flight, t_
     assert x0[2] - np.min(x[:, 2]) <= 1.0 + (vz**2 / (2 * A_UP) + 0.5 * abs(vz) if vz < 0 else 0.0)
     assert np.max(np.linalg.norm(x[:, 0:2] - x0[0:2], axis=1)) <= 2.0 + vh**2 / (2 * G) + 0.5 * vh
     assert _time_to_rest(t, x) <= 5.0
+
+
+# ---- the kill sweep's judge of "at rest"
+def _judged(states: np.ndarray, disturbed: bool) -> dict:
+    from bench.kill_sweep import judge
+
+    t = 0.01 * np.arange(states.shape[0])
+    return judge(t, states, 0.0, LIM.thrust_max_n, VP.mass_kg, G, disturbed=disturbed)
+
+
+def _still_over_the_ground(n: int = 601) -> np.ndarray:
+    # Holding a point under w_p = (-0.8, 0.5, -0.3) m/s: the velocity state is v = -w_p, the position
+    # does not move, and the body rates wobble at 0.3 rad/s as they answer the changes of w.
+    x = np.tile(_state(z=10.0), (n, 1))
+    x[:, 3:6] = (0.8, -0.5, -0.3)
+    x[:, 9] = 0.3 * np.sin(np.arange(n) * 0.05)
+    return x
+
+
+def test_the_judge_at_w_gt_0_calls_a_vehicle_holding_still_over_the_ground_at_rest() -> None:
+    from bench.kill_sweep import REST_GROUND, REST_STRICT
+
+    x = _still_over_the_ground()
+    held = _judged(x, disturbed=True)
+    assert held["rest_judged_on"] == REST_GROUND and held["ok"]["rest"]
+    assert held["time_to_ground_rest_s"] <= 0.02 and held["max_ground_velocity_1s_last_2s_mps"] < 1e-9
+    assert held["time_to_strict_rest_s"] is None  # |v| = 0.99 m/s: not at rest by the strict figures
+    strict = _judged(x, disturbed=False)  # W = 0 stays judged on the velocity state and rates
+    assert strict["rest_judged_on"] == REST_STRICT and not strict["ok"]["rest"]
+
+
+def test_the_judge_at_w_gt_0_calls_a_vehicle_drifting_at_0_5_mps_not_at_rest() -> None:
+    # v = 0 and the rates zero (strictly "at rest"), but w_p carries it over the ground at 0.5 m/s.
+    n = 601
+    x = np.tile(_state(z=10.0), (n, 1))
+    x[:, 0] = 0.5 * 0.01 * np.arange(n)
+    drifting = _judged(x, disturbed=True)
+    assert drifting["time_to_strict_rest_s"] == 0.0
+    assert not drifting["ok"]["rest"] and drifting["time_to_ground_rest_s"] is None
+    assert drifting["max_ground_velocity_1s_last_2s_mps"] == pytest.approx(0.5)
+    # Drifting for the first 2 s, then held: at rest once the last 1 s holds < 0.3 m of it (0.4 s later).
+    x[200:, 0] = x[200, 0]
+    stopped = _judged(x, disturbed=True)
+    assert stopped["ok"]["rest"] and stopped["time_to_ground_rest_s"] == pytest.approx(2.0 + 0.4, abs=0.02)
