@@ -305,6 +305,31 @@ def runtime_cycle(self, now_s):
     return real_runtime_cycle(self, now_s)
 
 
+# FAULT == "adapters": the node's last guards. A few calls of each output adapter get a
+# non-finite argument, so the adapter refuses it and the node must skip that one message.
+NAN = float("nan")
+CORRUPT = {  # adapter: (the calls corrupted, which argument, how)
+    "wrench_from_control": ({100, 150, 200, 250}, 0, lambda u: u * NAN),
+    "path_from_plan": ({5, 6}, 1, lambda states: states * NAN),
+    "markers_from_scene": ({2}, 0, lambda scene: dataclasses.replace(scene, final_yaw_rad=NAN)),
+}
+
+
+def corrupting(real, which, index, corrupt):
+    count = [0]
+
+    def call(*args, **kwargs):
+        count[0] += 1
+        if count[0] in which:
+            args = (*args[:index], corrupt(args[index]), *args[index + 1 :])
+        return real(*args, **kwargs)
+
+    return call
+
+
+if FAULT == "adapters":
+    for name, (which, index, corrupt) in CORRUPT.items():
+        setattr(planner_node, name, corrupting(getattr(planner_node, name), which, index, corrupt))
 controller.VhMpc.cycle = cycle
 runtime.PlannerRuntime._cycle = runtime_cycle
 sys.argv[0] = "planner"
@@ -334,6 +359,25 @@ def test_a_controller_that_raises_or_plans_nan_never_reaches_the_vehicle(
     assert int(status["cycle_exceptions"]) == 5 and int(status["nonfinite_plans"]) >= 1
     assert_flown(rec, SHORT)  # every setpoint finite and in the box, nothing rejected, mission flown
     procs.wait_for_output("planner", r"raised RuntimeError\('injected cycle fault'\)[\s\S]*Traceback", 5.0)
+    assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
+
+
+def test_a_message_its_adapter_refuses_is_skipped_and_the_flight_goes_on(
+    procs: ProcessGroup, ros_node: ProbeNode
+) -> None:
+    """The node's last guard: a setpoint, path or marker array that fails validation is not sent."""
+    _start_faulty(procs, "adapters", LOCKSTEP)
+    rec = Recorder(ros_node)
+    rec.wait_ready(procs)
+    rec.publish(SHORT)
+    rec.wait_captured(procs, 1)
+
+    for what in ("setpoint", "predicted path", "markers"):
+        procs.wait_for_output("planner", rf"{what} not published: .*non-finite", 5.0)
+    # Lockstep re-sends an unanswered step, so each skipped setpoint is answered on the re-send:
+    # the mission is flown, every setpoint that left the node is finite and in the box.
+    assert_flown(rec, SHORT)
+    assert rec.paths, "no predicted path at all"
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
 
 
