@@ -468,11 +468,13 @@ class PlantNode(Node):
     # ---- reporting
     def _publish_diagnostics(self) -> None:
         """Publish the plant's state of health."""
-        if self.failsafe_active:
+        if self._diverged:  # the root cause stays first, whatever follows from it
+            level, message = DiagnosticLevel.ERROR, "integration diverged"
+            if self.failsafe_active:
+                message += f"; failsafe {self.failsafe.phase.value}: {self.failsafe_reason}"
+        elif self.failsafe_active:
             level = DiagnosticLevel.WARN if self._setpoint_wall_s is None else DiagnosticLevel.ERROR
             message = f"failsafe {self.failsafe.phase.value}: {self.failsafe_reason}"
-        elif self._diverged:
-            level, message = DiagnosticLevel.ERROR, "integration diverged"
         elif self.rejected_setpoints or self.saturated_setpoints:
             level, message = DiagnosticLevel.WARN, "setpoints rejected or saturated"
         else:

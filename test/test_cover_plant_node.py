@@ -72,9 +72,8 @@ def test_a_diverged_integration_holds_the_last_finite_state_and_says_so(
 
     def send() -> None:
         # Stamped with the plant's own time (its last odometry): still accepted once that time
-        # stops, so the failsafe stays out and the diagnostics keep naming the divergence. (A
-        # commander on its own clock gets its setpoints refused as ahead a second later, and the
-        # failsafe's message then replaces it.)
+        # stops, so the failsafe stays out. (A commander on its own clock gets its setpoints
+        # refused as ahead a second later; the lost stream below stands for that.)
         if rec.odom:
             pub.publish(wrench_from_control(climb, time_from_seconds(rec.odom[-1][0])))
 
@@ -94,6 +93,11 @@ def test_a_diverged_integration_holds_the_last_finite_state_and_says_so(
     statuses = rec.plant[n_before + 1 :]  # the first may predate the fault
     assert all(s[:2] == (ERROR, "integration diverged") for s in statuses), [s[:2] for s in statuses]
     assert all(v["failsafe_active"] == "false" for _, _, v in statuses)
+    # The stream stops: the failsafe engages, and the status still names the divergence first.
+    engaged = lambda: rec.plant[-1][2]["failsafe_active"] == "true"  # noqa: E731
+    procs.wait_for(engaged, 30.0, "the failsafe", ["plant"], ros_node)
+    level, message, _ = rec.plant[-1]
+    assert level == ERROR and message.startswith("integration diverged; failsafe "), message
     assert len({v["sim_time_s"] for _, _, v in statuses}) == 1  # the simulation stopped
     rec.assert_nothing_rejected()  # no non-finite odometry, before or after
     # The odometry goes on (the planner sees it stale and stops commanding), always the last
