@@ -54,6 +54,12 @@ def test_bounds_mark_certified_values_and_the_certified_box_holds_the_flight(bou
     assert status["L_f"] == status["M"] == status["L_H"] == status["L_t"] == status["L_J"] == "estimate"
     for name in ("L_t", "L_J"):  # bounds.json says why they stay estimates
         assert "certified" in doc[name]["details"]["not_certified"], name
+        # and that no finite constant exists near the final rest state (Lemma 3 fails there)
+        proof = doc[f"{name}_certified"]
+        assert proof["status"] == "certified" and proof["value"] is None, name
+        assert proof["details"]["infinite"] is True, name
+    assert doc["w_max_decrease_certified"]["status"] == "certified"
+    assert doc["w_max_decrease_certified"]["value"] == 0.0
     assert status["t_max_certified_s"] == "certified"
     assert doc["t_max_s"]["value"] <= doc["t_max_certified_s"]["value"]  # J(feasible) >= J* >= t_f*
     assert doc["L_f_certified"]["value"] >= doc["L_f"]["value"]
@@ -71,6 +77,7 @@ def test_bounds_mark_certified_values_and_the_certified_box_holds_the_flight(bou
     assert 0 < doc["L_J"]["value"] < 10
     report = (bounds_dir / "report.md").read_text()
     assert "| L_f_certified |" in report and "certified |" in report and "`vhmpc bounds --scenario" in report
+    assert "| L_t_certified | inf | certified |" in report
 
 
 def test_bounds_bad_input_is_one_line_and_status_2(capsys: pytest.CaptureFixture[str]) -> None:

@@ -26,7 +26,11 @@ The thesis gives neither the constants nor how to obtain them. Here:
   the maximum over the sampled states. ``L_H_certified``: Gronwall's exp(L_f T).
 - ``L_t`` (Lemma 3) and ``L_J``: the gradient norms of the optimal final time t_f*(x)
   and of the optimal cost J*(x), from finite differences of warm-started re-solves
-  at the same states (one-sided at the tilt bound).
+  at the same states (one-sided at the tilt bound): slopes at one step, not constants.
+  ``L_t_certified``, ``L_J_certified``: +inf, proven (``final_time_not_lipschitz``): from
+  the final rest state displaced by d every trajectory lasts >= c sqrt(d) (the height is
+  a double integrator with bounded acceleration), so Lemma 3 fails there, and on every
+  vertical braking arc; ``w_max_decrease_certified`` = 0 follows (Theorem 2' vacuous).
 - ``sup_u``: the largest ||u|| over the input box (a vertex: the norm is convex).
 - ``t_max_s``: the largest optimal time-to-go met in all those solves.
   ``t_max_certified_s``: J of a certified feasible trajectory (``vhmpc_ros.tools.feasible``),
@@ -57,7 +61,7 @@ from scipy.optimize import minimize
 
 from vhmpc_ros.core.json_values import finite_or_none, json_safe
 from vhmpc_ros.core.model import dynamics_casadi
-from vhmpc_ros.core.params import NX, Config, Limits, Mission
+from vhmpc_ros.core.params import NX, Config, Limits, Mission, VehicleParams
 from vhmpc_ros.core.planning import PlanProgress as Progress  # stage(name), step(count)
 from vhmpc_ros.tools.feasible import TIME_PIECES, certified_feasible_trajectory
 from vhmpc_ros.tools.intervals import certified_sup
@@ -78,17 +82,18 @@ Dynamics = Any  # ca.Function f(x, u) -> xdot, or a numpy callable on column bat
 
 # Why L_t and L_J stay estimates (bounds.json details.not_certified; docs/theory.md, "Not certified").
 NOT_CERTIFIED_L_T = (
-    "a certified L_t needs, from every state near the visited set, a certified trajectory whose time is "
-    "within O(||x' - x||) of the optimal one (a certified steering onto the optimal solution); the optimum "
-    "is known only numerically at the nodes, its thrust is at a bound on most arcs (no certified margin "
-    "for a correction), and near a rest target t_f* grows like the square root of the distance (no "
-    "finite constant there). A feasible trajectory (t_max_certified_s) bounds t_f* at one state, not its "
-    "differences: its gap to the optimum does not shrink with the perturbation"
+    "the value is the largest finite-difference slope (step fd_step) at the sampled states, not a Lipschitz "
+    "constant: t_f* has none on any neighbourhood of the final rest state (L_t_certified = inf, proven by "
+    "the vertical double-integrator relaxation), and the same holds on the vertical braking arcs, whatever "
+    "their time to go, so no restriction by time to go alone gives a finite one. A finite constant on the "
+    "visited set away from such states would need a certified steering of every nearby state onto the "
+    "optimal solution, which is known only numerically at the nodes; not attempted"
 )
 NOT_CERTIFIED_L_J = (
-    "grad J*(x) is the initial costate of the optimal solution from x: a certified L_J is a certified "
-    "bound of that costate over every state of the visited set, which needs the same certified steering "
-    "as L_t; not attempted"
+    "the value is the largest finite-difference slope of J* at the sampled states; J* >= t_f* and J* = 0 at "
+    "the final rest state, so J* has no Lipschitz constant on any neighbourhood of it (L_J_certified = inf); "
+    "grad J*(x) is the initial costate, and a finite bound away from the rest state would need the same "
+    "certified steering as L_t; not attempted"
 )
 
 
@@ -720,6 +725,141 @@ def log10_disturbance_bound(lipschitz_f: float, log_lipschitz_h: float, rho_m: f
     return (math.log(lipschitz_f) - log_lipschitz_h - log_expm1 + math.log(rho_m)) / math.log(10.0)
 
 
+# ---- Lemma 3 at a rest target: t_f* and J* are not Lipschitz (docs/theory.md, "L_t and L_J are infinite")
+
+HOLDER_PROBE_DISTANCES_M = (1e-2, 1e-4, 1e-6)  # where bounds.json lists c / sqrt(d)
+
+
+def vertical_acceleration_range(vehicle: VehicleParams, limits: Limits) -> tuple[float, float]:
+    """Return (a_up, a_down) [m/s^2] with -a_down <= z'' <= a_up on every admissible trajectory.
+
+    z'' = (F_z / m) cos(phi) cos(theta) - g with F_min <= F_z <= F_max and |phi|, |theta|
+    <= tilt_max < pi/2, so cos(phi) cos(theta) lies in [cos(tilt_max)^2, 1]: a_up = F_max / m - g,
+    a_down = g - (F_min / m) cos(tilt_max)^2. Both are attained by level flight when F_min = 0.
+
+    Raises
+    ------
+    ValueError
+        When the thrust cannot lift the vehicle (a_up <= 0) or cannot let it descend (a_down <= 0).
+    """
+    g, m = vehicle.gravity_mps2, vehicle.mass_kg
+    a_up = limits.thrust_max_n / m - g
+    a_down = g - limits.thrust_min_n / m * math.cos(limits.tilt_max_rad) ** 2
+    if not (a_up > 0 and a_down > 0):
+        raise ValueError(f"need F_max > m g > F_min cos(tilt)^2 (a_up {a_up:g}, a_down {a_down:g} m/s^2)")
+    return a_up, a_down
+
+
+def double_integrator_time_constant(accel_up_mps2: float, accel_down_mps2: float) -> float:
+    """Return c [s m^-1/2] of the rest-to-rest minimum time c sqrt(d) of z'' in [-a_down, a_up].
+
+    c = sqrt(2 (a_up + a_down) / (a_up a_down)): with z'(0) = z'(T) = 0, |z'(t)| <=
+    min(a t, b (T - t)) on the way (a, b the two accelerations in the order used), so
+    d <= a b T^2 / (2 (a + b)), the same in either direction; bang-bang attains it.
+    """
+    a, b = float(accel_up_mps2), float(accel_down_mps2)
+    if not (a > 0 and b > 0):
+        raise ValueError("both accelerations must be > 0")
+    return math.sqrt(2.0 * (a + b) / (a * b))
+
+
+def horizontal_time_constant(vehicle: VehicleParams, limits: Limits) -> float:
+    """Return c4 [s m^-1/4]: from rest to rest over a horizontal d every trajectory lasts >= c4 d^(1/4).
+
+    With I_xx = I_yy the gyroscopic terms only rotate (p, q), so d||(p, q)||/dt <= ||(tau_x, tau_y)|| / I_xx
+    <= alpha = sqrt(2) tau_xy,max / I_xx, and ||(p, q)|| <= alpha min(t, T - t) (at rest at both ends). The
+    thrust axis b3 = R e3 turns at ||b3'|| = ||(p, q)||, so its angle from the vertical is zeta <= alpha
+    min(t, T - t)^2 / 2 and the horizontal acceleration (F_z / m) sin(zeta) is at most A min(t, T - t)^2,
+    A = (F_max / m) alpha / 2. With the velocity zero at both ends, d <= 2 int_0^(T/2) int_0^t A s^2 ds dt
+    = A T^4 / 96, so T >= (96 d / A)^(1/4).
+
+    Raises
+    ------
+    ValueError
+        When I_xx != I_yy (the bound uses the symmetry).
+    """
+    i_xx, i_yy = vehicle.inertia_xx_kgm2, vehicle.inertia_yy_kgm2
+    if i_xx != i_yy:
+        raise ValueError(f"the horizontal bound needs I_xx = I_yy, got {i_xx:g} and {i_yy:g} kg m^2")
+    alpha = math.sqrt(2.0) * limits.torque_xy_max_nm / i_xx
+    accel = limits.thrust_max_n / vehicle.mass_kg * alpha / 2.0
+    return (96.0 / accel) ** 0.25
+
+
+def braking_arc_minimum_time(
+    speed_mps: float, closer_m: float, accel_up_mps2: float, accel_down_mps2: float
+) -> tuple[float, float]:
+    """Return (T_base, T_closer) [s], the minimum times of z'' in [-a_down, a_up] to rest at z = 0.
+
+    The base state descends at ``speed_mps`` v from the height v^2 / (2 a_up), where full
+    braking stops it exactly at 0: T_base = v / a_up. The other starts ``closer_m`` delta
+    lower at the same speed: it overshoots, and T_closer = v / a_up + c sqrt(delta)
+    (``double_integrator_time_constant``). Proof of the lower bound for any admissible
+    trajectory: z'(t) <= min(-v + a_up t, a_down (T - t)), and the integral of that
+    minimum, which grows with T, equals the height to lose exactly at T_closer.
+    """
+    v, delta = float(speed_mps), float(closer_m)
+    if not (v > 0 and delta >= 0):
+        raise ValueError("need speed > 0 and closer >= 0")
+    base = v / accel_up_mps2
+    return base, base + double_integrator_time_constant(accel_up_mps2, accel_down_mps2) * math.sqrt(delta)
+
+
+def final_time_not_lipschitz(cfg: Config, quantity: str = "t_f*") -> Estimate:
+    """Return the certified L_t (quantity "t_f*") or L_J ("J*"): +inf near the final rest state.
+
+    From x_f + d e_z (the final rest state displaced vertically by d) every admissible
+    trajectory to x_f lasts at least c sqrt(d) (its height is a double integrator with
+    z'' in [-a_down, a_up]), and J* >= t_f* (running cost >= 1), while t_f*(x_f) = J*(x_f) = 0.
+    The difference quotient is at least c / sqrt(d), unbounded as d -> 0, so the least
+    upper bound of the Lipschitz constant over any set containing a neighbourhood of x_f
+    is +inf (``details.infinite``; JSON has no inf, so ``value`` is null there). The VH-MPC
+    stops re-solving once the vehicle is within rho of x_f below the capture speed, but the
+    vertical braking arcs faster than that speed lie outside that set and are as singular
+    (``braking_arc_minimum_time``), so the value is the same over the states it re-solves from.
+    """
+    vehicle, limits = cfg.vehicle, cfg.limits
+    a_up, a_down = vertical_acceleration_range(vehicle, limits)
+    c = double_integrator_time_constant(a_up, a_down)
+    exact = limits.thrust_min_n == 0.0
+    try:
+        c4: float | None = horizontal_time_constant(vehicle, limits)
+    except ValueError:
+        c4 = None
+    method = (
+        f"certified: no finite Lipschitz constant of {quantity} on any neighbourhood of the final rest state "
+        f"x_f: from x_f + d e_z every admissible trajectory lasts >= c sqrt(d), c = sqrt(2 (a_up + a_down) / "
+        f"(a_up a_down)) = {c:.4g} s/m^0.5 (the height a double integrator with z'' in [-{a_down:.4g}, "
+        f"{a_up:.4g}] m/s^2)"
+        + (", and J* >= t_f* (running cost >= 1)" if quantity == "J*" else "")
+        + f", while {quantity}(x_f) = 0: the quotient >= c / sqrt(d) -> inf"
+    )
+    details = {
+        "infinite": True,
+        "exponent": 0.5,
+        "time_constant_s_per_sqrt_m": c,
+        "accel_up_mps2": a_up,
+        "accel_down_mps2": a_down,
+        "lower_bound_exact_for_minimum_time": exact,
+        "quotient_lower_bounds": {f"{d:g}": c / math.sqrt(d) for d in HOLDER_PROBE_DISTANCES_M},
+        "horizontal_time_constant_s_per_m_quarter": c4,
+        "horizontal": "from x_f + d e_x (or e_y) every trajectory lasts >= c4 d^(1/4) (theory."
+        "horizontal_time_constant; needs I_xx = I_yy): a Hoelder bound C |x - x_f|^alpha of t_f* or J* near "
+        "x_f needs alpha <= 1/4",
+        "braking_arc": "also infinite at every state of a vertical braking arc (descending at v from "
+        "v^2 / (2 a_up), any time to go v / a_up): t_min grows by c sqrt(delta) when the state starts "
+        "delta closer (theory.braking_arc_minimum_time)",
+        "capture": f"the VH-MPC stops re-solving within rho = {cfg.mpc.waypoint_tolerance_m:g} m of x_f "
+        f"below {cfg.mpc.capture_speed_mps:g} m/s; the braking arcs faster than that (time to go > "
+        f"{cfg.mpc.capture_speed_mps / a_up:.3g} s) lie outside, so the value is inf over the states it "
+        "re-solves from too",
+        "consequences": "Theorem 2' (J* decreases when L_J dev(W) < dt) holds with L_J_certified only at "
+        "W = 0: its certified W bound is 0 (w_max_decrease_certified). The thesis' gamma bound grows with "
+        "L_t and is +inf: it admits every gamma and proves nothing. Theorem 1's W_max does not use L_t.",
+    }
+    return Estimate(math.inf, method, details, certified=True)
+
+
 # ---- the quadrotor: scenarios, samples along the flight, re-solves
 
 
@@ -1054,6 +1194,8 @@ def compute_bounds(
         ),
         "L_t": l_t,
         "L_J": l_j,
+        "L_t_certified": final_time_not_lipschitz(cfg, "t_f*"),
+        "L_J_certified": final_time_not_lipschitz(cfg, "J*"),
         "sup_u": sup_u,
         "t_max_s": t_max,
         "t_max_certified_s": t_max_cert,
@@ -1076,6 +1218,13 @@ def compute_bounds(
             "L_J (W / L_f)(exp(L_f dt) - 1) < dt, i.e. W < dt L_f / (L_J (exp(L_f dt) - 1)), with "
             "L_f,certified and the estimate of L_J; any gamma and torque regularisation (they enter via L_J)",
             {"lipschitz_f": l_f_cert.value, "lipschitz_j": l_j.value},
+        ),
+        "w_max_decrease_certified": Estimate(
+            0.0,
+            "certified and vacuous: Theorem 2' with L_J_certified = inf gives W < dt L_f / (L_J (exp(L_f dt) "
+            "- 1)) = 0, a J* decrease proven at W = 0 only (there the optimal tail alone gives -dt)",
+            {"lipschitz_j": "inf"},
+            certified=True,
         ),
         "gamma_max": Estimate(
             gamma_max,

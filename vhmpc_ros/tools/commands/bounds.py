@@ -2,8 +2,10 @@
 
 Estimates L_f and M over the admissible box, L_H and L_t along a nominal VH-MPC
 flight of the scenario, sup||u|| and t*_max, then W_max (Theorem 1, eq. 4.9) and
-gamma_max (Theorem 2), with certified upper bounds of L_f, M and L_H and the
-cost-decrease condition of Theorem 2 restated on the cost minimised (L_J). Writes
+gamma_max (Theorem 2), with certified upper bounds of L_f, M and L_H, the proof
+that L_t and L_J are infinite near the final rest state (``L_t_certified``,
+``L_J_certified``) and the cost-decrease condition of Theorem 2 restated on the
+cost minimised (L_J). Writes
 ``bounds.json`` (each constant as {value, status, method, details}, status
 ``certified`` or ``estimate``), ``report.md`` (the figures quoted in docs/theory.md)
 and ``bounds.png`` to ``--out``. Exit status: 0 on success, 1 when the
@@ -38,9 +40,11 @@ COMMAND = "bounds"
 CONTRACT = ("L_f", "M", "L_H", "L_t", "sup_u", "t_max_s", "w_max", "gamma_max")
 CERTIFIED = ("L_f_certified", "M_certified", "L_H_certified", "t_max_certified_s", "w_max_certified")
 THEOREM_2 = ("L_J", "w_max_decrease")
+# Lemma 3 does not hold at the final rest state: certified +inf, and Theorem 2' bound 0 (docs/theory.md).
+NOT_LIPSCHITZ = ("L_t_certified", "L_J_certified", "w_max_decrease_certified")
 REPORTED = (
-    CONTRACT[:4] + CERTIFIED[:3] + ("L_J",) + CONTRACT[4:6] + CERTIFIED[3:4] + CONTRACT[6:] + CERTIFIED[4:]
-    + THEOREM_2[1:]
+    CONTRACT[:4] + CERTIFIED[:3] + ("L_J",) + NOT_LIPSCHITZ[:2] + CONTRACT[4:6] + CERTIFIED[3:4]
+    + CONTRACT[6:] + CERTIFIED[4:] + THEOREM_2[1:] + NOT_LIPSCHITZ[2:]
 )  # fmt: skip
 
 
@@ -199,8 +203,11 @@ def format_summary(doc: dict[str, Any], path: Path) -> str:
 
 
 def _value_text(entry: dict[str, Any]) -> str:
-    """Return the value, or 10^x from details.log10_value when it over- or underflows."""
-    log10 = entry.get("details", {}).get("log10_value")
+    """Return the value, "inf" when proven infinite, or 10^x from details.log10_value on over/underflow."""
+    details = entry.get("details") or {}
+    if details.get("infinite") is True:
+        return "inf"
+    log10 = details.get("log10_value")
     value = entry["value"]
     if log10 is not None and (value is None or value == 0.0 or not math.isfinite(value)):
         return f"1e{log10:.1f}"
@@ -252,7 +259,7 @@ def report_markdown(doc: dict[str, Any], command: str) -> str:
     )
     lines += [f"| {name} | {_fmt(value)} | {status} |" for name, value, status in rows]
     tilt = max(visited["abs_max"][6:8])
-    lines += ["", per_cycle_text(doc), "", feasible_text(doc)]
+    lines += ["", per_cycle_text(doc), "", not_lipschitz_text(doc), "", feasible_text(doc)]
     lines += [
         "",
         f"Visited states ({visited['count']}: {visited['source']}): largest |tilt| {tilt:.4g} rad, "
@@ -283,6 +290,35 @@ def per_cycle_text(doc: dict[str, Any]) -> str:
         "Per sampled cycle (time to go: norm of the gradient of t_f*, of J*): " + "; ".join(cells)
         + f"; {failed} re-solve(s) failed."
     )  # fmt: skip
+
+
+def not_lipschitz_text(doc: dict[str, Any]) -> str:
+    """Return the report's paragraph on why L_t and L_J are certified infinite (Lemma 3 fails)."""
+    details = doc["L_t_certified"]["details"]
+    probes = ", ".join(f"d = {d} m: {_fmt(q)}" for d, q in details["quotient_lower_bounds"].items())
+    finite_step = doc["L_t"]["method"].split("(step ")[-1].split()[0].rstrip(",;)")
+    return (
+        "Lemma 3 fails at the final rest state: from it displaced vertically by d, every trajectory lasts at "
+        f"least c sqrt(d) with c = {_fmt(details['time_constant_s_per_sqrt_m'])} s/m^0.5 (vertical "
+        f"acceleration in [-{_fmt(details['accel_down_mps2'])}, {_fmt(details['accel_up_mps2'])}] m/s^2; "
+        f"exact for the minimum time: {details['lower_bound_exact_for_minimum_time']}), so |t_f*(x) - "
+        f"t_f*(x_f)| / |x - x_f| >= c / sqrt(d) ({probes}) and J* likewise: L_t_certified = L_J_certified = "
+        "inf" + _horizontal_text(details) + ". The minimum time (gamma = 0) has the same quotient bound on "
+        "every vertical braking arc, whatever its time to go, also outside the capture set where the VH-MPC "
+        "stops re-solving. Theorem 2' certifies a decrease of J* at W = "
+        f"{_fmt(doc['w_max_decrease_certified']['value'])} only. The estimates L_t, L_J are slopes at the "
+        f"step {finite_step} of the sampled states."
+    )
+
+
+def _horizontal_text(details: dict[str, Any]) -> str:
+    c4 = details.get("horizontal_time_constant_s_per_m_quarter")
+    if c4 is None:
+        return ""
+    return (
+        f"; displaced horizontally by d, at least c4 d^(1/4) with c4 = {_fmt(c4)} s/m^0.25 (tilt through "
+        "rate through torque), so a Hoelder bound C |x - x_f|^alpha needs alpha <= 1/4"
+    )
 
 
 def feasible_text(doc: dict[str, Any]) -> str:
