@@ -233,10 +233,16 @@ def inprocess_sweep(bound: float, kill_times_s: tuple[float, ...], opt: SweepOpt
         # w on the position rows moves the vehicle at |w_p| whatever the thrust: holding a point
         # needs |v| = |w_p|, and stopping (v = 0) drifts at |w_p|; rest (< 0.3 m/s) needs |w_p| < 0.3.
         w = disturbance()
+        w_p = np.array([w(float(t))[0:3] for t in times])
         last = times >= times[-1] - 2.0
-        result["position_row_w_last_2s_mps"] = float(
-            np.mean([np.linalg.norm(w(float(t))[0:3]) for t in times[last]])
-        )
+        result["position_row_w_last_2s_mps"] = float(np.mean(np.linalg.norm(w_p[last], axis=1)))
+        # The largest step of w_p from 1 s after the kill on: the ground velocity jumps by it at once,
+        # and the hold needs a re-tilt (within its 0.5 rad bound and the torque limit) to follow it.
+        jumps = np.linalg.norm(np.diff(w_p, axis=0), axis=1)
+        jumps[times[1:] < times[0] + 1.0] = 0.0
+        k_jump = int(np.argmax(jumps))
+        result["largest_position_row_step_mps"] = float(jumps[k_jump])
+        result["largest_position_row_step_after_kill_s"] = float(times[k_jump + 1] - times[0])
         out.append(result)
     return out
 
@@ -443,6 +449,11 @@ def worst(results: list[dict[str, Any]]) -> dict[str, Any]:
         ),
         "altitude_loss_m": max(r["altitude_loss_m"] for r in results),
         "least_altitude_margin_m": min(margin(r, "altitude_loss_m", "altitude_loss_max_m") for r in results),
+        # The kills caught climbing lose no height (margin 1 m): this one says how the descents fared.
+        "least_descending_altitude_margin_m": min(
+            (margin(r, "altitude_loss_m", "altitude_loss_max_m") for r in results if r["vz_at_kill_mps"] < 0),
+            default=None,
+        ),
         "horizontal_distance_m": max(r["horizontal_distance_m"] for r in results),
         "least_horizontal_margin_m": min(
             margin(r, "horizontal_distance_m", "horizontal_max_m") for r in results

@@ -5,12 +5,18 @@ its autopilot) flies itself with this cascaded controller, using its own true
 state and parameters as an autopilot uses its estimator:
 
 1. position / velocity loop -> desired world acceleration a_des. Until the
-   vehicle has come to rest (speed below ``latch_speed_mps``, tilt within the
-   tilt bound) it only arrests the velocity; then it latches the position it got
-   to and holds it (``action="hold"``) or descends at ``land_speed_mps`` to
-   ``land_altitude_m`` and stays there (``action="land"``). The vertical
-   demand is served first: the horizontal acceleration gets what the thrust
-   limit leaves, and never more than the tilt bound allows;
+   vehicle has come to rest over the ground (ground speed below
+   ``latch_speed_mps``, tilt within the tilt bound) it only arrests the
+   velocity; then it latches the position it got to and holds it
+   (``action="hold"``) or descends at ``land_speed_mps`` to ``land_altitude_m``
+   and stays there (``action="land"``). The vertical demand is served first:
+   the horizontal acceleration gets what the thrust limit leaves, never more
+   than the tilt bound allows, and a descent narrows the wide tilt bound of
+   the first second. The velocity it arrests and holds is the ground velocity
+   p' = v + w_p, with w estimated from the last step (below): under a
+   disturbance on the position rows, holding a point takes v = -w_p. Once
+   latched the velocity, attitude and rate loops are faster (``hold_*``
+   gains), so that a disturbance that steps moves the vehicle little;
 2. a_des + g -> desired thrust direction b3_des (within the tilt bound) and a
    collective thrust that compensates the *current* tilt (1 / cos, capped at the
    thrust limit, fading to zero towards 90 degrees so an inverted vehicle does
@@ -18,9 +24,15 @@ state and parameters as an autopilot uses its estimator:
 3. reduced-attitude loop: the shortest rotation of the body z axis onto b3_des
    gives a body-rate demand, shaped so the torque limit can stop it in time
    (``min(k angle, sqrt(2 alpha angle))``, alpha half the angular acceleration
-   the torque limit gives); yaw is left free and its rate is killed;
+   the torque limit gives); yaw is left free and its rate is killed; while
+   holding, the estimated roll and pitch rows of w are cancelled by a body-rate
+   feed-forward;
 4. body-rate loop -> torque (rigid-body gyroscopic term cancelled), saturated
    per axis to the torque limits.
+
+The disturbance estimate is the last step's state change minus the model's
+(trapezoid), from the true states and the input the failsafe sent: an
+estimator's view of x' = f(x, u) + w.
 
 Priorities follow from the cascade: the attitude loop acts at once and at full
 torque, the thrust only becomes useful as the vehicle comes upright, and the
@@ -62,14 +74,16 @@ class FailsafeGains:
     """Gains and bounds of the cascade (units in the names; defaults tuned for the thesis vehicle)."""
 
     tilt_max_rad: float = 0.5  # bound on the commanded tilt (28.6 deg)
-    arrest_tilt_max_rad: float = 0.8  # larger bound while braking right after the engagement (45.8 deg)
+    arrest_tilt_max_rad: float = 1.0  # larger bound while braking right after the engagement (57.3 deg)
     arrest_tilt_time_s: float = 1.0  # the larger bound lasts this long, then ramps down over 0.3 s
+    # Altitude before position: while descending the larger bound narrows to this (by 0.3 m/s down).
+    descending_tilt_max_rad: float = 0.8
     position_gain_per_s: float = 1.0  # v_des = k e, near the target
-    horizontal_velocity_gain_per_s: float = 2.5
+    horizontal_velocity_gain_per_s: float = 4.0
     vertical_velocity_gain_per_s: float = 4.0
     horizontal_speed_max_mps: float = 2.0  # speed demand cap while holding
     vertical_speed_max_mps: float = 1.5
-    descent_accel_max_mps2: float = 4.0  # largest commanded downward acceleration
+    descent_accel_max_mps2: float = 5.0  # largest commanded downward acceleration
     attitude_gain_per_s: float = 7.0
     rate_gain_per_s: float = 22.0
     body_rate_max_radps: float = 12.0
@@ -78,7 +92,14 @@ class FailsafeGains:
     )
     thrust_cos_min: float = 0.5  # below this cos(tilt) the 1 / cos compensation fades out
     latch_speed_mps: float = 0.5
-    horizontal_share: float = 1.0  # side acceleration [g] kept for braking while the vertical is served
+    horizontal_share: float = 1.5  # side acceleration [g] kept for braking while the vertical is served
+    # Once the position is latched (hold, landing, landed) the loops are faster, so that a disturbance
+    # that steps (a gust, the random profile every 0.5 s) moves the vehicle little over the ground.
+    hold_horizontal_velocity_gain_per_s: float = 8.0
+    hold_vertical_velocity_gain_per_s: float = 10.0
+    hold_attitude_gain_per_s: float = 25.0
+    hold_rate_gain_per_s: float = 60.0
+    hold_descent_accel_max_mps2: float = 8.0  # largest downward acceleration while holding
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -87,6 +108,10 @@ class FailsafeGains:
                 raise ValueError(f"failsafe gain {f.name} must be a finite number > 0, got {value!r}")
         if not self.tilt_max_rad <= self.arrest_tilt_max_rad < math.pi / 2:
             raise ValueError("failsafe gains need tilt_max_rad <= arrest_tilt_max_rad < pi/2")
+        if not self.tilt_max_rad <= self.descending_tilt_max_rad <= self.arrest_tilt_max_rad:
+            raise ValueError(
+                "failsafe gains need tilt_max_rad <= descending_tilt_max_rad <= arrest_tilt_max_rad"
+            )
         if not (self.braking_fraction <= 1 and self.thrust_cos_min <= 1):
             raise ValueError("failsafe braking_fraction and thrust_cos_min must be <= 1")
 
@@ -97,6 +122,10 @@ def tilt_rad(x: np.ndarray) -> np.ndarray | float:
     phi, theta = x[..., 6], x[..., 7]
     return np.arccos(np.clip(np.cos(phi) * np.cos(theta), -1.0, 1.0))
 
+
+DESCENT_NARROWING_MPS = 0.3  # descent speed over which the arrest tilt bound narrows
+POSITION_ROW_MAX_MPS = 5.0  # bound on the estimated position-row disturbance w_p
+EULER_ROW_MAX_RADPS = 2.0  # bound on the estimated Euler-angle-row disturbance w_e
 
 UPRIGHT_TILT_RAD = 0.5  # an attitude-guard engagement ends only this upright ...
 UPRIGHT_RATE_RADPS = 0.5  # ... and this still
@@ -203,10 +232,19 @@ class Failsafe:
         return float(g.arrest_tilt_max_rad + fade * (g.tilt_max_rad - g.arrest_tilt_max_rad))
 
     # ---- outer loop
+    def ground_velocity_mps(self, x: np.ndarray) -> np.ndarray:
+        """Return the velocity over the ground p' = v + w_p (3,) [m/s], w_p from the disturbance estimate.
+
+        With a disturbance on the position rows (x' = f(x, u) + w) the velocity state is not the
+        ground velocity: holding a point takes v = -w_p.
+        """
+        return x[3:6] + self.disturbance_estimate[0:3]
+
     def _update_phase(self, x: np.ndarray) -> None:
         g = self.gains
         if self.phase is FailsafePhase.ARREST:
-            if np.linalg.norm(x[3:6]) < g.latch_speed_mps and tilt_rad(x) < g.tilt_max_rad:
+            ground = self.ground_velocity_mps(x)
+            if np.linalg.norm(ground) < g.latch_speed_mps and tilt_rad(x) < g.tilt_max_rad:
                 self.hold_position_m = x[0:3].copy()
                 landing = self.action is FailsafeAction.LAND
                 self.phase = FailsafePhase.LANDING if landing else FailsafePhase.HOLD
@@ -233,7 +271,7 @@ class Failsafe:
         g, vp = self.gains, self.vehicle
         grav = vp.gravity_mps2
         a_thrust_max = self.limits.thrust_max_n / vp.mass_kg
-        v = x[3:6]
+        v = self.ground_velocity_mps(x)  # arrested and held over the ground
         hold = self.hold_position_m
         # Vertical first.
         if hold is None:
@@ -247,6 +285,12 @@ class Failsafe:
                 hold[2] - x[2], g.position_gain_per_s, g.descent_accel_max_mps2, g.vertical_speed_max_mps
             )
         tilt_bound = self.tilt_bound_rad(t_s)
+        if hold is None and v[2] < 0:
+            # Descending: the vertical first, so less side tilt (narrowed over the first 0.3 m/s down).
+            narrowed = g.descending_tilt_max_rad + (g.arrest_tilt_max_rad - g.descending_tilt_max_rad) * max(
+                1.0 + v[2] / DESCENT_NARROWING_MPS, 0.0
+            )
+            tilt_bound = min(tilt_bound, narrowed)
         if hold is None:
             vh_des = np.zeros(2)
         else:
@@ -256,12 +300,15 @@ class Failsafe:
             speed = _shaped_demand(dist, g.position_gain_per_s, 0.5 * ah_brake, g.horizontal_speed_max_mps)
             vh_des = e / dist * speed if dist > 1e-9 else np.zeros(2)
         w = self.disturbance_estimate[3:6]  # the estimated force disturbance, cancelled
-        ah = g.horizontal_velocity_gain_per_s * (vh_des - v[0:2]) - w[0:2]
-        az = g.vertical_velocity_gain_per_s * (vz_des - v[2]) - w[2]
+        k_h = g.horizontal_velocity_gain_per_s if hold is None else g.hold_horizontal_velocity_gain_per_s
+        ah = k_h * (vh_des - v[0:2]) - w[0:2]
+        k_z = g.vertical_velocity_gain_per_s if hold is None else g.hold_vertical_velocity_gain_per_s
+        az = k_z * (vz_des - v[2]) - w[2]
         # Slowing a climb must not take the lift the horizontal braking needs (a climb loses no height).
         lift_for_horizontal = float(np.linalg.norm(ah)) / math.tan(tilt_bound)
         az = max(az, min(lift_for_horizontal - grav, 0.0))
-        az = float(np.clip(az, -min(g.descent_accel_max_mps2, 0.9 * grav), a_thrust_max - grav))
+        descent_max = g.descent_accel_max_mps2 if hold is None else g.hold_descent_accel_max_mps2
+        az = float(np.clip(az, -min(descent_max, 0.9 * grav), a_thrust_max - grav))
         lift = grav + az  # > 0
         # Horizontal: what the thrust limit leaves, no more than the tilt bound, and at least a small
         # share: at full thrust (2.5 g) a side force of 1 g costs 8 % of the lift (the thrust is a vector).
@@ -288,6 +335,23 @@ class Failsafe:
             thrust = f_vertical * max(cos_tilt, 0.0) / c_min**2
         return float(np.clip(thrust, self.limits.thrust_min_n, self.limits.thrust_max_n))
 
+    @property
+    def holding(self) -> bool:
+        """Return True once the position is latched (hold, landing, landed): the faster loops fly."""
+        return self.phase is not FailsafePhase.ARREST
+
+    def euler_rate_feedforward_radps(self, x: np.ndarray) -> np.ndarray:
+        """Return the body rates (3,) [rad/s] that cancel the estimated roll and pitch rows of w.
+
+        The Euler rates are T(phi, theta) omega + w_e; the body rates -T^-1 (w_phi, w_theta, 0) keep
+        roll and pitch where the attitude loop puts them (yaw stays free). Used while holding only.
+        """
+        if not self.holding:
+            return np.zeros(3)
+        w_phi, w_theta = self.disturbance_estimate[6], self.disturbance_estimate[7]
+        phi = x[6]
+        return -np.array([w_phi, math.cos(phi) * w_theta, -math.sin(phi) * w_theta])
+
     def body_rate_demand(self, x: np.ndarray, b3_des: np.ndarray) -> np.ndarray:
         """Return the body-rate demand (3,) [rad/s] that turns the body z axis onto b3_des (unit, world)."""
         rot = rotation_matrix(x[6], x[7], x[8])
@@ -295,30 +359,33 @@ class Failsafe:
         axis = np.cross(b3, b3_des)
         s = float(np.linalg.norm(axis))
         angle = math.atan2(s, float(b3 @ b3_des))
+        feedforward = self.euler_rate_feedforward_radps(x)
         if angle < 1e-9:
-            return np.zeros(3)
+            return feedforward
         # Exactly inverted: any horizontal axis will do; take the body x axis.
         axis_body = rot.T @ (axis / s) if s > 1e-9 else np.array([1.0, 0.0, 0.0])
         axis_body[2] = 0.0  # perpendicular to b3 already; drop round-off so yaw stays free
         axis_body /= np.linalg.norm(axis_body)
         g = self.gains
-        rate = min(g.attitude_gain_per_s * angle, math.sqrt(2.0 * self._alpha * angle), g.body_rate_max_radps)
-        return rate * axis_body
+        gain = g.hold_attitude_gain_per_s if self.holding else g.attitude_gain_per_s
+        rate = min(gain * angle, math.sqrt(2.0 * self._alpha * angle), g.body_rate_max_radps)
+        return rate * axis_body + feedforward
 
     def torque_nm(self, x: np.ndarray, rate_des: np.ndarray) -> np.ndarray:
         """Return the body torque (3,) [N m] tracking rate_des, gyroscopic term and estimated w cancelled."""
         omega = x[9:12]
         jw = self._inertia * omega
-        tau = self._inertia * (
-            self.gains.rate_gain_per_s * (rate_des - omega) - self.disturbance_estimate[9:12]
-        )
+        gain = self.gains.hold_rate_gain_per_s if self.holding else self.gains.rate_gain_per_s
+        tau = self._inertia * (gain * (rate_des - omega) - self.disturbance_estimate[9:12])
         return np.clip(tau + np.cross(omega, jw), -self._torque_max, self._torque_max)
 
     def _estimate_disturbance(self, x: np.ndarray, t_s: float) -> None:
         """Estimate w as the last step's state change minus the model's (trapezoid), as an estimator would.
 
-        Only the velocity and body-rate rows are used (forces and torques the inputs can cancel);
-        they are bounded by g and by the torque limit's angular acceleration.
+        The position rows give the ground velocity (p' = v + w_p), the velocity and body-rate rows
+        the force and torque the inputs cancel, the roll and pitch rows a rate fed forward while
+        holding. They are bounded: w_p by ``POSITION_ROW_MAX_MPS``, w_v by g, w_e by
+        ``EULER_ROW_MAX_RADPS``, w_omega by the torque limit's angular acceleration.
         """
         if self._previous is None:
             return
@@ -328,7 +395,9 @@ class Failsafe:
             return
         model = 0.5 * (dynamics_numpy(x0, u0, self.vehicle) + dynamics_numpy(x, u0, self.vehicle))
         w = (x - x0) / dt - model
+        w[0:3] = np.clip(w[0:3], -POSITION_ROW_MAX_MPS, POSITION_ROW_MAX_MPS)
         w[3:6] = np.clip(w[3:6], -self.vehicle.gravity_mps2, self.vehicle.gravity_mps2)
+        w[6:9] = np.clip(w[6:9], -EULER_ROW_MAX_RADPS, EULER_ROW_MAX_RADPS)
         w[9:12] = np.clip(w[9:12], -self._torque_max / self._inertia, self._torque_max / self._inertia)
         self.disturbance_estimate = w
 

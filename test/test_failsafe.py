@@ -172,6 +172,10 @@ def test_failsafe_gains_are_validated() -> None:
         FailsafeGains(tilt_max_rad=1.0, arrest_tilt_max_rad=0.8)
     with pytest.raises(ValueError, match="> 0"):
         FailsafeGains(rate_gain_per_s=float("nan"))
+    with pytest.raises(ValueError, match="descending_tilt_max_rad"):
+        FailsafeGains(descending_tilt_max_rad=1.2)
+    with pytest.raises(ValueError, match="descending_tilt_max_rad"):
+        FailsafeGains(descending_tilt_max_rad=0.4)
     with pytest.raises(ValueError, match="land_speed"):
         Failsafe(VP, LIM, land_speed_mps=0.0)
     with pytest.raises(ValueError):
@@ -232,6 +236,31 @@ def test_a_steady_force_is_estimated_and_cancelled_in_the_hold() -> None:
     assert np.linalg.norm(x[-1, 0:3] - failsafe.hold_position_m) < 0.02
     assert np.linalg.norm(x[-1, 3:6]) < 0.01 and np.linalg.norm(x[-1, 9:12]) < 0.01
     assert np.linalg.norm(x[-1, 0:3] - x[0, 0:3]) < 0.3  # latched close to where it engaged
+
+
+def test_the_hold_keeps_its_point_over_the_ground_under_w_2_on_all_components() -> None:
+    # The random profile at W = 2 on all 12 rows (seed 0): w_p moves the position directly (p' = v + w_p),
+    # so the hold flies v = -w_p from its estimate, feeds -w_v forward, and its loops are fast enough to
+    # follow a w that steps every 0.5 s. Measured over 3-20 s: 0.36 m from the point at most, 1 s mean
+    # ground velocity 0.14 m/s on average and < 0.3 m/s 92 % of the time (the largest steps of w_p, up
+    # to 1.8 m/s, cannot be absorbed within 0.3 m under the 0.5 rad tilt bound and the torque limit).
+    # The hold before (velocity state held at zero, 2.5 /s) went 0.86 m away, 0.34 m/s, 49 %.
+    from bench.kill_sweep import ground_velocity_1s_mps
+    from sim_plant.disturbances import make_disturbance
+
+    disturbance = make_disturbance("random", 2.0, "all", 0, 0.5)
+    plant = Plant(VP, LIM, x0=_state(z=10.0), disturbance=disturbance)
+    failsafe = Failsafe(plant.vehicle, LIM)
+    path = fly_failsafe(plant, failsafe, 20.0)
+    t, x = path.times_s, path.states
+    assert failsafe.phase is FailsafePhase.HOLD
+    held = t >= 3.0
+    assert np.max(np.linalg.norm(x[held, 0:3] - failsafe.hold_position_m, axis=1)) < 0.45
+    ground = ground_velocity_1s_mps(t, x[:, 0:3])[held]
+    assert np.mean(ground) < 0.2 and np.mean(ground < 0.3) > 0.85
+    assert np.max(_tilt_deg(x[t >= 1.5])) <= 30.0
+    # The velocity state is not the ground velocity: holding still takes |v| = |w_p| (0.4 m/s at the median).
+    assert np.median(np.linalg.norm(x[held, 3:6], axis=1)) > 0.3
 
 
 @pytest.fixture(scope="module")

@@ -48,7 +48,7 @@ def test_the_tilt_bound_is_wide_for_a_second_then_ramps_down_over_0_3_s() -> Non
     f = Failsafe(VP, LIM)
     f.reset(10.0)
     assert f.engaged_s == 10.0 and f.phase is FailsafePhase.ARREST and f.hold_position_m is None
-    for t_s, bound in [(10.0, 0.8), (11.0, 0.8), (11.15, 0.65), (11.3, 0.5), (20.0, 0.5), (9.0, 0.8)]:
+    for t_s, bound in [(10.0, 1.0), (11.0, 1.0), (11.15, 0.75), (11.3, 0.5), (20.0, 0.5), (9.0, 1.0)]:
         assert f.tilt_bound_rad(t_s) == pytest.approx(bound, abs=1e-12), t_s
     f.phase = FailsafePhase.HOLD
     assert f.tilt_bound_rad(10.0) == 0.5
@@ -109,12 +109,12 @@ def test_land_latches_then_lands_within_5_cm_of_its_altitude(
 def test_while_arresting_the_velocity_loop_alone_acts_on_the_velocity() -> None:
     f = Failsafe(VP, LIM)
     f.reset(0.0)
-    np.testing.assert_allclose(f.desired_acceleration(state(vx=1.0), 0.0), [-2.5, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(f.desired_acceleration(state(x=7.0, vy=-1.0), 0.0), [0, 2.5, 0], atol=1e-12)
+    np.testing.assert_allclose(f.desired_acceleration(state(vx=1.0), 0.0), [-4.0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(f.desired_acceleration(state(x=7.0, vy=-1.0), 0.0), [0, 4.0, 0], atol=1e-12)
     np.testing.assert_allclose(f.desired_acceleration(state(vz=-3.0), 0.0), [0, 0, 12.0], atol=1e-12)
-    # a fall asks for all the thrust there is; a climb is slowed by at most 4 m/s^2
+    # a fall asks for all the thrust there is; a climb is slowed by at most 5 m/s^2
     np.testing.assert_allclose(f.desired_acceleration(state(vz=-10.0), 0.0), [0, 0, A_MAX - G], atol=1e-9)
-    np.testing.assert_allclose(f.desired_acceleration(state(vz=3.0), 0.0), [0, 0, -4.0], atol=1e-12)
+    np.testing.assert_allclose(f.desired_acceleration(state(vz=3.0), 0.0), [0, 0, -5.0], atol=1e-12)
     np.testing.assert_allclose(f.desired_acceleration(state(vz=0.5), 0.0), [0, 0, -2.0], atol=1e-12)
 
 
@@ -122,7 +122,7 @@ def test_the_horizontal_demand_is_held_to_the_tilt_bound_of_the_moment() -> None
     f = Failsafe(VP, LIM)
     f.reset(0.0)
     fast = state(vx=10.0)
-    np.testing.assert_allclose(f.desired_acceleration(fast, 0.0), [-G * math.tan(0.8), 0, 0], atol=1e-9)
+    np.testing.assert_allclose(f.desired_acceleration(fast, 0.0), [-G * math.tan(1.0), 0, 0], atol=1e-9)
     np.testing.assert_allclose(f.desired_acceleration(fast, 2.0), [-G * math.tan(0.5), 0, 0], atol=1e-9)
     diagonal = f.desired_acceleration(state(vx=10.0, vy=10.0), 2.0)
     np.testing.assert_allclose(diagonal, [-G * math.tan(0.5) / math.sqrt(2)] * 2 + [0], atol=1e-9)
@@ -131,12 +131,12 @@ def test_the_horizontal_demand_is_held_to_the_tilt_bound_of_the_moment() -> None
 def test_at_full_thrust_the_braking_keeps_its_share_and_the_lift_gives_way() -> None:
     f = Failsafe(VP, LIM)
     f.reset(0.0)
-    # falling 10 m/s at 3 m/s: the vertical takes all the thrust, the side demand of 7.5 m/s^2 is kept
+    # falling 10 m/s at 3 m/s: the vertical takes all the thrust, the side demand of 12 m/s^2 is kept
     a = f.desired_acceleration(state(vx=3.0, vz=-10.0), 0.0)
-    np.testing.assert_allclose(a, [-7.5, 0, math.sqrt(A_MAX**2 - 7.5**2) - G], atol=1e-9)
-    # at 20 m/s the side demand (50) is cut to the 1 g share
+    np.testing.assert_allclose(a, [-12.0, 0, math.sqrt(A_MAX**2 - 12.0**2) - G], atol=1e-9)
+    # at 20 m/s the side demand (80) is cut to the 1.5 g share
     a = f.desired_acceleration(state(vx=20.0, vz=-10.0), 0.0)
-    np.testing.assert_allclose(a, [-G, 0, math.sqrt(A_MAX**2 - G**2) - G], atol=1e-9)
+    np.testing.assert_allclose(a, [-1.5 * G, 0, math.sqrt(A_MAX**2 - 2.25 * G**2) - G], atol=1e-9)
     # a half share keeps half a g
     g_half = Failsafe(VP, LIM, gains=FailsafeGains(horizontal_share=0.5))
     a = g_half.desired_acceleration(state(vx=20.0, vz=-10.0), 0.0)
@@ -146,40 +146,53 @@ def test_at_full_thrust_the_braking_keeps_its_share_and_the_lift_gives_way() -> 
 def test_slowing_a_climb_leaves_the_lift_the_braking_needs() -> None:
     f = Failsafe(VP, LIM)
     f.reset(0.0)
-    # climbing 5 m/s at 4 m/s: -20 m/s^2 asked vertically, clipped to -4; the side braking (-10 asked)
-    # needs a lift of 10 / tan(0.8) = 9.7 m/s^2 > g - 4 so the vertical gives way to a lift of 9.7
-    a = f.desired_acceleration(state(vx=4.0, vz=5.0), 0.0)
-    lift = 10.0 / math.tan(0.8)
-    np.testing.assert_allclose(a, [-10.0, 0, lift - G], atol=1e-9)
+    # climbing 5 m/s at 2 m/s: -20 m/s^2 asked vertically, clipped to -5; the side braking (-8 asked)
+    # needs a lift of 8 / tan(1.0) = 5.1 m/s^2 > g - 5 so the vertical gives way to a lift of 5.1
+    a = f.desired_acceleration(state(vx=2.0, vz=5.0), 0.0)
+    lift = 8.0 / math.tan(1.0)
+    np.testing.assert_allclose(a, [-8.0, 0, lift - G], atol=1e-9)
 
 
 def test_holding_flies_back_to_the_latched_point_at_the_shaped_speed() -> None:
     f = latched()
     assert f.phase is FailsafePhase.HOLD
-    # 1 m off: v_des = min(k e, sqrt(2 a e), cap) = 1 m/s back, a = 2.5 (v_des - v)
-    np.testing.assert_allclose(f.desired_acceleration(state(x=1.0), 5.0), [-2.5, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(f.desired_acceleration(state(y=-0.2), 5.0), [0, 0.5, 0], atol=1e-12)
+    # 0.5 m off: v_des = min(k e, sqrt(2 a e), cap) = 0.5 m/s back, a = 8 (v_des - v) while holding
+    np.testing.assert_allclose(f.desired_acceleration(state(x=0.5), 5.0), [-4.0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(f.desired_acceleration(state(y=-0.2), 5.0), [0, 1.6, 0], atol=1e-12)
     # 10 m off: capped at 2 m/s, and toward the point along the diagonal
     a = f.desired_acceleration(state(x=6.0, y=8.0, vx=-1.2, vy=-1.6), 5.0)
     np.testing.assert_allclose(a, [0, 0, 0], atol=1e-12)
-    # 1.8 m off: sqrt(2 * 0.5 * g tan(0.5) * 1.8) = 3.1 > cap, k e = 1.8
-    np.testing.assert_allclose(f.desired_acceleration(state(x=1.8), 5.0), [-4.5, 0, 0], atol=1e-12)
-    # vertically: 1 m low -> 1 m/s up; 3 m high -> 1.5 m/s down (cap), a = 4 (v_des - v_z)
-    np.testing.assert_allclose(f.desired_acceleration(state(z=4.0), 5.0), [0, 0, 4.0], atol=1e-12)
-    np.testing.assert_allclose(f.desired_acceleration(state(z=8.0), 5.0), [0, 0, -4.0], atol=1e-12)
+    # 1 m off: 8 m/s^2 asked, held to the tilt bound g tan(0.5)
+    np.testing.assert_allclose(
+        f.desired_acceleration(state(x=1.0), 5.0), [-G * math.tan(0.5), 0, 0], atol=1e-9
+    )
+    # vertically: 0.5 m low -> 0.5 m/s up, a = 10 (v_des - v_z); 3 m high -> 1.5 m/s down (cap), -15
+    # asked, held to the descent bound of the hold, 8 m/s^2
+    np.testing.assert_allclose(f.desired_acceleration(state(z=4.5), 5.0), [0, 0, 5.0], atol=1e-12)
+    np.testing.assert_allclose(f.desired_acceleration(state(z=8.0), 5.0), [0, 0, -8.0], atol=1e-12)
     np.testing.assert_allclose(f.desired_acceleration(state(z=5.1, vz=-0.1), 5.0), [0, 0, 0], atol=1e-12)
     np.testing.assert_allclose(f.desired_acceleration(state(), 5.0), [0, 0, 0], atol=1e-12)
 
 
 def test_the_shaped_speed_is_what_the_braking_can_stop() -> None:
     # 0.9 m low with k = 3: k e = 2.7, sqrt(2 * 4 * 0.9) = 2.68, cap 5 -> 2.683 m/s up
-    gains = FailsafeGains(position_gain_per_s=3.0, vertical_speed_max_mps=5.0)
+    gains = FailsafeGains(
+        position_gain_per_s=3.0,
+        vertical_speed_max_mps=5.0,
+        descent_accel_max_mps2=4.0,
+        hold_horizontal_velocity_gain_per_s=2.5,
+        hold_vertical_velocity_gain_per_s=4.0,
+    )
     f = latched(gains=gains)
     a = f.desired_acceleration(state(z=4.1), 5.0)
     np.testing.assert_allclose(a, [0, 0, 4.0 * math.sqrt(2 * 4.0 * 0.9)], atol=1e-9)
     a = f.desired_acceleration(state(x=1.0), 5.0)  # sqrt(2 * 0.5 g tan 0.5 * 1) = 2.315 < 3 and < cap 2
     np.testing.assert_allclose(a, [-2.5 * 2.0, 0, 0], atol=1e-9)
-    f = latched(gains=FailsafeGains(position_gain_per_s=3.0, horizontal_speed_max_mps=10.0))
+    f = latched(
+        gains=FailsafeGains(
+            position_gain_per_s=3.0, horizontal_speed_max_mps=10.0, hold_horizontal_velocity_gain_per_s=2.5
+        )
+    )
     a = f.desired_acceleration(state(x=0.8), 5.0)  # k e = 2.4 > sqrt(2 * 0.5 g tan 0.5 * 0.8) = 2.07
     np.testing.assert_allclose(a, [-2.5 * math.sqrt(G * math.tan(0.5) * 0.8), 0, 0], atol=1e-9)
     a = f.desired_acceleration(state(x=1.0), 5.0)  # 2.5 * 2.3 m/s^2 is past the tilt bound: g tan 0.5
@@ -189,12 +202,14 @@ def test_the_shaped_speed_is_what_the_braking_can_stop() -> None:
 def test_landing_descends_at_the_land_speed() -> None:
     f = latched("land", land_speed_mps=0.5)
     assert f.phase is FailsafePhase.LANDING
-    np.testing.assert_allclose(f.desired_acceleration(state(), 5.0), [0, 0, -2.0], atol=1e-12)
+    np.testing.assert_allclose(f.desired_acceleration(state(), 5.0), [0, 0, -5.0], atol=1e-12)
     np.testing.assert_allclose(f.desired_acceleration(state(vz=-0.5), 5.0), [0, 0, 0], atol=1e-12)
     # close to the ground the shaped speed is smaller than the land speed: 0.2 m -> 0.2 m/s
-    np.testing.assert_allclose(f.desired_acceleration(state(z=0.2), 5.0), [0, 0, -0.8], atol=1e-12)
-    f = latched("land", land_speed_mps=1.0)
-    np.testing.assert_allclose(f.desired_acceleration(state(), 5.0), [0, 0, -4.0], atol=1e-12)
+    np.testing.assert_allclose(f.desired_acceleration(state(z=0.2), 5.0), [0, 0, -2.0], atol=1e-12)
+    f = latched("land", land_speed_mps=0.7)
+    np.testing.assert_allclose(f.desired_acceleration(state(), 5.0), [0, 0, -7.0], atol=1e-12)
+    f = latched("land", land_speed_mps=1.0)  # -10 asked, held to the descent bound of the hold
+    np.testing.assert_allclose(f.desired_acceleration(state(), 5.0), [0, 0, -8.0], atol=1e-12)
 
 
 def test_an_estimated_force_is_cancelled_in_the_demand() -> None:
@@ -336,9 +351,9 @@ def test_one_command_is_the_whole_cascade() -> None:
     f = Failsafe(VP, LIM)
     x = state(vx=1.0, phi=0.2)
     u = f.command(x, 0.0)
-    # a = (-2.5, 0, 0) -> thrust m g / cos 0.2; b3_des tilted toward -x, body tilted about x
+    # a = (-4, 0, 0) -> thrust m g / cos 0.2; b3_des tilted toward -x, body tilted about x
     assert u[0] == pytest.approx(M * G / math.cos(0.2))
-    a = np.array([-2.5, 0.0, G])
+    a = np.array([-4.0, 0.0, G])
     b3_des = a / np.linalg.norm(a)
     f2 = Failsafe(VP, LIM)
     lower, upper = LIM.input_bounds()
@@ -427,7 +442,7 @@ def test_within_a_nanometre_of_the_hold_point_no_horizontal_demand_is_made() -> 
 def test_gain_guards_at_their_edges_and_the_defaults() -> None:
     assert FailsafeGains(arrest_tilt_max_rad=1.1).arrest_tilt_max_rad == 1.1  # below pi/2 is allowed
     with pytest.raises(ValueError, match=r"^failsafe gains need tilt_max_rad <= arrest_tilt_max_rad < pi/2$"):
-        FailsafeGains(tilt_max_rad=0.9)
+        FailsafeGains(tilt_max_rad=1.05)
     with pytest.raises(ValueError, match=r"^failsafe braking_fraction and thrust_cos_min must be <= 1$"):
         FailsafeGains(braking_fraction=2.0)
     f = Failsafe(VP, LIM)
