@@ -189,6 +189,34 @@ def judge(
     return out
 
 
+def position_row_figures(disturbance: Any, times_s: np.ndarray) -> dict[str, float]:
+    """Return what the position rows of w did over a kill's record (times from the kill on) [m/s, s].
+
+    ``position_row_w_last_2s_mps``: the mean |w_p| over the last 2 s (the speed the velocity state
+    needs to hold still). ``largest_position_row_step_mps``: the largest step of w_p from 1 s after
+    the kill on, and ``..._after_kill_s`` when: the ground velocity jumps by it at once, and the hold
+    needs a re-tilt (within its 0.5 rad bound and the torque limit) to follow it.
+    """
+    times_s = np.asarray(times_s, float)
+    w_p = np.array([disturbance(float(t))[0:3] for t in times_s])
+    last = times_s >= times_s[-1] - 2.0
+    jumps = np.linalg.norm(np.diff(w_p, axis=0), axis=1)
+    jumps[times_s[1:] < times_s[0] + 1.0] = 0.0
+    k = int(np.argmax(jumps))
+    return {
+        "position_row_w_last_2s_mps": float(np.mean(np.linalg.norm(w_p[last], axis=1))),
+        "largest_position_row_step_mps": float(jumps[k]),
+        "largest_position_row_step_after_kill_s": float(times_s[k + 1] - times_s[0]),
+    }
+
+
+def sweep_disturbance(bound: float, opt: SweepOptions) -> Any:
+    """Return the disturbance the plant flies in a sweep at W = bound (the random profile, or none)."""
+    from sim_plant.disturbances import make_disturbance
+
+    return make_disturbance("random" if bound > 0 else "none", bound, opt.components, opt.seed, 0.5)
+
+
 # ---- in-process
 @dataclasses.dataclass(frozen=True)
 class SweepOptions:
@@ -202,7 +230,6 @@ class SweepOptions:
 
 def inprocess_sweep(bound: float, kill_times_s: tuple[float, ...], opt: SweepOptions) -> list[dict[str, Any]]:
     """Fly the mission once in-process, then fail it at every kill time; return the judged kills."""
-    from sim_plant.disturbances import make_disturbance
     from sim_plant.failsafe import Failsafe, fly_failsafe
     from sim_plant.plant import Plant
     from vhmpc_ros.core.params import load_config
@@ -213,7 +240,7 @@ def inprocess_sweep(bound: float, kill_times_s: tuple[float, ...], opt: SweepOpt
     cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=0.0))
 
     def disturbance():
-        return make_disturbance("random" if bound > 0 else "none", bound, opt.components, opt.seed, 0.5)
+        return sweep_disturbance(bound, opt)
 
     flight = run_closed_loop(cfg, cfg.mission, disturbance=disturbance(), max_time_s=15.0)
     out = []
@@ -232,17 +259,7 @@ def inprocess_sweep(bound: float, kill_times_s: tuple[float, ...], opt: SweepOpt
         result["final_phase"] = failsafe.phase.value
         # w on the position rows moves the vehicle at |w_p| whatever the thrust: holding a point
         # needs |v| = |w_p|, and stopping (v = 0) drifts at |w_p|; rest (< 0.3 m/s) needs |w_p| < 0.3.
-        w = disturbance()
-        w_p = np.array([w(float(t))[0:3] for t in times])
-        last = times >= times[-1] - 2.0
-        result["position_row_w_last_2s_mps"] = float(np.mean(np.linalg.norm(w_p[last], axis=1)))
-        # The largest step of w_p from 1 s after the kill on: the ground velocity jumps by it at once,
-        # and the hold needs a re-tilt (within its 0.5 rad bound and the torque limit) to follow it.
-        jumps = np.linalg.norm(np.diff(w_p, axis=0), axis=1)
-        jumps[times[1:] < times[0] + 1.0] = 0.0
-        k_jump = int(np.argmax(jumps))
-        result["largest_position_row_step_mps"] = float(jumps[k_jump])
-        result["largest_position_row_step_after_kill_s"] = float(times[k_jump + 1] - times[0])
+        result.update(position_row_figures(disturbance(), times))
         out.append(result)
     return out
 
@@ -400,6 +417,9 @@ def process_kill(mode: str, bound: float, t_kill_s: float, opt: SweepOptions) ->
         keys = ("failsafe_engagements", "failsafe_releases", "failsafe_phase", "skipped_s", "resends")
         result["plant"] = {k: flight.watcher.plant.get(k) for k in keys}
         result["nonfinite_setpoints"] = flight.nonfinite_setpoints
+        if mode == "lockstep":  # the odometry is stamped with the plant's own time, as w is
+            after = times >= last_command_s - 1e-9
+            result.update(position_row_figures(sweep_disturbance(bound, opt), times[after]))
     finally:
         codes = flight.close()
     result["exit_codes"] = codes

@@ -77,6 +77,11 @@ HARD = [
      None, None),
     ("climbing 10 m/s at 9.4 m/s horizontal", _state(vx=8.0, vy=-5.0, vz=10.0), 1.5, None, None),
     ("yawing 10 rad/s", _state(r=10.0), 1.5, None, None),
+    # A realtime kill caught the vehicle at 82 deg and 6.4 m/s sideways; here its thrust pushes along the
+    # motion while it falls and rolls further: 6.92 m travelled against the 7.29 m limit (8.12 m before
+    # the harder arrest braking).
+    ("tilted 82 deg along 6.4 m/s sideways, falling 3 m/s", _state(vy=6.4, vz=-3.0, phi=-1.43, p=-3.0), 1.5,
+     None, None),
 ]  # fmt: skip
 
 
