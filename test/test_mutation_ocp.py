@@ -383,3 +383,208 @@ def test_a_warm_start_from_its_own_solution_converges_in_a_few_iterations() -> N
     assert first.status is SolveStatus.OPTIMAL and again.status is SolveStatus.OPTIMAL
     assert again.cost == pytest.approx(first.cost, rel=1e-6)
     assert again.iterations <= 15 < first.iterations, (again.iterations, first.iterations)
+
+
+# ---- survivors of the whole ocp group (all 1084 mutants), each killed by its outcome
+
+
+def test_a_solved_plan_moves_as_the_model_says_at_its_nodes() -> None:
+    """dx*/dt of the plan's polynomial (central differences of Trajectory.state_at) is f(x*, u*).
+
+    Measured: 3e-9 off where the largest |f| is 62, at the interior nodes of a 1 m move; held to
+    1e-4 of |f|.
+    (A collocation with its time scale 3 times too large is off by 125.)
+    """
+    from vhmpc_ros.core.model import dynamics_numpy
+
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=8))
+    final = np.zeros(12)
+    final[0:3] = [1.0, 0.5, 0.0]
+    traj = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4).trajectory
+    t_nodes = traj.t0_s + 0.5 * traj.durations_s[0] * (traj.tau + 1.0)
+    h = 1e-6
+    worst, scale = 0.0, 0.0
+    for t in t_nodes[1:-1]:
+        rate = (traj.state_at(t + h) - traj.state_at(t - h)) / (2 * h)
+        f = dynamics_numpy(traj.state_at(t), traj.control_at(t), VP)
+        worst, scale = max(worst, float(np.max(np.abs(rate - f)))), max(scale, float(np.max(np.abs(f))))
+    assert worst < 1e-4 * scale, (worst, scale)
+
+
+def test_the_torque_cost_of_an_array_is_an_array_of_its_columns() -> None:
+    u = np.array([[3.0, 0.0], [0.0, 0.3], [4.0, 0.0], [0.0, 0.1]])
+    cost = running_cost(u, 0.0, 0.5, LIM)
+    assert isinstance(cost, np.ndarray) and cost.shape == (2,)
+
+
+def test_refusals_say_what_is_wrong_in_their_own_words() -> None:
+    with pytest.raises(ValueError, match=r"^the torque term needs the limits \(tau_max\)$"):
+        running_cost(np.zeros((4, 1)), 0.0, 0.5)
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3))
+    with pytest.raises(ValueError, match=r"^trajectory shape does not match the NLP$"):
+        ocp.pack(polynomial_trajectory(3, 2, 1))
+    with pytest.raises(ValueError, match=r"^a solve deadline needs an NLP built with deadline_stop$"):
+        ocp.solve(np.zeros(12), np.zeros((0, 3)), np.zeros(12), 1e-4, deadline_s=1.0)
+
+
+@pytest.mark.parametrize(
+    "changes, words",
+    [
+        ({"nodes_per_phase": 1}, r"^nodes_per_phase N must be in \[2, 60\], got 1$"),
+        ({"nodes_per_phase": 61}, r"^nodes_per_phase N must be in \[2, 60\], got 61$"),
+        ({"nodes_later_phases": 1}, r"^nodes_later_phases must be in \[2, 60\], got 1$"),
+        ({"nodes_later_phases": 61}, r"^nodes_later_phases must be in \[2, 60\], got 61$"),
+        ({"terminal": "hover"}, r"^terminal must be one of \('rest', 'stop', 'position'\), got 'hover'$"),
+        ({"duration_min_s": 0.0}, r"^need 0 < duration_min_s < duration_max_s$"),
+        ({"duration_min_s": 2.0, "duration_max_s": 2.0}, r"^need 0 < duration_min_s < duration_max_s$"),
+    ],
+)
+def test_settings_outside_their_ranges_are_refused_by_name(changes: dict, words: str) -> None:
+    with pytest.raises(ValueError, match=words):
+        OcpSettings(n_phases=2, **changes)
+
+
+def test_settings_at_the_edges_of_their_ranges_are_accepted() -> None:
+    for n in (2, 60):
+        assert OcpSettings(n_phases=2, nodes_per_phase=n, nodes_later_phases=n).phase_nodes == (n, n)
+
+
+def test_a_long_segment_is_guessed_at_the_longest_phase_by_default() -> None:
+    sigma = np.array([0.0, 0.5, 1.0])
+    durations, _, _ = straight_line_guess(
+        np.zeros(12), np.zeros((0, 3)), np.r_[1e4, np.zeros(11)], VP, [sigma]
+    )
+    np.testing.assert_array_equal(durations, [30.0])
+    short = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, duration_max_s=5.0))
+    guess = short.initial_guess(np.zeros(12), np.zeros((0, 3)), np.r_[1e3, np.zeros(11)])
+    np.testing.assert_array_equal(guess.durations_s, [5.0])  # the NLP's own longest phase
+
+
+def test_a_tighter_node_tilt_bound_holds_on_the_plan(ocp3: WaypointOcp) -> None:
+    lbx, ubx = ocp3.bounds(np.zeros(12), np.ones((2, 3)), np.zeros(12), tilt_max_rad=0.8)
+    _, x_lo, _ = split(ocp3, lbx)
+    _, x_hi, _ = split(ocp3, ubx)
+    np.testing.assert_array_equal(x_hi[1:12, 6:8], np.full((11, 2), 0.8))
+    np.testing.assert_array_equal(x_lo[1:12, 6:8], np.full((11, 2), -0.8))
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=8))
+    final = np.zeros(12)
+    final[0:3] = [2.0, 0.0, 0.0]
+    sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4, tilt_max_rad=0.2)
+    assert sol.status.usable
+    assert np.max(np.abs(sol.trajectory.states[0, :, 6:8])) <= 0.2 + 1e-8
+    free = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4)
+    assert np.max(np.abs(free.trajectory.states[0, :, 6:8])) > 0.3  # the bound was active
+    assert free.trajectory.t0_s == 0.0  # stamped at 0 unless told
+
+
+def test_the_node_after_a_tilted_start_may_stay_as_tilted_on_the_smallest_grid() -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=2))  # three state columns
+    x0 = np.zeros(12)
+    x0[6] = 1.4
+    lbx, _ = ocp.bounds(x0, np.zeros((0, 3)), np.zeros(12))
+    assert split(ocp, lbx)[1][1, 6] == -1.4
+
+
+def test_a_warm_start_sits_next_to_the_bounds_its_guess_is_on() -> None:
+    """No iterations: IPOPT returns its starting point, pushed 1e-6 inside the bounds (not 1e-5)."""
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=8, warm_start=True, max_iter=0))
+    final = np.zeros(12)
+    final[0] = 1.0
+    guess = ocp.initial_guess(np.zeros(12), np.zeros((0, 3)), final)
+    guess.controls[0, 3, 0] = 0.0  # no thrust: on its lower bound
+    guess.durations_s[0] = 0.02  # the shortest phase
+    sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4, guess=guess)
+    assert sol.status is SolveStatus.ITERATION_LIMIT
+    assert 0.0 < sol.trajectory.controls[0, 3, 0] <= 2e-6
+    assert 0.02 < sol.trajectory.durations_s[0] <= 0.02 + 2e-6
+
+
+def test_a_solve_prints_nothing(capfd: pytest.CaptureFixture) -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=8))
+    final = np.zeros(12)
+    final[0] = 1.0
+    capfd.readouterr()
+    assert ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4).status.usable
+    # this one fails (restoration failed, seen with N = 6): errors are not printed either
+    failing = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=6))
+    assert failing.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4).status is SolveStatus.FAILED
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_the_solver_and_its_deadline_carry_the_names_errors_are_reported_with() -> None:
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, deadline_stop=True))
+    assert ocp._solver.name() == "vhmpc_ocp" and ocp._deadline.name() == "vhmpc_deadline"
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now_s = 100.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def test_a_deadline_stops_only_once_it_has_passed(monkeypatch: pytest.MonkeyPatch) -> None:
+    from vhmpc_ros.core import ocp as ocp_module
+
+    clock = Clock()
+    monkeypatch.setattr(ocp_module.time, "perf_counter", clock)
+    deadline = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, deadline_stop=True))._deadline
+    deadline.at_s = 100.0
+    assert deadline.eval([]) == [0]  # exactly at the deadline: not yet
+    clock.now_s = 100.5
+    assert deadline.eval([]) == [1]
+
+
+class TimedSolver(BrokenSolver):
+    """BrokenSolver that takes 0.25 s of a fake clock; mode "bare" answers with no statistics."""
+
+    def __init__(self, ocp: WaypointOcp, mode: str, clock: Clock) -> None:
+        super().__init__(ocp, mode)
+        self.clock = clock
+
+    def __call__(self, **args):
+        self.clock.now_s += 0.25
+        if self.mode == "bare":
+            n_g = self.ocp._n_g
+            x = np.array(args["x0"], dtype=float)
+            return {"x": x, "f": 1.0, "lam_g": np.zeros(n_g), "lam_x": np.zeros_like(x), "g": np.zeros(n_g)}
+        return super().__call__(**args)
+
+    def stats(self) -> dict:
+        return {} if self.mode == "bare" else super().stats()
+
+
+@pytest.mark.parametrize("mode", ["raise", "nan", "bare"])
+def test_every_outcome_reports_the_time_the_solver_took_and_a_solver_without_statistics_failed(
+    mode: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from vhmpc_ros.core import ocp as ocp_module
+
+    clock = Clock()
+    monkeypatch.setattr(ocp_module.time, "perf_counter", clock)
+    ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3))
+    monkeypatch.setattr(ocp, "_solver", TimedSolver(ocp, mode, clock))
+    final = np.zeros(12)
+    final[0] = 1.0
+    sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4)
+    assert sol.solve_time_s == pytest.approx(0.25)
+    if mode == "bare":  # no return status, no iteration count: an unknown outcome is a failure
+        assert (sol.status, sol.solver_status, sol.iterations) == (SolveStatus.FAILED, "unknown", 0)
+
+
+def test_unpacking_an_integer_vector_gives_float_durations_at_time_zero(ocp3: WaypointOcp) -> None:
+    traj = ocp3.unpack(np.ones(ocp3.n_vars, dtype=int))
+    assert traj.t0_s == 0.0 and traj.durations_s.dtype == np.float64
+
+
+def test_building_the_nlp_calls_no_numpy_function_on_casadi_values() -> None:
+    """CasADi 3.8 warns (FutureWarning, issue 2959) when numpy functions get CasADi values: their
+    result type is to change. The cost must use CasADi's own functions on symbols, numpy's on arrays."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)
+        WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, torque_regularization=0.5))
+        running_cost(np.ones((4, 3)), 0.1, 0.5, LIM)
