@@ -126,6 +126,11 @@ def tilt_rad(x: np.ndarray) -> np.ndarray | float:
 DESCENT_NARROWING_MPS = 0.3  # descent speed over which the arrest tilt bound narrows
 POSITION_ROW_MAX_MPS = 5.0  # bound on the estimated position-row disturbance w_p
 EULER_ROW_MAX_RADPS = 2.0  # bound on the estimated Euler-angle-row disturbance w_e
+# The hold's loops are fast for a 100 Hz command (rate gain 60 /s: 0.6 per step). A loop whose
+# gain times the command period passes 1 overshoots every step and, from 2 on, diverges, so
+# with a slower command the hold gains are scaled down together (their ratios kept) until the
+# rate loop's is HOLD_GAIN_STEP_MAX per period, never below the arrest gains (or the hold's, if lower).
+HOLD_GAIN_STEP_MAX = 0.8
 
 UPRIGHT_TILT_RAD = 0.5  # an attitude-guard engagement ends only this upright ...
 UPRIGHT_RATE_RADPS = 0.5  # ... and this still
@@ -221,7 +226,8 @@ class Failsafe:
         self.hold_position_m: np.ndarray | None = None
         self.engaged_s = float(t_s)
         self._previous: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, x, u) of the last command
-        self.disturbance_estimate = np.zeros(NX)  # w the last step showed (velocity and rate rows used)
+        self.period_s: float | None = None  # time between the last two commands [s]
+        self.disturbance_estimate = np.zeros(NX)  # w the last step showed (all rows used)
 
     def tilt_bound_rad(self, t_s: float) -> float:
         """Return the commanded-tilt bound [rad] at time t_s: larger while arresting, early on."""
@@ -300,9 +306,9 @@ class Failsafe:
             speed = _shaped_demand(dist, g.position_gain_per_s, 0.5 * ah_brake, g.horizontal_speed_max_mps)
             vh_des = e / dist * speed if dist > 1e-9 else np.zeros(2)
         w = self.disturbance_estimate[3:6]  # the estimated force disturbance, cancelled
-        k_h = g.horizontal_velocity_gain_per_s if hold is None else g.hold_horizontal_velocity_gain_per_s
+        k_h = self._gain(g.horizontal_velocity_gain_per_s, g.hold_horizontal_velocity_gain_per_s)
         ah = k_h * (vh_des - v[0:2]) - w[0:2]
-        k_z = g.vertical_velocity_gain_per_s if hold is None else g.hold_vertical_velocity_gain_per_s
+        k_z = self._gain(g.vertical_velocity_gain_per_s, g.hold_vertical_velocity_gain_per_s)
         az = k_z * (vz_des - v[2]) - w[2]
         # Slowing a climb must not take the lift the horizontal braking needs (a climb loses no height).
         lift_for_horizontal = float(np.linalg.norm(ah)) / math.tan(tilt_bound)
@@ -340,6 +346,16 @@ class Failsafe:
         """Return True once the position is latched (hold, landing, landed): the faster loops fly."""
         return self.phase is not FailsafePhase.ARREST
 
+    def hold_gain_scale(self) -> float:
+        """Return the factor (<= 1) on the hold gains for the command period seen (1 when unknown)."""
+        if self.period_s is None:
+            return 1.0
+        return min(1.0, HOLD_GAIN_STEP_MAX / (self.gains.hold_rate_gain_per_s * self.period_s))
+
+    def _gain(self, arrest: float, hold: float) -> float:
+        """Return the loop gain [1/s]: the arrest gain, or the scaled hold gain (not below both)."""
+        return max(min(arrest, hold), self.hold_gain_scale() * hold) if self.holding else arrest
+
     def euler_rate_feedforward_radps(self, x: np.ndarray) -> np.ndarray:
         """Return the body rates (3,) [rad/s] that cancel the estimated roll and pitch rows of w.
 
@@ -367,7 +383,7 @@ class Failsafe:
         axis_body[2] = 0.0  # perpendicular to b3 already; drop round-off so yaw stays free
         axis_body /= np.linalg.norm(axis_body)
         g = self.gains
-        gain = g.hold_attitude_gain_per_s if self.holding else g.attitude_gain_per_s
+        gain = self._gain(g.attitude_gain_per_s, g.hold_attitude_gain_per_s)
         rate = min(gain * angle, math.sqrt(2.0 * self._alpha * angle), g.body_rate_max_radps)
         return rate * axis_body + feedforward
 
@@ -375,7 +391,7 @@ class Failsafe:
         """Return the body torque (3,) [N m] tracking rate_des, gyroscopic term and estimated w cancelled."""
         omega = x[9:12]
         jw = self._inertia * omega
-        gain = self.gains.hold_rate_gain_per_s if self.holding else self.gains.rate_gain_per_s
+        gain = self._gain(self.gains.rate_gain_per_s, self.gains.hold_rate_gain_per_s)
         tau = self._inertia * (gain * (rate_des - omega) - self.disturbance_estimate[9:12])
         return np.clip(tau + np.cross(omega, jw), -self._torque_max, self._torque_max)
 
@@ -406,6 +422,8 @@ class Failsafe:
         x = np.asarray(x, dtype=float)
         if x.shape != (NX,) or not np.all(np.isfinite(x)):
             raise ValueError(f"failsafe needs a finite state of {NX} numbers, got {x!r}")
+        if self._previous is not None and t_s - self._previous[0] > 1e-6:
+            self.period_s = float(t_s - self._previous[0])
         self._estimate_disturbance(x, t_s)
         self._update_phase(x)
         a_des = self.desired_acceleration(x, t_s)

@@ -342,3 +342,35 @@ def test_the_judge_at_w_gt_0_calls_a_vehicle_drifting_at_0_5_mps_not_at_rest() -
     x[200:, 0] = x[200, 0]
     stopped = _judged(x, disturbed=True)
     assert stopped["ok"]["rest"] and stopped["time_to_ground_rest_s"] == pytest.approx(2.0 + 0.4, abs=0.02)
+
+
+@pytest.mark.parametrize(
+    "x0",
+    [
+        _state(phi=math.radians(131), p=13.9, vz=-10.0),  # tumbling
+        _state(theta=math.radians(85), vx=5.0),
+        _state(phi=1.2, theta=-0.9, vx=4.5, vy=4.5, vz=-3.0, p=1.0),  # a realtime kill's state
+    ],
+    ids=["tumbling", "pitched-85-deg", "kill-state"],
+)
+def test_a_failsafe_commanded_at_20_hz_still_comes_to_rest_and_holds(x0: np.ndarray) -> None:
+    """The hold's fast loops are scaled to the command period: at 20 Hz they would diverge unscaled.
+
+    Unscaled (hold rate gain 60 /s, 3 per 50 ms step) these starts end in a limit cycle: tilt
+    13-25 deg and body rates 5-7 rad/s over the last 3 s of 8 s. Scaled, they are at rest.
+    """
+    plant = Plant(VP, LIM, x0=x0)
+    failsafe = Failsafe(plant.vehicle, LIM)
+    path = fly_failsafe(plant, failsafe, 8.0, period_s=0.05)
+    t, x = path.times_s, path.states
+    late = t >= t[-1] - 3.0
+    assert failsafe.phase is FailsafePhase.HOLD
+    assert failsafe.hold_gain_scale() == pytest.approx(0.8 / (60.0 * 0.05))
+    assert np.max(_tilt_deg(x[late])) <= 2.0
+    assert np.max(np.linalg.norm(x[late, 9:12], axis=1)) < 0.2
+    assert np.max(np.linalg.norm(x[late, 3:6], axis=1)) < 0.3
+
+
+def test_at_the_default_100_hz_the_hold_gains_are_not_scaled() -> None:
+    _, _, failsafe = _fly(_state(vx=2.0), duration_s=3.0)
+    assert failsafe.phase is FailsafePhase.HOLD and failsafe.hold_gain_scale() == 1.0
