@@ -5,7 +5,7 @@ Two in-process measurements (the plant's RK4, simulated time, deterministic):
 - ``held``: the failsafe engaged at rest at 10 m and flown for ``--duration-s`` under the
   random profile (W, all 12 components, a new w every 0.5 s) for each seed; figures from
   ``--settle-s`` on: the largest distance from the latched point, the 1 s mean ground
-  velocity (``bench.kill_sweep.ground_velocity_1s_mps``: mean, largest, share of the time
+  speed (``bench.kill_sweep.ground_speed_1s_mps``: mean, largest, share of the time
   below the 0.3 m/s rest speed), the largest tilt and |v|;
 - ``steps``: held at rest, then w_p steps by ``dw`` m/s along x at t = 1 s; the largest
   displacement it causes and when, against dw^2 / (2 g tan(tilt bound)), what an instant
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.kill_sweep import REST_SPEED_MPS, ground_velocity_1s_mps
+from bench.kill_sweep import REST_SPEED_MPS, ground_speed_1s_mps
 
 
 def held(bound: float, seed: int, duration_s: float, settle_s: float) -> dict[str, Any]:
@@ -46,15 +46,15 @@ def held(bound: float, seed: int, duration_s: float, settle_s: float) -> dict[st
     path = fly_failsafe(plant, failsafe, duration_s)
     t, x = path.times_s, path.states
     late = t >= settle_s
-    ground = ground_velocity_1s_mps(t, x[:, 0:3])[late]
+    ground = ground_speed_1s_mps(t, x[:, 0:3])[late]
     return {
         "seed": seed,
         "phase": failsafe.phase.value,
         "max_distance_from_hold_point_m": float(
             np.max(np.linalg.norm(x[late, 0:3] - failsafe.hold_position_m, axis=1))
         ),
-        "mean_ground_velocity_1s_mps": float(np.mean(ground)),
-        "max_ground_velocity_1s_mps": float(np.max(ground)),
+        "mean_ground_speed_1s_mps": float(np.mean(ground)),
+        "max_ground_speed_1s_mps": float(np.max(ground)),
         "share_below_rest_speed": float(np.mean(ground < REST_SPEED_MPS)),
         "max_tilt_deg": float(np.degrees(np.max(tilt_rad(x[late])))),
         "median_speed_state_mps": float(np.median(np.linalg.norm(x[late, 3:6], axis=1))),

@@ -11,7 +11,7 @@ kill is judged against:
   when descending, <= 1 m otherwise;
 - horizontal distance from the kill point <= 2 m + v_h^2 / (2 g) + 0.5 s v_h;
 - at rest (speed < 0.3 m/s, body rates < 0.2 rad/s) within 5 s, and staying so. At W > 0 rest
-  is judged over the ground: the 1 s mean ground velocity (from the recorded positions) below
+  is judged over the ground: the 1 s mean ground speed (path length of the recorded positions) below
   0.3 m/s, staying so (see :func:`judge`); the strict figures are reported beside it.
 
 Modes:
@@ -57,7 +57,7 @@ LATE_TILT_AFTER_S = 1.5
 LATE_TILT_MAX_DEG = 30.0
 OBSERVE_S = 6.0  # flown after the kill
 REST_STRICT = "instantaneous speed and body rate"  # W = 0
-REST_GROUND = "1 s mean ground velocity (displacement of the positions over the trailing 1 s)"  # W > 0
+REST_GROUND = "1 s mean ground speed (path length of the positions over the trailing 1 s)"  # W > 0
 
 
 def limits_for(
@@ -88,8 +88,8 @@ def _moving_mean(t: np.ndarray, v: np.ndarray, window_s: float) -> np.ndarray:
     return (c[idx + 1] - c[start]) / (idx + 1 - start)
 
 
-def ground_velocity_1s_mps(t: np.ndarray, positions_m: np.ndarray, window_s: float = 1.0) -> np.ndarray:
-    """Return the magnitude of the mean ground velocity over the trailing window at every sample [m/s].
+def ground_speed_1s_mps(t: np.ndarray, positions_m: np.ndarray, window_s: float = 1.0) -> np.ndarray:
+    """Return the mean ground speed over the trailing window at every sample [m/s].
 
     Parameters
     ----------
@@ -103,17 +103,20 @@ def ground_velocity_1s_mps(t: np.ndarray, positions_m: np.ndarray, window_s: flo
     Returns
     -------
     (n,) array
-        |p(t) - p(t - window)| / window: the displacement over the ground, whatever moved the
-        vehicle (its velocity state or a disturbance on the position rows). ``inf`` where the
-        window holds a single sample (nothing to judge from).
+        The length of the path the recorded positions travel over the trailing window, divided
+        by the time it spans: the ground speed averaged over 1 s, whatever moved the vehicle (its
+        velocity state or a disturbance on the position rows). A motion that comes back within
+        the window counts in full (a net displacement would not). ``inf`` where the window holds
+        a single sample (nothing to judge from).
     """
     t = np.asarray(t, float)
     p = np.asarray(positions_m, float)
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     start = np.searchsorted(t, t - window_s + 1e-12)
     span = t - t[start]
-    disp = np.linalg.norm(p - p[start], axis=1)
+    path = travelled - travelled[start]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(span > 0, disp / np.where(span > 0, span, 1.0), np.inf)
+        return np.where(span > 0, path / np.where(span > 0, span, 1.0), np.inf)
 
 
 def judge(
@@ -129,8 +132,8 @@ def judge(
     states : (n, 12) array
         States at those times.
     disturbed : bool
-        W > 0: judge rest on the ground: the magnitude of the 1 s mean ground velocity (the
-        displacement of the recorded positions over the trailing 1 s) below the rest speed,
+        W > 0: judge rest on the ground: the 1 s mean ground speed (the path length of the
+        recorded positions over the trailing 1 s) below the rest speed,
         staying so (``REST_GROUND``). With w on the position rows, p' = v + w_p: the
         velocity state is not the ground velocity, and holding a point takes v = -w_p. The
         random profile also changes w every 0.5 s by about W, so the vehicle must re-tilt by
@@ -152,7 +155,7 @@ def judge(
     strict_rest_s = _rest_time_s(t, speed, rate)
     mean_speed = _moving_mean(t, speed, 1.0)
     settled_s = _rest_time_s(t, mean_speed, np.zeros_like(rate))
-    ground = ground_velocity_1s_mps(t, x[:, 0:3])
+    ground = ground_speed_1s_mps(t, x[:, 0:3])
     ground_rest_s = _rest_time_s(t, ground, np.zeros_like(rate))
     rest_s = ground_rest_s if disturbed else strict_rest_s
     last_2s = t >= t[-1] - 2.0
@@ -172,7 +175,7 @@ def judge(
         "rest_judged_on": REST_GROUND if disturbed else REST_STRICT,
         "mean_rate_last_2s_radps": float(np.mean(rate[last_2s])),
         "max_mean_speed_last_2s_mps": float(np.max(mean_speed[last_2s])),
-        "max_ground_velocity_1s_last_2s_mps": float(np.max(ground[last_2s])),
+        "max_ground_speed_1s_last_2s_mps": float(np.max(ground[last_2s])),
         "max_speed_last_2s_mps": float(np.max(speed[last_2s])),
         "max_rate_last_2s_radps": float(np.max(rate[last_2s])),
         "observed_s": float(t[-1]),
@@ -480,7 +483,7 @@ def worst(results: list[dict[str, Any]]) -> dict[str, Any]:
         ),
         "time_to_rest_s": None if any(v is None for v in rest) else max(rest),
         "rest_judged_on": sorted({r["rest_judged_on"] for r in results}),
-        "max_ground_velocity_1s_last_2s_mps": max(r["max_ground_velocity_1s_last_2s_mps"] for r in results),
+        "max_ground_speed_1s_last_2s_mps": max(r["max_ground_speed_1s_last_2s_mps"] for r in results),
         "strict_rest_within_5s": sum(
             r["time_to_strict_rest_s"] is not None and r["time_to_strict_rest_s"] <= REST_WITHIN_S
             for r in results

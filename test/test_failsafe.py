@@ -246,11 +246,11 @@ def test_a_steady_force_is_estimated_and_cancelled_in_the_hold() -> None:
 def test_the_hold_keeps_its_point_over_the_ground_under_w_2_on_all_components() -> None:
     # The random profile at W = 2 on all 12 rows (seed 0): w_p moves the position directly (p' = v + w_p),
     # so the hold flies v = -w_p from its estimate, feeds -w_v forward, and its loops are fast enough to
-    # follow a w that steps every 0.5 s. Measured over 3-20 s: 0.36 m from the point at most, 1 s mean
-    # ground velocity 0.14 m/s on average and < 0.3 m/s 92 % of the time (the largest steps of w_p, up
-    # to 1.8 m/s, cannot be absorbed within 0.3 m under the 0.5 rad tilt bound and the torque limit).
-    # The hold before (velocity state held at zero, 2.5 /s) went 0.86 m away, 0.34 m/s, 49 %.
-    from bench.kill_sweep import ground_velocity_1s_mps
+    # follow a w that steps every 0.5 s. Measured over 3-20 s: 0.36 m from the point at most; 1 s mean
+    # ground speed (path length over 1 s) 0.31 m/s on average, < 0.3 m/s 58 % of the time: each step of
+    # w_p (up to 1.8 m/s) moves the vehicle before the velocity state follows, under the 0.5 rad tilt
+    # bound and the torque limit. The hold before (velocity state held at zero) went 0.86 m away.
+    from bench.kill_sweep import ground_speed_1s_mps
     from sim_plant.disturbances import make_disturbance
 
     disturbance = make_disturbance("random", 2.0, "all", 0, 0.5)
@@ -261,8 +261,8 @@ def test_the_hold_keeps_its_point_over_the_ground_under_w_2_on_all_components() 
     assert failsafe.phase is FailsafePhase.HOLD
     held = t >= 3.0
     assert np.max(np.linalg.norm(x[held, 0:3] - failsafe.hold_position_m, axis=1)) < 0.45
-    ground = ground_velocity_1s_mps(t, x[:, 0:3])[held]
-    assert np.mean(ground) < 0.2 and np.mean(ground < 0.3) > 0.85
+    ground = ground_speed_1s_mps(t, x[:, 0:3])[held]
+    assert np.mean(ground) < 0.4 and np.mean(ground < 0.3) > 0.45  # measured 0.31 and 58 %
     assert np.max(_tilt_deg(x[t >= 1.5])) <= 30.0
     # The velocity state is not the ground velocity: holding still takes |v| = |w_p| (0.4 m/s at the median).
     assert np.median(np.linalg.norm(x[held, 3:6], axis=1)) > 0.3
@@ -323,7 +323,7 @@ def test_the_judge_at_w_gt_0_calls_a_vehicle_holding_still_over_the_ground_at_re
     x = _still_over_the_ground()
     held = _judged(x, disturbed=True)
     assert held["rest_judged_on"] == REST_GROUND and held["ok"]["rest"]
-    assert held["time_to_ground_rest_s"] <= 0.02 and held["max_ground_velocity_1s_last_2s_mps"] < 1e-9
+    assert held["time_to_ground_rest_s"] <= 0.02 and held["max_ground_speed_1s_last_2s_mps"] < 1e-9
     assert held["time_to_strict_rest_s"] is None  # |v| = 0.99 m/s: not at rest by the strict figures
     strict = _judged(x, disturbed=False)  # W = 0 stays judged on the velocity state and rates
     assert strict["rest_judged_on"] == REST_STRICT and not strict["ok"]["rest"]
@@ -337,7 +337,7 @@ def test_the_judge_at_w_gt_0_calls_a_vehicle_drifting_at_0_5_mps_not_at_rest() -
     drifting = _judged(x, disturbed=True)
     assert drifting["time_to_strict_rest_s"] == 0.0
     assert not drifting["ok"]["rest"] and drifting["time_to_ground_rest_s"] is None
-    assert drifting["max_ground_velocity_1s_last_2s_mps"] == pytest.approx(0.5)
+    assert drifting["max_ground_speed_1s_last_2s_mps"] == pytest.approx(0.5)
     # Drifting for the first 2 s, then held: at rest once the last 1 s holds < 0.3 m of it (0.4 s later).
     x[200:, 0] = x[200, 0]
     stopped = _judged(x, disturbed=True)
@@ -374,3 +374,14 @@ def test_a_failsafe_commanded_at_20_hz_still_comes_to_rest_and_holds(x0: np.ndar
 def test_at_the_default_100_hz_the_hold_gains_are_not_scaled() -> None:
     _, _, failsafe = _fly(_state(vx=2.0), duration_s=3.0)
     assert failsafe.phase is FailsafePhase.HOLD and failsafe.hold_gain_scale() == 1.0
+
+
+def test_the_judge_at_w_gt_0_calls_a_wobble_that_comes_back_within_1_s_not_at_rest() -> None:
+    # +-0.3 m along x at 1 Hz: back where it was every second (no net displacement over 1 s), but
+    # travelling 1.2 m every second: 1.2 m/s over the ground, not at rest.
+    n = 601
+    x = np.tile(_state(z=10.0), (n, 1))
+    x[:, 0] = 0.3 * np.sin(2 * np.pi * 0.01 * np.arange(n))
+    wobbling = _judged(x, disturbed=True)
+    assert not wobbling["ok"]["rest"] and wobbling["time_to_ground_rest_s"] is None
+    assert wobbling["max_ground_speed_1s_last_2s_mps"] == pytest.approx(1.2, rel=0.01)
