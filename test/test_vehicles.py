@@ -114,5 +114,9 @@ def test_planner_in_a_namespace_accepts_its_frames_and_reports_on_diagnostics(
     # odometry from uav1/base_link is accepted: the idle planner holds hover (it commands)
     procs.wait_for(lambda: commands, STARTUP_TIMEOUT_S, what="setpoints on /uav1/cmd_wrench", spin=ros_node)
     assert {m.header.frame_id for m in commands} == {"uav1/base_link"}
-    procs.wait_for(lambda: "uav1/planner: mpc" in statuses, 10.0, what="the planner's status", spin=ros_node)
-    assert statuses["uav1/planner: mpc"].startswith("idle: holding hover")
+    # A status published before the first odometry ("no odometry yet") may arrive after the first
+    # setpoints (two topics, no order between them): wait for the one that says what it does now.
+    procs.wait_for(
+        lambda: statuses.get("uav1/planner: mpc", "").startswith("idle: holding hover"),
+        10.0, what="the planner's status: idle, holding hover", spin=ros_node,
+    )  # fmt: skip
