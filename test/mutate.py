@@ -51,6 +51,7 @@ class Group:
 # Each group's selection is the fast tests that execute its file (a test whose fixture flies
 # a whole mission costs that flight for every mutant it judges, so those are left out; the
 # slow outcome tests still run in `make test`). `--tests GROUP="ARGS"` replaces a selection.
+# Every group but the runtime runs whole by default: about an hour in all on the 2-core machine.
 GROUPS = (
     Group("lgl", ("vhmpc_ros/core/lgl.py",), ("test/test_lgl.py",)),
     Group(
@@ -62,19 +63,19 @@ GROUPS = (
             "test/test_markers.py",
             "test/test_mutation_adapters.py",
         ),
-        sample=0.3,
     ),
     Group(
         "failsafe",
         ("sim_plant/failsafe.py",),
         ("test/test_failsafe.py", "test/test_mutation_failsafe.py", "-k", "not killed_mid_mission"),
-        sample=0.3,
     ),
     Group(
         "runtime",
         ("vhmpc_ros/core/runtime.py",),
         ("test/test_runtime.py", "test/test_mutation_runtime.py"),
-        sample=0.05,
+        # All 2100 mutants take about 65 min here (1.8 s each, nice 19, load 4-6): a sample
+        # keeps `make mutate` near an hour (docs/testing.md).
+        sample=0.1,
     ),
     Group(
         "controller",
@@ -87,7 +88,6 @@ GROUPS = (
             "not thesis_mission and not fixed_horizon and not optimal_cost and not every_plan"
             " and not flown_tilt and not limited_look_ahead",
         ),
-        sample=0.1,
     ),
     Group(
         "ocp",
@@ -101,7 +101,6 @@ GROUPS = (
             "-k",
             "not fast_and_converged and not survey_longer and not each_backend_solves",
         ),
-        sample=0.1,
     ),
 )
 

@@ -588,3 +588,28 @@ def test_building_the_nlp_calls_no_numpy_function_on_casadi_values() -> None:
         warnings.simplefilter("error", FutureWarning)
         WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, torque_regularization=0.5))
         running_cost(np.ones((4, 3)), 0.1, 0.5, LIM)
+
+
+def test_a_guess_outside_the_bounds_is_solved_from_the_bounds() -> None:
+    """The solve starts from the guess moved into the bounds: the same plan as from that moved guess.
+
+    FATROP (unlike IPOPT) does not move a starting point into its bounds itself: measured from
+    a guess with thrust -50 N and roll torque 9 N m, unclipped: FAILED after 41 iterations
+    (thrust alone unclipped: 37 iterations instead of 35, the plan 1e-6 away).
+    """
+    from vhmpc_ros.core.backends_fatrop import FatropOcp
+
+    ocp = FatropOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=8))
+    final = np.zeros(12)
+    final[0:3] = [1.0, 0.5, 0.0]
+    for column, value in [(0, -50.0), (1, 9.0)]:
+        guess = ocp.initial_guess(np.zeros(12), np.zeros((0, 3)), final)
+        guess.controls[0, :, column] = value
+        moved = Trajectory(guess.t0_s, guess.durations_s, guess.states, guess.controls.copy())
+        lower, upper = LIM.input_bounds()
+        moved.controls[0] = np.clip(moved.controls[0], lower, upper)
+        sol = ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4, guess=guess)
+        assert sol.status.usable, (column, sol.solver_status)
+        np.testing.assert_array_equal(
+            sol.primal, ocp.solve(np.zeros(12), np.zeros((0, 3)), final, 1e-4, guess=moved).primal
+        )

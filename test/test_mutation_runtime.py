@@ -748,3 +748,59 @@ def test_a_flight_started_while_yielding_replans_warm_when_the_other_leaves() ->
     answer = rt.answer_step(0.01)  # no gap: the plan in use is still a warm start
     assert answer.setpoint is not None
     assert answer.output is not None and answer.output.status.values["cold"] is False
+
+
+# ---- survivors of the runtime group run whole (in part), each killed by its outcome
+
+
+@pytest.mark.parametrize("factor, forgotten", [(0.98, 0), (1.02, 1)])
+def test_setpoints_are_forgotten_only_past_half_a_full_torque_step_plus_the_rate_slack(
+    factor: float, forgotten: int
+) -> None:
+    """Realtime: odometry whose body rates are off the prediction by just under / over the
+    threshold 0.5 tau_max / I span + 0.2 rad/s keeps / forgets the setpoints sent, counted once each."""
+    from vhmpc_ros.core.delay import predict_state
+    from vhmpc_ros.core.runtime import CHECK_FLOWN_RATE_RADPS
+
+    clock = [1.0]
+    settings = RuntimeSettings(lockstep=False, command_ahead_s=0.1, latency_compensation=False)
+    rt = PlannerRuntime(DET, settings, clock=lambda: clock[0], wall=lambda: clock[0])
+    x = np.zeros(12)
+    x[2], x[6] = 2.0, 0.3
+    rt.on_odometry(1.0, x)
+    sent = rt.setpoint_schedule(1.0)
+    flown = predict_state(lambda t, y: sent[0][1], CFG.vehicle, x, 1.0, 1.01)
+    alpha = CFG.limits.torque_xy_max_nm / max(CFG.vehicle.inertia_xx_kgm2, CFG.vehicle.inertia_yy_kgm2)
+    threshold = 0.5 * alpha * 0.01 + CHECK_FLOWN_RATE_RADPS
+    off = flown.copy()
+    off[10] += factor * threshold  # pitch rate off the prediction
+    rt.on_odometry(1.01, off)
+    assert rt.counters["unflown_setpoints"] == forgotten
+    # Once more from new setpoints: sent at 1.02, odometry at 1.03 as predicted, then at 1.04 off again.
+    clock[0] = 1.02
+    sent = rt.setpoint_schedule(1.02)
+
+    def held(t_s: float, y: np.ndarray) -> np.ndarray:
+        return [u for t_apply, u in sent if t_apply <= t_s + 1e-9][-1]
+
+    start = predict_state(rt.law.command, CFG.vehicle, off, 1.01, sent[0][0])
+    on_plan = predict_state(held, CFG.vehicle, start, sent[0][0], 1.03)
+    rt.on_odometry(1.03, on_plan)
+    again = predict_state(held, CFG.vehicle, on_plan, 1.03, 1.04)
+    again[10] += factor * threshold
+    rt.on_odometry(1.04, again)
+    assert rt.counters["unflown_setpoints"] == 2 * forgotten
+
+
+def test_a_resumed_flight_brakes_then_replans_cold_from_where_it_is() -> None:
+    rt, log, f = flying_short(11)
+    rt.hold()
+    f.steps(5)
+    where = np.round(rt._latest.x[0:3], 2).tolist()  # the last odometry it was given
+    answer = rt.resume()
+    assert (answer.success, answer.message) == (True, f"resumed mission 1: replanning from {where} m")
+    assert infos(log)[-1] == f"resume: resumed mission 1: replanning from {where} m"
+    assert not rt.law.tracking  # braking in place until the replan
+    f.steps(1)  # lockstep: the next step runs that cycle, from straight lines
+    values = f.last().values
+    assert values["held"] is False and values["cold"] is True and rt.law.tracking
