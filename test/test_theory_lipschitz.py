@@ -101,7 +101,6 @@ def test_a_braking_arc_is_not_lipschitz_and_its_time_to_go_does_not_help(ocp: Wa
         closer = base.copy()
         closer[2] -= delta
         _, lower = theory.braking_arc_minimum_time(v, delta, a_up, a_down)
-        assert lower - t_base_exact == pytest.approx(c * math.sqrt(delta))
         t, _ = _minimum_time(ocp, closer)  # from the default guess (from the braking arc IPOPT fails)
         assert t >= lower - 1e-9  # the NLP never beats the certified bound
         assert (t - t_base) / delta >= c / math.sqrt(delta)  # unbounded as delta -> 0

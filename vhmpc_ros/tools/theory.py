@@ -84,8 +84,9 @@ Dynamics = Any  # ca.Function f(x, u) -> xdot, or a numpy callable on column bat
 NOT_CERTIFIED_L_T = (
     "the value is the largest finite-difference slope (step fd_step) at the sampled states, not a Lipschitz "
     "constant: t_f* has none on any neighbourhood of the final rest state (L_t_certified = inf, proven by "
-    "the vertical double-integrator relaxation), and the same holds on the vertical braking arcs, whatever "
-    "their time to go, so no restriction by time to go alone gives a finite one. A finite constant on the "
+    "the vertical double-integrator relaxation), and for the minimum time (gamma = 0) the same holds on the "
+    "vertical braking arcs, whatever their time to go, so no restriction by time to go alone gives a "
+    "finite one. A finite constant on the "
     "visited set away from such states would need a certified steering of every nearby state onto the "
     "optimal solution, which is known only numerically at the nodes; not attempted"
 )
@@ -846,15 +847,19 @@ def final_time_not_lipschitz(cfg: Config, quantity: str = "t_f*") -> Estimate:
         "horizontal": "from x_f + d e_x (or e_y) every trajectory lasts >= c4 d^(1/4) (theory."
         "horizontal_time_constant; needs I_xx = I_yy): a Hoelder bound C |x - x_f|^alpha of t_f* or J* near "
         "x_f needs alpha <= 1/4",
-        "braking_arc": "also infinite at every state of a vertical braking arc (descending at v from "
-        "v^2 / (2 a_up), any time to go v / a_up): t_min grows by c sqrt(delta) when the state starts "
-        "delta closer (theory.braking_arc_minimum_time)",
+        "braking_arc": "for the minimum time (gamma = 0) also infinite at every state of a vertical braking "
+        "arc (descending at v from v^2 / (2 a_up), any time to go v / a_up): t_min grows by c sqrt(delta) "
+        "when the state starts delta closer (theory.braking_arc_minimum_time). For J* of the cost minimised "
+        "(gamma > 0, ||u|| smoothed by epsilon) the same construction bounds the quotient below by a finite "
+        "value (above 1e10 for v / a up to 1 s, docs/theory.md): very large, not proven infinite",
         "capture": f"the VH-MPC stops re-solving within rho = {cfg.mpc.waypoint_tolerance_m:g} m of x_f "
         f"below {cfg.mpc.capture_speed_mps:g} m/s; the braking arcs faster than that (time to go > "
-        f"{cfg.mpc.capture_speed_mps / a_up:.3g} s) lie outside, so the value is inf over the states it "
-        "re-solves from too",
+        f"{cfg.mpc.capture_speed_mps / a_up:.3g} s) lie outside, so over the states it re-solves from the "
+        "minimum time's constant is inf too and J*'s is above 1e10 (not proven inf)",
         "consequences": "Theorem 2' (J* decreases when L_J dev(W) < dt) holds with L_J_certified only at "
-        "W = 0: its certified W bound is 0 (w_max_decrease_certified). The thesis' gamma bound grows with "
+        "W = 0 in the thesis' setting (the VH-MPC re-solving up to x_f): its certified W bound is 0 "
+        "(w_max_decrease_certified); with the capture set, J*'s constant there is above 1e10, which leaves "
+        "a certified W bound, if any, of no practical use. The thesis' gamma bound grows with "
         "L_t and is +inf: it admits every gamma and proves nothing. Theorem 1's W_max does not use L_t.",
     }
     return Estimate(math.inf, method, details, certified=True)
