@@ -73,8 +73,8 @@ GROUPS = (
         "runtime",
         ("vhmpc_ros/core/runtime.py",),
         ("test/test_runtime.py", "test/test_mutation_runtime.py"),
-        # All 2100 mutants take about 65 min here (1.8 s each, nice 19, load 4-6): a sample
-        # keeps `make mutate` near an hour (docs/testing.md).
+        # All 2100 mutants would take 1-2 h here (1.8-3.0 s each at nice 19, load 3-6): a
+        # sample keeps `make mutate` near an hour (docs/testing.md).
         sample=0.1,
     ),
     Group(

@@ -804,3 +804,28 @@ def test_a_resumed_flight_brakes_then_replans_cold_from_where_it_is() -> None:
     f.steps(1)  # lockstep: the next step runs that cycle, from straight lines
     values = f.last().values
     assert values["held"] is False and values["cold"] is True and rt.law.tracking
+
+
+def test_cancelling_a_flight_with_a_mission_waiting_drops_both_and_holds_where_it_is() -> None:
+    rt, log, f = flying_short(11)
+    rt.submit_mission(OTHER)
+    latest = rt._latest.x.copy()  # the last odometry it was given
+    where = np.round(latest[0:3], 2).tolist()
+    answer = rt.cancel()
+    said_ = f"cancelled mission 1, mission 2 (waiting): hovering at {where} m"
+    assert (answer.success, answer.message) == (True, said_)
+    assert infos(log)[-1] == f"cancel: {said_}"
+    np.testing.assert_array_equal(rt.law.hold_state, brake_state(latest))
+    assert rt.law.phase is Phase.IDLE
+    f.steps(1)  # lockstep: the next step runs the cycle that drops the mission
+    assert f.last().values["phase"] == "idle" and f.last().values["mission_pending"] == 0
+
+
+def test_releasing_a_flight_drops_it_its_nlps_and_the_mission_waiting() -> None:
+    rt, _, _ = flying_short(11)
+    rt.submit_mission(OTHER)
+    latest = rt._latest.x.copy()
+    answer = rt.release()
+    assert (answer.success, answer.message) == (True, "released 3 NLPs and mission 1, mission 2 (waiting)")
+    np.testing.assert_array_equal(rt.law.hold_state, brake_state(latest))
+    assert rt.law.phase is Phase.IDLE and not rt.law.tracking and rt.controller.problems == ()
