@@ -463,3 +463,100 @@ def test_the_thrust_fade_below_cos_min_and_the_thrust_floor() -> None:
     floor = dataclasses.replace(LIM, thrust_min_n=1.0)
     inverted = Failsafe(VP, floor)
     assert inverted.thrust_n(state(phi=math.pi), np.zeros(3)) == 1.0
+
+
+def test_the_attitude_guard_trips_past_the_limit_holds_and_releases_only_upright_and_still() -> None:
+    from sim_plant.failsafe import UPRIGHT_RATE_RADPS, AttitudeGuard, GuardStep
+
+    guard = AttitudeGuard()
+    assert guard.holding is False and guard.trips == 0
+    level = state()
+    tilted = state(phi=1.0, theta=0.6)
+    limit = tilt_rad(tilted)  # the tilt exactly at the limit is not past it
+    assert guard.update(level, limit) is GuardStep.CLEAR and guard.trips == 0
+    assert guard.update(tilted, limit) is GuardStep.CLEAR and guard.holding is False
+    past = state(phi=1.0, theta=0.7)
+    assert guard.update(past, limit) is GuardStep.PAST and guard.holding is True and guard.trips == 1
+    assert guard.update(past, limit) is GuardStep.PAST and guard.trips == 1  # one trip per engagement
+    assert guard.update(tilted, limit) is GuardStep.HOLDING  # back within the limit, not upright
+    nearly = state(phi=0.49)  # upright (<= 0.5 rad) but turning: still held
+    for rates in ([0.6, 0, 0], [0, 0.6, 0], [0, 0, 0.6], [0.3, 0.3, 0.3]):  # |rate| > 0.5 rad/s
+        nearly[9:12] = rates
+        assert guard.update(nearly, limit) is GuardStep.HOLDING, rates
+    nearly[9:12] = [UPRIGHT_RATE_RADPS, 0.0, 0.0]  # exactly the still limit: released
+    assert guard.update(nearly, limit) is GuardStep.RELEASED and guard.holding is False
+    assert guard.update(nearly, limit) is GuardStep.CLEAR  # released once, then clear
+    assert guard.update(state(phi=0.51), limit) is GuardStep.CLEAR  # tilted but never past: clear
+    assert guard.update(past, limit) is GuardStep.PAST and guard.trips == 2
+    assert guard.update(state(phi=0.51), limit) is GuardStep.HOLDING  # still, but not upright enough
+
+
+def test_the_roll_and_pitch_feed_forward_cancels_the_euler_rows_of_w() -> None:
+    # ZYX Euler kinematics, written here: phi' = p + sin(phi) tan(theta) q + cos(phi) tan(theta) r,
+    # theta' = cos(phi) q - sin(phi) r. The feed-forward body rates must make them -w_phi, -w_theta.
+    f = latched()
+    f.disturbance_estimate = np.zeros(12)
+    f.disturbance_estimate[6:9] = [0.3, -0.7, 0.2]
+    x = state(phi=0.4, theta=-0.25)
+    p, q, r = f.euler_rate_feedforward_radps(x)
+    phi, theta = 0.4, -0.25
+    phi_rate = p + math.sin(phi) * math.tan(theta) * q + math.cos(phi) * math.tan(theta) * r
+    assert phi_rate == pytest.approx(-0.3)
+    assert math.cos(phi) * q - math.sin(phi) * r == pytest.approx(0.7)
+    arresting = Failsafe(VP, LIM)
+    arresting.disturbance_estimate = f.disturbance_estimate.copy()
+    assert np.all(arresting.euler_rate_feedforward_radps(x) == 0.0)  # only while holding
+
+
+def test_the_disturbance_estimate_is_bounded_on_both_sides() -> None:
+    from sim_plant.failsafe import EULER_ROW_MAX_RADPS, POSITION_ROW_MAX_MPS
+
+    for sign in (1.0, -1.0):
+        f = Failsafe(VP, LIM)
+        f.reset(0.0)
+        f.command(state(), 0.0)
+        jumped = state(x=sign * 1.0, phi=sign * 0.1)  # 1 m, 0.1 rad in one 10 ms step: w far past the bounds
+        f.command(jumped, 0.01)
+        assert f.disturbance_estimate[0] == sign * POSITION_ROW_MAX_MPS
+        assert f.disturbance_estimate[6] == sign * EULER_ROW_MAX_RADPS
+
+
+def test_the_command_period_is_taken_only_from_commands_more_than_a_microsecond_apart() -> None:
+    f = latched()  # one command at t = 0
+    assert f.period_s is None
+    f.command(state(), 1e-6)  # exactly 1 us later: not a period
+    f.command(state(), 1e-6)  # the same time again: not a period (and no division by zero)
+    assert f.period_s is None and f.hold_gain_scale() == 1.0
+    f.command(state(), 0.05)
+    assert f.period_s == pytest.approx(0.05 - 1e-6)
+
+
+def test_the_descending_tilt_bound_must_lie_between_the_hold_and_arrest_bounds() -> None:
+    message = r"^failsafe gains need tilt_max_rad <= descending_tilt_max_rad <= arrest_tilt_max_rad$"
+    with pytest.raises(ValueError, match=message):
+        FailsafeGains(descending_tilt_max_rad=0.3)
+
+
+def test_a_descent_narrows_the_arrest_tilt_bound_from_57_to_46_deg_over_0_3_mps() -> None:
+    # Arresting at 10 m/s sideways: the side demand rides the tilt bound, atan(a_x / lift).
+    for vz, bound in [(-0.15, 0.9), (-0.6, 0.8), (0.0, 1.0)]:  # halfway, past the 0.3 m/s, level
+        f = Failsafe(VP, LIM)
+        f.reset(0.0)
+        a = f.desired_acceleration(state(vx=10.0, vz=vz), 0.0)
+        assert math.atan(-a[0] / (a[2] + G)) == pytest.approx(bound, abs=1e-12), vz
+
+
+def test_the_climb_demand_is_capped_at_what_full_thrust_gives() -> None:
+    f = latched()  # held at z = 5
+    a = f.desired_acceleration(state(vz=-3.0), 5.0)  # falling at 3 m/s at the hold point: climb hard
+    assert a[2] == pytest.approx(LIM.thrust_max_n / M - G, abs=1e-12)
+
+
+def test_falling_and_sliding_in_the_hold_full_thrust_is_tilted_to_the_hold_bound() -> None:
+    # The climb demand (30 m/s^2) is capped at full thrust first, and the side acceleration then
+    # gets what full thrust gives at the 0.5 rad bound: a_max tan(0.5), the rest of it lifting.
+    f = latched()
+    a = f.desired_acceleration(state(vx=10.0, vz=-3.0), 5.0)
+    a_max = LIM.thrust_max_n / M
+    assert a[0] == pytest.approx(-a_max * math.tan(0.5), abs=1e-9) and a[1] == 0.0
+    assert np.linalg.norm(a + [0.0, 0.0, G]) == pytest.approx(a_max, abs=1e-9)
