@@ -53,6 +53,7 @@ from vhmpc_ros.tools.ros_isolation import (  # noqa: F401 - the harness's interf
 
 POLL_PERIOD_S = 0.05
 REPORT_TAIL_CHARS = 6000
+GDB_TIMEOUT_S = 60.0  # attaching and unwinding a DDS process's threads takes a few seconds
 
 
 class HarnessTimeout(AssertionError):
@@ -148,6 +149,7 @@ class ManagedProcess:
             try:
                 self.popen.wait(timeout=sigint_timeout)
             except subprocess.TimeoutExpired:
+                self.dump_native_stacks()
                 for sig in (signal.SIGTERM, signal.SIGKILL):
                     self.escalated = sig.name
                     self.signal_group(sig)
@@ -159,6 +161,24 @@ class ManagedProcess:
         # The leader is gone; take down anything it left behind in its group.
         self.signal_group(signal.SIGKILL)
         return self.popen.wait(timeout=kill_timeout)
+
+    def dump_native_stacks(self) -> None:
+        """Append every thread's native stack (gdb, if installed) to the log: where a hang sits in C.
+
+        Python's own dump (SIGTERM, faulthandler) stops at the last Python frame; a hang in
+        the middleware is below it.
+        """
+        gdb = shutil.which("gdb")
+        if gdb is None or not self.running():
+            return
+        commands = ["set print frame-arguments none", "thread apply all bt 30"]
+        argv = [gdb, "-p", str(self.pid), "-batch", "-nx", "-iex", "set auto-load python-scripts off"]
+        argv += [a for c in commands for a in ("-ex", c)]
+        with open(self.log_path, "ab") as log:
+            log.write(f"\n-------------------- native stacks of {self.name} (gdb)\n".encode())
+            log.flush()
+            with contextlib.suppress(subprocess.TimeoutExpired, OSError):
+                subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log, timeout=GDB_TIMEOUT_S)
 
     def describe(self, tail_chars: int = REPORT_TAIL_CHARS) -> str:
         """Return a report block: name, argv, state, and the tail of the output."""

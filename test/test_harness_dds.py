@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import shutil
+import signal
 import sys
 import textwrap
 from pathlib import Path
@@ -15,6 +18,9 @@ DISCOVERY_TIMEOUT_S = 30.0  # generous: discovery is 0.3-2 s, but a loaded 2-cor
 # The fixtures run under the product's own node runner (vhmpc_ros.ros.node_common.run_node):
 # the harness exists to start and stop the product's nodes, and their stop is what it must see.
 _NODE_MAIN = """
+import re
+import shutil
+import signal
 import sys
 
 import rclpy
@@ -163,3 +169,26 @@ def test_domain_leases_are_exclusive_until_released(tmp_path: Path) -> None:
     again = lease_domain_id(pid=41, lock_dir=tmp_path)
     again.release()
     assert again.domain_id == 42
+
+
+@pytest.mark.skipif(shutil.which("gdb") is None, reason="gdb is not installed")
+def test_a_process_that_ignores_sigint_is_escalated_with_its_native_stacks_in_the_log(
+    procs: ProcessGroup,
+) -> None:
+    proc = procs.start(
+        "deaf",
+        [
+            sys.executable,
+            "-c",
+            "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+            "print('deaf', flush=True); time.sleep(600)",
+        ],
+    )
+    procs.wait_for_output("deaf", r"deaf", timeout=DISCOVERY_TIMEOUT_S)
+
+    code = proc.stop(sigint_timeout=0.5)
+
+    assert (code, proc.escalated) == (-signal.SIGTERM, "SIGTERM"), procs.report()
+    log = proc.output()
+    assert "native stacks of deaf (gdb)" in log
+    assert re.search(r"^#0 .*(sleep|select|poll)", log, re.MULTILINE), log  # the main thread in time.sleep

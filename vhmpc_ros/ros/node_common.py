@@ -34,6 +34,7 @@ from vhmpc_ros.core.params import (
     validate,
     value_at,
 )
+from vhmpc_ros.ros.exit_guard import ExitGuard
 
 
 class ClockMode(enum.Enum):
@@ -144,6 +145,8 @@ def parameter_guard(
 
 # Longest single wait of run_node's executor: the latest a signal is seen after it arrived.
 SPIN_POLL_S = 0.1
+# Time the middleware teardown gets beyond the executor's shutdown wait before the process exits anyway.
+TEARDOWN_MARGIN_S = 2.0
 
 
 class StopFlag:
@@ -206,11 +209,14 @@ def run_node(
     """Spin the node ``build()`` makes until SIGINT, SIGTERM or its shutdown; return the exit status.
 
     0 after a signal or a shutdown, 2 on bad parameters (ConfigError), 1 when the
-    node set its ``crashed`` attribute. The executor waits at most ``SPIN_POLL_S``
-    at a time and the loop looks at the signal flag between waits, so a stop never
-    depends on a wake-up reaching the wait. A node's ``close()``, if it has one,
-    runs before it is destroyed, with the context still up and the executor still
-    there for a bounded wait.
+    node set its ``crashed`` attribute or raised. The executor waits at most
+    ``SPIN_POLL_S`` at a time and the loop looks at the signal flag between waits,
+    so a stop never depends on a wake-up reaching the wait. A node's ``close()``, if
+    it has one, runs before it is destroyed, with the context still up and the
+    executor still there for a bounded wait. The middleware teardown after it is
+    bounded by an :class:`ExitGuard`: if it has not finished ``shutdown_wait_s +
+    TEARDOWN_MARGIN_S`` later, every thread's stack goes to stderr and the process
+    exits with the status it would have returned.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -220,30 +226,36 @@ def run_node(
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     dump_stacks_on_sigterm()
     node = None
+    status = 1  # until the loop ends without an error of the node's own
     executor = SingleThreadedExecutor()
     try:
-        if stop.is_set():  # interrupted before the node was built
-            return 0
-        node = build()
-        executor.add_node(node)
-        while not stop.is_set() and node.context.ok():
-            executor.spin_once(timeout_sec=SPIN_POLL_S)
+        if not stop.is_set():  # else interrupted before the node was built
+            node = build()
+            executor.add_node(node)
+            while not stop.is_set() and node.context.ok():
+                executor.spin_once(timeout_sec=SPIN_POLL_S)
+        status = 0
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        status = 0
     except ConfigError as exc:
         rclpy.logging.get_logger(name).fatal(f"bad parameters: {exc}")
-        return 2
+        status = 2
     except Exception:
         if node is None or (node.context.ok() and not stop.is_set()):
             raise  # an error of its own, not one of a callback cut short by a stop
+        status = 0
     finally:
         if node is not None and hasattr(node, "close"):
             node.close()
+        if getattr(node, "crashed", None) is not None:
+            status = 1
+        guard = ExitGuard(shutdown_wait_s + TEARDOWN_MARGIN_S, status)
         executor.shutdown(timeout_sec=shutdown_wait_s)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 1 if getattr(node, "crashed", None) is not None else 0
+        guard.cancel()
+    return status
 
 
 def publish_if_up(node: Node, publisher: Any, msg: Any) -> bool:
