@@ -26,9 +26,9 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "planner = vhmpc_ros.ros.planner_node:main",
-            "plant = sim_plant.plant_node:main",
-            "vhmpc = vhmpc_ros.tools.cli:main",
+            "planner = vhmpc_ros.ros.planner_node:entry",
+            "plant = sim_plant.plant_node:entry",
+            "vhmpc = vhmpc_ros.tools.cli:entry",
         ],
     },
 )

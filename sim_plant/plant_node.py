@@ -76,6 +76,7 @@ from sim_plant.plant import InputStatus, NonFiniteStateError, plant_from_config
 from vhmpc_ros.core.delay import SetpointSchedule
 from vhmpc_ros.core.params import NX, ConfigError, load_config
 from vhmpc_ros.ros import qos
+from vhmpc_ros.ros.exit_guard import bound_exit
 from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_name
 from vhmpc_ros.ros.node_common import (
     ClockMode,
@@ -519,5 +520,10 @@ def main(args: list[str] | None = None) -> int:
     return run_node("plant", PlantNode, args)
 
 
+def entry() -> int:
+    """Console-script entry: ``main()``, then an exit bounded by :func:`bound_exit` (finalization)."""
+    return bound_exit(main())
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(entry())

@@ -127,3 +127,36 @@ def test_a_node_whose_destroy_hangs_exits_after_sigint_with_its_status(
     lead = SHUTDOWN_WAIT_S + TEARDOWN_MARGIN_S - DUMP_LEAD_S
     assert f"Timeout (0:00:0{lead:.6f})!" in log, log
     assert "in destroy_node" in log and "in run_node" in log, log
+
+
+def test_a_finalization_that_hangs_after_bound_exit_ends_with_the_status() -> None:
+    # a module global whose __del__ never returns: it runs in Py_FinalizeEx, after the script ended
+    result = _run(
+        """
+        from vhmpc_ros.ros.exit_guard import bound_exit
+
+        class Stuck:
+            def __del__(self):
+                while True:
+                    pass
+
+        stuck = Stuck()
+        raise SystemExit(bound_exit(4, 0.5))
+        """
+    )
+    assert result.returncode == 4, result
+    assert "Timeout (0:00:00.300000)!" in result.stderr and "in __del__" in result.stderr, result.stderr
+
+
+def test_a_finalization_in_time_keeps_the_exit_status() -> None:
+    result = _run("from vhmpc_ros.ros.exit_guard import bound_exit\nraise SystemExit(bound_exit(5, 0.5))")
+    assert (result.returncode, result.stderr) == (5, "")
+
+
+@pytest.mark.parametrize("script", ["planner", "plant", "vhmpc"])
+def test_the_console_scripts_exit_through_the_bounded_entry(script: str) -> None:
+    from importlib.metadata import entry_points
+
+    (point,) = [e for e in entry_points(group="console_scripts") if e.name == script]
+    assert point.attr == "entry", point
+    assert point.load().__doc__.startswith("Console-script entry")

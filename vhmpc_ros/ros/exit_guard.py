@@ -96,3 +96,20 @@ def _arm_exit_timer(limit_s: float, status: int) -> ctypes.c_void_p | None:
         libc.timer_delete(timer)
         return None
     return timer
+
+
+# Interpreter finalization after a ROS process's main returned: CI saw `vhmpc live` and
+# `vhmpc record` still inside Py_FinalizeEx's garbage collection 10 s after their mains
+# had returned (gdb: gc_collect_main under finalize_modules), so the exit is bounded too.
+FINALIZE_LIMIT_S = 3.0
+
+
+def bound_exit(status: int, limit_s: float = FINALIZE_LIMIT_S) -> int:
+    """Arm an uncancelled :class:`ExitGuard` for what follows (finalization) and return ``status``.
+
+    For a console script's entry only (``raise SystemExit(bound_exit(main()))``): the
+    process ends with ``status`` at the latest ``limit_s`` from now, whatever it is
+    doing, so never call it in a process that goes on with other work (a test run).
+    """
+    ExitGuard(limit_s, status)
+    return status

@@ -68,6 +68,7 @@ from vhmpc_ros.core.controller import Phase
 from vhmpc_ros.core.params import Config, load_config
 from vhmpc_ros.core.runtime import CycleOutput, PlannerRuntime, RuntimeSettings, Status, Verdict
 from vhmpc_ros.ros import qos
+from vhmpc_ros.ros.exit_guard import bound_exit
 from vhmpc_ros.ros.lifecycle import PlannerLifecycle, start_automatically
 from vhmpc_ros.ros.names import DIAGNOSTICS_TOPIC, status_name
 from vhmpc_ros.ros.node_common import ClockMode, declare_settings, publish_if_up, run_node
@@ -380,5 +381,10 @@ def main(args: list[str] | None = None) -> int:
     return run_node("planner", PlannerNode, args, shutdown_wait_s=SHUTDOWN_WAIT_S)
 
 
+def entry() -> int:
+    """Console-script entry: ``main()``, then an exit bounded by :func:`bound_exit` (finalization)."""
+    return bound_exit(main())
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(entry())

@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from vhmpc_ros.ros.exit_guard import bound_exit
+
 COMMANDS = {
     "plan": "offline optimal trajectory through the waypoints (thesis Chapter 3)",
     "sim": "in-process closed-loop VH-MPC simulation, no ROS (Chapter 4)",
@@ -47,5 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     return int(module.main(rest) or 0)
 
 
+def entry() -> int:
+    """Console-script entry: ``main()``, then an exit bounded by :func:`bound_exit` (finalization)."""
+    return bound_exit(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())
