@@ -10,15 +10,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
 
 from test_runtime import ListLog, flying_short
-from vhmpc_ros.core.controller import Phase, brake_state
+from vhmpc_ros.core import runtime as runtime_module
+from vhmpc_ros.core.controller import CommandSource, CycleReport, Phase, VhMpc, brake_state
+from vhmpc_ros.core.delay import predict_state
+from vhmpc_ros.core.model import rk4_step
 from vhmpc_ros.core.ocp import SolveStatus
 from vhmpc_ros.core.params import Mission, PlannerSettings, load_config
 from vhmpc_ros.core.runtime import (
+    CHECK_FLOWN_RATE_RADPS,
+    STAMP_EPS_S,
     Level,
     PlannerRuntime,
     RuntimeSettings,
@@ -28,6 +35,7 @@ from vhmpc_ros.core.runtime import (
     same_mission,
     seconds_text,
 )
+from vhmpc_ros.core.trajectory import Trajectory
 
 CFG = load_config()
 DET = dataclasses.replace(CFG, mpc=dataclasses.replace(CFG.mpc, solve_budget_s=0.0))
@@ -829,3 +837,1068 @@ def test_releasing_a_flight_drops_it_its_nlps_and_the_mission_waiting() -> None:
     assert (answer.success, answer.message) == (True, "released 3 NLPs and mission 1, mission 2 (waiting)")
     np.testing.assert_array_equal(rt.law.hold_state, brake_state(latest))
     assert rt.law.phase is Phase.IDLE and not rt.law.tracking and rt.controller.problems == ()
+
+
+# ---- The runtime's setpoint schedule, its check that the vehicle flew what was sent, and a refused build.
+#
+# Survivors of `make mutate` (runtime group) in ``PlannerRuntime._ahead``, ``_check_flown``,
+# ``_forget`` and ``_feedback_delay_s``, each killed by what the vehicle is sent or what the
+# diagnostics count:
+#
+# - the schedule sent ahead (realtime, ``command_ahead_s``): one setpoint per 10 ms of it (a
+#   quotient just under a whole number of steps included), stamped in the runtime's clock, each
+#   the law's command at its own stamp for the state the ones before it lead to; a law that
+#   raises or turns non-finite part way leaves the setpoints before it;
+# - ``unflown_setpoints``: odometry is compared with the prediction only when setpoints were
+#   held and the samples are at most 50 ms apart (50 ms included), past the threshold only (the
+#   threshold itself is not past it), on the body-rate difference (a spinning vehicle that flies
+#   its setpoints keeps them), the prediction going on under the law after the setpoints sent;
+# - a mission refused at its build: a re-published copy of the flying mission is said once;
+# - a runtime switched to lockstep plans for no link delay, whatever realtime odometry came before.
+#
+# Hand-made states and plans, a fake wall clock, no solve but in the last two tests.
+
+STEP_S = 0.01  # one setpoint per 10 ms
+HOVER_U = np.array([CFG.vehicle.hover_thrust_n, 0.0, 0.0, 0.0])
+BARE = Mission(np.zeros((0, 3)), np.array([0.0, 0.0, 2.5]))  # no waypoint: straight to its rest point
+ALPHA = CFG.limits.torque_xy_max_nm / max(CFG.vehicle.inertia_xx_kgm2, CFG.vehicle.inertia_yy_kgm2)
+
+
+def realtime(clock: list[float], ahead_s: float = 0.0) -> PlannerRuntime:
+    """A realtime runtime on the clock the test moves, stamping setpoints at now (no lead)."""
+    settings = RuntimeSettings(lockstep=False, command_ahead_s=ahead_s, latency_compensation=False)
+    return PlannerRuntime(DET, settings, clock=lambda: clock[0], log=ListLog(), wall=Wall())
+
+
+def threshold(span_s: float) -> float:
+    """The body-rate difference past which odometry span_s after the previous shows setpoints unflown."""
+    return 0.5 * ALPHA * span_s + CHECK_FLOWN_RATE_RADPS
+
+
+def moving() -> np.ndarray:
+    x = at(z=2.0)
+    x[3], x[6], x[9] = 1.0, 0.2, 0.3  # moving, rolled and rolling: the law works on it
+    return x
+
+
+def ramp(t0_s: float, x: np.ndarray, durations_s=(1.0,), broken_from: int | None = None) -> Trajectory:
+    """A plan holding x whose thrust rises 2 N/s from hover (its phases from ``broken_from`` on: NaN)."""
+    k = len(durations_s)
+    states = np.tile(x, (k, 2, 1))
+    knots = np.concatenate([[0.0], np.cumsum(durations_s)])
+    controls = np.zeros((k, 2, 4))
+    for i in range(k):
+        for j, t in enumerate(knots[i : i + 2]):
+            controls[i, j] = HOVER_U + [2.0 * t, 0.0, 0.0, 0.0]
+    if broken_from is not None:
+        controls[broken_from:] = np.nan
+    return Trajectory(t0_s, np.array(durations_s, dtype=float), states, controls)
+
+
+class BreaksAt:
+    """A plan whose feed-forward raises from t_break on (a broken plan the law reads)."""
+
+    def __init__(self, plan: Trajectory, t_break_s: float) -> None:
+        self.plan, self.t_break_s = plan, t_break_s
+
+    def state_at(self, t_s: float) -> np.ndarray:
+        return self.plan.state_at(t_s)
+
+    def control_at(self, t_s: float) -> np.ndarray:
+        if t_s >= self.t_break_s:
+            raise FloatingPointError("plan evaluated past its end")
+        return self.plan.control_at(t_s)
+
+
+def fly(rt: PlannerRuntime, plan) -> None:
+    """Make the runtime's law follow a hand-made plan (as after a cycle that planned it)."""
+    rt._law = dataclasses.replace(rt.law, phase=Phase.FLYING, source=CommandSource.SOLVED, plan=plan)
+
+
+def nominal(law, t0_s: float, x: np.ndarray, u: np.ndarray, n: int) -> list[tuple[float, np.ndarray]]:
+    """The law's setpoints every 10 ms after (t0, x, u) on the nominal model, each held 10 ms."""
+    out = [(t0_s, u)]
+    for k in range(1, n + 1):
+        x = rk4_step(x, u, STEP_S, CFG.vehicle)
+        u = law.command(t0_s + k * STEP_S, x)
+        out.append((t0_s + k * STEP_S, u))
+    return out
+
+
+# ---- the schedule sent ahead
+
+
+@pytest.mark.parametrize("ahead_s", [0.0, 0.07, 0.1, 0.29])  # 0.29 / 0.01 = 28.999999999999996
+@pytest.mark.parametrize("law", ["hover", "plan"])
+def test_the_schedule_is_a_setpoint_per_10_ms_ahead_each_the_laws_at_its_stamp(
+    ahead_s: float, law: str
+) -> None:
+    clock = [1.0]
+    rt = realtime(clock, ahead_s)
+    x = moving()
+    rt.on_odometry(1.0, x)
+    if law == "plan":
+        fly(rt, ramp(1.0, at(z=2.0)))  # its feed-forward changes with time: read at each stamp
+    schedule = rt.setpoint_schedule(1.0)
+    n = round(ahead_s / STEP_S)
+    assert len(schedule) == 1 + n
+    times = [t for t, _ in schedule]
+    assert times == pytest.approx([1.0 + k * STEP_S for k in range(n + 1)], abs=1e-12)
+    expected = nominal(rt.law, 1.0, x, rt.law.command(1.0, x), n)
+    for (t_k, u_k), (_, want) in zip(schedule, expected, strict=True):
+        np.testing.assert_allclose(u_k, want, rtol=0, atol=1e-9, err_msg=f"setpoint at {t_k}")
+
+
+def test_a_plan_that_raises_part_way_leaves_the_setpoints_before_it() -> None:
+    clock = [1.0]
+    rt = realtime(clock, 0.1)
+    x = at(z=2.0)
+    rt.on_odometry(1.0, x)
+    fly(rt, BreaksAt(ramp(1.0, x), t_break_s=1.045))
+    schedule = rt.setpoint_schedule(1.0)
+    assert [t for t, _ in schedule] == pytest.approx([1.0, 1.01, 1.02, 1.03, 1.04], abs=1e-12)
+    assert all(np.all(np.isfinite(u)) for _, u in schedule)
+
+
+def test_a_plan_that_turns_non_finite_part_way_leaves_the_finite_setpoints_before_it() -> None:
+    clock = [1.0]
+    rt = realtime(clock, 0.1)
+    x = at(z=2.0)
+    rt.on_odometry(1.0, x)
+    fly(rt, ramp(1.0, x, durations_s=(0.045, 1.0), broken_from=1))  # NaN controls from 1.045 s
+    schedule = rt.setpoint_schedule(1.0)
+    assert [t for t, _ in schedule] == pytest.approx([1.0, 1.01, 1.02, 1.03, 1.04], abs=1e-12)
+    assert all(np.all(np.isfinite(u)) for _, u in schedule)
+    assert rt.counters["command_fallbacks"] == 0  # the first was good: no fallback, the law kept
+
+
+# ---- unflown setpoints: what odometry is compared with the prediction
+
+
+def sent_at_rest(clock: list[float], t_s: float) -> tuple[PlannerRuntime, np.ndarray]:
+    """A runtime that got odometry at rest at t and sent its setpoint for t (hover, no torque)."""
+    clock[0] = t_s
+    rt = realtime(clock)
+    x = at(z=2.0)
+    rt.on_odometry(t_s, x)
+    (stamp, u), *_ = rt.setpoint_schedule(t_s)
+    assert stamp == t_s and np.array_equal(u, HOVER_U)
+    return rt, x
+
+
+@pytest.mark.parametrize("above, forgotten", [(False, 0), (True, 1)])
+def test_a_rate_difference_of_exactly_the_threshold_keeps_the_setpoints(above: bool, forgotten: int) -> None:
+    """At rest the setpoint sent has no torque, so the rates predicted 10 ms on are 0 exactly: odometry
+    with a pitch rate of exactly the threshold is not past it; one ulp more is."""
+    clock = [1.0]
+    rt, x = sent_at_rest(clock, 1.0)
+    off = x.copy()
+    limit = threshold(1.01 - 1.0)
+    off[10] = np.nextafter(limit, np.inf) if above else limit
+    rt.on_odometry(1.01, off)
+    assert rt.counters["unflown_setpoints"] == forgotten
+    assert rt.run_cycle(1.01).status.values["unflown_setpoints"] == forgotten
+
+
+@pytest.mark.parametrize("off_by, forgotten", [(0.0, 0), (2.0, 1)])
+def test_odometry_50_ms_on_is_still_compared_the_law_predicting_after_the_setpoint_sent(
+    off_by: float, forgotten: int
+) -> None:
+    """One setpoint sent at 0 s (held 10 ms), odometry at 0.05 s: 50 ms apart is not too far apart; the
+    prediction goes on under the law after that setpoint (at rest: no torque, rates 0)."""
+    clock = [0.0]
+    rt, x = sent_at_rest(clock, 0.0)
+    later = x.copy()
+    later[9] = off_by * threshold(0.05)  # rolling off the prediction (or not at all)
+    rt.on_odometry(0.05, later)
+    assert rt.counters["unflown_setpoints"] == forgotten
+    assert rt.latest.t_s == 0.05
+
+
+def test_nothing_is_compared_before_any_setpoint_nor_across_more_than_50_ms() -> None:
+    clock = [1.0]
+    rt = realtime(clock)
+    spinning = at(z=2.0)
+    spinning[9:12] = 3.0, -3.0, 3.0  # far from anything predicted
+    rt.on_odometry(1.0, at(z=2.0))
+    rt.on_odometry(1.01, spinning)  # no setpoint sent yet: nothing to forget
+    assert rt.counters["unflown_setpoints"] == 0
+    clock[0] = 1.01
+    assert rt.setpoint_schedule(1.01)  # sent, and held from 1.01 s
+    rt.on_odometry(1.07, at(z=2.0))  # 60 ms on: too far apart to compare
+    assert rt.counters["unflown_setpoints"] == 0
+
+
+def test_a_spinning_vehicle_that_flies_its_setpoints_keeps_them_and_one_turned_back_does_not() -> None:
+    clock = [1.0]
+    rt = realtime(clock)
+    x = at(z=2.0)
+    x[9:12] = 0.8, -0.6, 1.0  # rolling, pitching and yawing: the law torques against it
+    rt.on_odometry(1.0, x)
+    (_, u), *_ = rt.setpoint_schedule(1.0)
+    flown = predict_state(lambda t, y: u, CFG.vehicle, x, 1.0, 1.01)
+    assert np.linalg.norm(flown[9:12]) > 2 * threshold(0.01)  # still spinning fast
+    rt.on_odometry(1.01, flown)
+    assert rt.counters["unflown_setpoints"] == 0
+    clock[0] = 1.01
+    (_, u), *_ = rt.setpoint_schedule(1.01)
+    back = predict_state(lambda t, y: u, CFG.vehicle, flown, 1.01, 1.02)
+    back[9:12] = -back[9:12]  # something else turned it the other way
+    rt.on_odometry(1.02, back)
+    assert rt.counters["unflown_setpoints"] == 1
+
+
+# ---- a refused build, and a runtime switched to lockstep
+
+
+def flying(rt: PlannerRuntime) -> None:
+    """Start BARE (one phase: the quickest NLPs to build) as mission 1 from hover at 2 m."""
+    rt.on_odometry(0.01, at(z=2.0))
+    assert rt.submit_mission(BARE).verdict is Verdict.ACCEPTED
+    assert rt.build_pending()
+    rt.run_cycle(0.01)
+    assert rt.mission_id == 1
+
+
+def test_a_copy_of_the_flying_mission_after_a_refused_build_is_said_again(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=log, wall=Wall())
+    flying(rt)
+
+    def cannot(*args, **kwargs):
+        raise ValueError("no NLP for it")
+
+    monkeypatch.setattr(runtime_module, "VhMpc", cannot)
+    assert rt.submit_mission(OTHER).verdict is Verdict.ACCEPTED
+    assert rt.build_pending()
+    assert rt.counters["missions_rejected"] == 1
+    copy = rt.submit_mission(Mission(BARE.waypoints_m.copy(), BARE.final_position_m.copy()))
+    assert (copy.verdict, copy.mission_id) == (Verdict.DUPLICATE, 1)  # compared with the flying one again
+    rt.submit_mission(BARE)
+    said = [m for m in infos(log) if m.startswith("waypoint list identical")]
+    assert said == [
+        "waypoint list identical to mission 1: ignored (further copies are ignored without a log line)"
+    ]
+
+
+def test_a_runtime_switched_to_lockstep_plans_for_no_link_delay() -> None:
+    clock = [0.1]
+    rt = PlannerRuntime(
+        DET, RuntimeSettings(lockstep=False), clock=lambda: clock[0], log=ListLog(), wall=Wall()
+    )
+    rt.on_odometry(0.0, at(z=2.0))  # realtime: it arrived 100 ms old
+    assert rt.link_delay_s() == pytest.approx(0.1)
+    rt.update_settings(lockstep=True)  # simulated time from now on: answers are not delayed
+    flying(rt)
+    assert rt.controller.link_delay_s == 0.0
+    assert rt.controller.tilt_limit_rad() == CFG.limits.tilt_max_rad  # the node tilt bound not shrunk
+
+
+# ---- The late-plan refusal and the hold / resume / suspend / wake / release answers (`make mutate`).
+#
+# What test_mutation_runtime.py left open in these functions, pinned by what the operator and the
+# diagnostics see: a plan handed over too late is not flown only in realtime with latency compensation
+# and a clock, only past ``plan_late_s`` (not at it), and only for a plan just solved; each one is
+# counted, named in the next report and logged (rate-limited) with its lateness, its solve time and the
+# count so far. The verbs name the mission they keep or drop (a started mission, held, cancelled or
+# failing to release), a release leaves nothing to replan, and a wake with no odometry says it does not
+# know where the vehicle is. No NLP is built or solved: a mission is started with the controller's
+# ``prepare`` and ``cycle`` replaced by ones that return at once.
+
+
+class JustSolved:
+    """A controller that has just handed over a plan (what the late-plan check looks at)."""
+
+    def __init__(self, plan: object = "the new plan") -> None:
+        self.plan = plan
+
+    def abandon_plan(self) -> None:
+        self.plan = None
+
+
+def solved(solve_s: float, source: CommandSource = CommandSource.SOLVED) -> CycleReport:
+    return CycleReport(0.0, SolveStatus.OPTIMAL, source, solve_s, 5, 1.0, 1.0, 0, 1, False)
+
+
+def realtime_verbs(clock: list[float] | None, **settings) -> tuple[PlannerRuntime, ListLog, Wall]:
+    log, wall = ListLog(), Wall()
+    rt = PlannerRuntime(
+        DET,
+        RuntimeSettings(lockstep=False, **settings),
+        clock=None if clock is None else (lambda: clock[0]),
+        log=log,
+        wall=wall,
+    )
+    return rt, log, wall
+
+
+def late_line(late_ms: int, solve_ms: int, n: int, limit: str = "0.05") -> str:
+    return (
+        f"plan handed over {late_ms} ms after its start (limit {limit} s; solve {solve_ms} ms): not flown, "
+        f"braking in place and planning cold from where the vehicle is ({n} so far)"
+    )
+
+
+# ---- the late plan
+
+
+def test_a_late_plan_is_dropped_counted_reported_and_logged_once_a_second() -> None:
+    clock = [2.0]
+    rt, log, wall = realtime_verbs(clock)
+    first = JustSolved()
+    rt._refuse_late_plan(first, solved(1.0), 0.0)  # handed over 2 s after its start, solved in 1 s
+    assert first.plan is None  # not flown
+    assert rt.counters["late_plans"] == 1
+    assert errors(log) == [late_line(2000, 1000, 1)]
+    clock[0] = 0.35
+    rt._refuse_late_plan(JustSolved(), solved(0.25), 0.0)
+    assert rt.counters["late_plans"] == 2 and len(errors(log)) == 1  # within the second: not logged
+    wall.t_s += 1.0
+    rt._refuse_late_plan(JustSolved(), solved(0.25), 0.0)
+    assert rt.counters["late_plans"] == 3
+    assert errors(log)[1:] == [late_line(350, 250, 3)]
+    out = rt.run_cycle(0.0)
+    assert out.status.values["late_plans"] == 3
+    assert out.status.level is Level.ERROR
+    assert out.status.message == (
+        "plan handed over 2000 ms after its start: braking in place; "
+        "plan handed over 350 ms after its start: braking in place"
+    )
+    assert rt.run_cycle(0.0).status.values["late_plans"] == 3  # a count, not a fault of each report
+
+
+def test_a_plan_handed_over_at_the_limit_itself_is_flown() -> None:
+    clock = [1.25]
+    rt, log, _ = realtime_verbs(clock, plan_late_s=0.25)
+    on_time = JustSolved()
+    rt._refuse_late_plan(on_time, solved(0.1), 1.0)  # exactly 0.25 s after its start
+    assert on_time.plan == "the new plan" and rt.counters["late_plans"] == 0 and errors(log) == []
+    clock[0] = 1.2501
+    late = JustSolved()
+    rt._refuse_late_plan(late, solved(0.1), 1.0)
+    assert late.plan is None and errors(log) == [late_line(250, 100, 1, limit="0.25")]
+
+
+@pytest.mark.parametrize(
+    "lockstep, compensation, has_clock", [(True, True, True), (False, False, True), (False, True, False)]
+)
+def test_a_late_plan_is_flown_in_lockstep_without_compensation_or_without_a_clock(
+    lockstep: bool, compensation: bool, has_clock: bool
+) -> None:
+    log = ListLog()
+    rt = PlannerRuntime(
+        DET,
+        RuntimeSettings(lockstep=lockstep, latency_compensation=compensation),
+        clock=(lambda: 9.0) if has_clock else None,
+        log=log,
+        wall=Wall(),
+    )
+    plan = JustSolved()
+    rt._refuse_late_plan(plan, solved(1.0), 0.0)  # 9 s after its start, by the clock
+    assert plan.plan == "the new plan" and rt.counters["late_plans"] == 0 and errors(log) == []
+
+
+def test_only_a_plan_just_solved_can_be_refused_as_late() -> None:
+    rt, log, _ = realtime_verbs([9.0])
+    previous = JustSolved("the previous plan")
+    rt._refuse_late_plan(previous, solved(1.0, CommandSource.PREVIOUS_PLAN), 0.0)  # the solve failed
+    assert previous.plan == "the previous plan"
+    rt._refuse_late_plan(JustSolved(None), solved(1.0), 0.0)  # solved, but no plan to fly
+    assert rt.counters["late_plans"] == 0 and errors(log) == []
+
+
+# ---- a started mission (no NLP built, no solve)
+
+
+def _unsolved(self: VhMpc, t_s: float, x: np.ndarray) -> CycleReport:
+    return CycleReport(t_s, None, CommandSource.HOVER, 0.0, 0, math.nan, math.nan, 0, 1, True, "not solved")
+
+
+@pytest.fixture
+def started(monkeypatch: pytest.MonkeyPatch) -> tuple[PlannerRuntime, ListLog]:
+    """A lockstep runtime flying mission 1 from (1, 2, 3), its controller solving nothing."""
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    monkeypatch.setattr(VhMpc, "cycle", _unsolved)
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=log, wall=Wall())
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.submit_mission(SHORT)
+    rt.run_cycle(0.0)
+    assert rt.mission_id == 1 and rt.run_cycle(0.0).status.values["phase"] == "flying"
+    return rt, log
+
+
+def test_a_hold_of_a_started_mission_says_it_is_kept(started) -> None:
+    rt, log = started
+    said_ = "holding at [1.0, 2.0, 3.0] m: mission 1 kept, resume goes on with it"
+    assert said(rt.hold()) == (True, said_)
+    assert infos(log)[-1] == f"hold: {said_}"
+
+
+def test_a_release_after_a_cancel_drops_no_mission_again(started) -> None:
+    rt, _ = started
+    rt.cancel()
+    rt.suspend()
+    assert said(rt.release()) == (True, "released 0 NLPs and no mission")
+
+
+def test_a_release_that_found_a_cycle_running_leaves_the_flight_flying(started) -> None:
+    rt, _ = started
+    assert rt._cycle_token.acquire(blocking=False)  # a cycle is running
+    try:
+        assert not rt.release(timeout_s=0.01).success
+    finally:
+        rt._cycle_token.release()
+    assert rt.run_cycle(0.01).status.values["phase"] == "flying"  # nothing released, nothing cancelled
+
+
+# ---- release, suspend and wake without a mission
+
+
+class _Busy:
+    """A cycle token some cycle holds for ever: acquiring it times out at once."""
+
+    def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
+        return False
+
+
+def test_release_waits_five_seconds_for_a_running_cycle_by_default() -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=ListLog(), wall=Wall())
+    rt._cycle_token = _Busy()
+    assert said(rt.release()) == (False, "a cycle still ran after 5 s: nothing released")
+
+
+def test_after_a_release_no_replan_is_pending() -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=(log := ListLog()), wall=Wall())
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.submit_mission(SHORT)
+    rt.cancel()  # a cancel replans at the next cycle; the release drops that too
+    rt.suspend()
+    rt.release()
+    rt.wake()
+    rt.run_cycle(0.0)
+    assert [m for m in infos(log) if "replanned" in m] == []
+
+
+def test_suspending_a_brake_with_no_mission_keeps_no_mission() -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=ListLog(), wall=Wall())
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.hold()
+    rt.resume()  # braking in place (no mission) until the next cycle
+    assert said(rt.suspend()) == (True, "not commanding: no mission flying")
+    assert rt.wake().success and rt.suspended is False
+
+
+def test_wake_with_no_odometry_after_a_thread_restart_says_it_does_not_know_where() -> None:
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=False), clock=lambda: 0.0, log=log, wall=Wall())
+    dead = threading.Thread(target=lambda: None)
+    dead.start()
+    dead.join()
+    rt._builder_thread = dead
+    try:
+        assert rt.setpoint(0.0) is None  # restarts the builder: braking in place, with no odometry
+        assert errors(log)[0].startswith("vhmpc_builder thread died; restarted")
+        assert said(rt.suspend()) == (True, "not commanding: no mission flying")
+        woke = rt.wake()
+        assert woke.success and woke.message.endswith(" replanned from ? m"), woke.message
+    finally:
+        rt.close(5.0)
+
+
+def test_the_suspended_property_is_a_boolean() -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=ListLog(), wall=Wall())
+    assert rt.suspended is False
+    rt.suspend()
+    assert rt.suspended is True
+    rt.wake()
+    assert rt.suspended is False
+
+
+# ---- The planner runtime's threads, lockstep answers, stall stop, cycle faults and cancel, exactly.
+#
+# Survivors of the runtime group's mutation run (`make mutate`), each killed by an outcome: the
+# solver and builder threads outlive an idle spell, a failed publish is logged and the solver goes
+# on, a cycle that returns nothing publishes nothing, a cycle's exception is logged with its count
+# and traceback, the setpoint stream's stall stop trips and ends at its limits with its numbers in
+# the log line, a lockstep step sent again gets the same answer (an older one none), a cycle runs
+# on its boundary and at once for a mission waiting or after a cancel, and cancel holds where the
+# vehicle is and says what it dropped. Driven by hand as in test_mutation_runtime.py (fake wall
+# clock, hand-made states, no mission solved); the threads are synchronised on their own calls,
+# never on sleeps.
+
+HOVER = [CFG.vehicle.hover_thrust_n, 0.0, 0.0, 0.0]
+
+
+class CountingClock:
+    """The solver thread's clock (controller time 0): each call counted, the n-th one signalled."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self._lock = threading.Lock()
+        self.called = [threading.Event() for _ in range(4)]
+
+    def __call__(self) -> float:
+        with self._lock:
+            self.calls += 1
+            if self.calls <= len(self.called):
+                self.called[self.calls - 1].set()
+        return 0.0
+
+    def wait(self, n: int) -> bool:
+        return self.called[n - 1].wait(10.0)
+
+
+# ---- the threads
+
+
+def test_the_solver_and_builder_threads_outlive_an_idle_spell(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(runtime_module, "THREAD_WAIT_S", 0.01)  # they look at the closing flag often
+    rt, log, _ = runtime()
+    rt.start()
+    try:
+        time.sleep(0.3)  # 30 idle waits, nothing asked of either thread
+        rt.setpoint(0.0)  # the watchdog runs with every setpoint
+        time.sleep(0.1)
+        rt.setpoint(0.0)
+    finally:
+        rt.close(5.0)
+    assert errors(log) == [] and rt.counters["thread_restarts"] == 0
+
+
+def test_a_failed_publish_is_logged_and_the_solver_goes_on() -> None:
+    def publish(output) -> None:
+        raise RuntimeError("middleware gone")
+
+    clock, log = CountingClock(), ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(), clock=clock, publish=publish, log=log, wall=Wall())
+    rt.start()
+    try:
+        rt.request_cycle()
+        assert clock.wait(1), "the solver thread ran no cycle"
+        rt.request_cycle()
+        assert clock.wait(2), "the solver thread stopped after a failed publish"
+    finally:
+        rt.close(5.0)
+    assert errors(log) == ["publishing a cycle's output failed: RuntimeError('middleware gone')"]
+
+
+def test_a_cycle_that_returns_nothing_publishes_nothing() -> None:
+    published: list = []
+    got = threading.Event()
+
+    def publish(output) -> None:
+        published.append(output)
+        got.set()
+
+    clock, log = CountingClock(), ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(), clock=clock, publish=publish, log=log, wall=Wall())
+    rt.suspend()  # no cycle runs: run_cycle returns None
+    rt.start()
+    try:
+        rt.request_cycle()
+        assert clock.wait(1)
+        rt.request_cycle()
+        assert clock.wait(2)  # the first request was handled whole
+        assert published == [] and errors(log) == []
+        rt.wake()
+        rt.request_cycle()
+        assert got.wait(10.0), "no output published once awake"
+    finally:
+        rt.close(5.0)
+    assert len(published) >= 1 and all(o is not None for o in published)
+    assert published[0].status.message == "idle: no odometry yet, waiting for waypoints"
+
+
+# ---- a cycle that raises
+
+
+def test_a_cycle_exception_is_logged_with_count_and_traceback(monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(self, t_s, x):
+        raise RuntimeError("injected observe fault")
+
+    monkeypatch.setattr(VhMpc, "observe", broken)
+    rt, log, wall = runtime(lockstep=True)
+    rt.on_odometry(0.0, at())
+    out = rt.run_cycle(0.0)
+    assert out.status.values["cycle_exceptions"] == 1 and out.status.values["command_source"] == "brake"
+    (line,) = errors(log)
+    lines = line.split("\n")
+    assert lines[0] == (
+        "MPC cycle at t = 0.000 s raised RuntimeError('injected observe fault') (exception 1); "
+        "braking in place until a cycle plans again"
+    )
+    assert lines[1] == "Traceback (most recent call last):"
+    assert lines[2].startswith('  File "')
+    assert line.endswith("\nRuntimeError: injected observe fault")  # no trailing blank line
+    rt.on_odometry(0.01, at())
+    rt.run_cycle(0.01)  # within the second: counted, not logged
+    assert len(errors(log)) == 1
+    wall.t_s += 1.0
+    rt.on_odometry(0.02, at())
+    rt.run_cycle(0.02)
+    assert len(errors(log)) == 2
+    assert errors(log)[1].startswith(
+        "MPC cycle at t = 0.020 s raised RuntimeError('injected observe fault') (exception 3); "
+    )
+
+
+# ---- the setpoint stream's stall stop (realtime)
+
+
+def test_the_stall_stop_trips_past_its_limit_says_its_numbers_and_ends_on_time() -> None:
+    rt, log, wall = runtime(command_stall_s=0.75, command_resume_s=0.5)
+    rt.on_odometry(0.0, at())
+    assert rt.setpoint(0.0) is not None
+    wall.t_s += 0.75  # exactly the limit: not a stall
+    assert rt.setpoint(0.0) is not None
+    assert rt.counters["stream_stalls"] == 0
+    wall.t_s += 2.0
+    assert rt.setpoint(0.0) is None
+    assert rt.counters["stream_stalls"] == 1
+    assert errors(log) == [
+        "setpoint stream stalled (2000 ms between ticks, limit 750 ms: this process is starved of CPU); "
+        "resuming once on time for 0.5 s: not commanding (the autopilot's failsafe holds the vehicle)"
+    ]
+    wall.t_s += 0.25  # on time, 0.25 s after the stall
+    assert rt.setpoint(0.0) is None
+    wall.t_s += 0.25  # on time for exactly command_resume_s
+    u = rt.setpoint(0.0)
+    assert u is not None
+    np.testing.assert_allclose(u, HOVER, atol=1e-9)
+    assert "setpoint stream on time again after 0.00 s: holding" in infos(log)
+    assert rt.counters["stream_stalls"] == 1
+
+
+# ---- lockstep answers
+
+
+def idle_lockstep(a_x: float, t_a: float, b_x: float, t_b: float):
+    """A lockstep runtime past its first mission (cancelled, never solved): idle, held at A, now at B."""
+    rt, log, wall = runtime(lockstep=True)
+    rt.on_odometry(t_a, at(a_x))
+    rt.submit_mission(SHORT)
+    rt.cancel()  # the hold point: where it is now, A
+    rt.on_odometry(t_b, at(b_x))
+    return rt, log, wall
+
+
+def test_a_step_sent_again_gets_the_same_answer_and_an_older_one_none() -> None:
+    rt, _, _ = idle_lockstep(0.5, 0.9, 1.0, 1.0)
+    first = rt.answer_step(1.0)
+    assert first.output is not None  # the cancel's cycle, at once
+    u = first.setpoint
+    assert u is not None and np.abs(u[1:]).max() > 1e-3  # pitching back toward the hold point at x = 0.5 m
+    assert rt.hold().success  # the law changes: hover where it is now
+    again = rt.answer_step(1.0)  # the plant lost the first answer and sends the step again
+    assert again.output is None
+    np.testing.assert_array_equal(again.setpoint, u)
+    older = rt.answer_step(0.99)
+    assert older.setpoint is None and older.output is None
+    rt.on_odometry(1.01, at(1.0))
+    np.testing.assert_allclose(rt.answer_step(1.01).setpoint, HOVER, atol=1e-9)  # the next is the hold's
+
+
+def test_a_step_within_the_stamp_resolution_is_the_same_step() -> None:
+    rt, _, _ = idle_lockstep(-0.5, -0.1, 0.0, 0.0)
+    u = rt.answer_step(0.0).setpoint
+    assert u is not None and np.abs(u[1:]).max() > 1e-3
+    rt.hold()
+    again = rt.answer_step(STAMP_EPS_S)  # exactly the resolution after it
+    assert again.output is None
+    np.testing.assert_array_equal(again.setpoint, u)
+    np.testing.assert_allclose(rt.answer_step(3 * STAMP_EPS_S).setpoint, HOVER, atol=1e-6)
+
+
+def test_a_lockstep_cycle_runs_on_its_boundary_not_before() -> None:
+    rt, _, _ = idle_lockstep(0.0, -0.1, 0.0, 0.0)
+    assert rt.answer_step(0.0).output is not None
+    period = CFG.mpc.cycle_period_s
+    rt.on_odometry(0.05, at())
+    assert rt.answer_step(0.05).output is None
+    t = period - STAMP_EPS_S  # on the boundary, within the stamp resolution
+    rt.on_odometry(t, at())
+    answer = rt.answer_step(t)
+    assert answer.output is not None and answer.setpoint is not None
+
+
+def test_a_mission_waiting_in_lockstep_is_taken_at_the_next_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    def failing_prepare(self):
+        raise ValueError("n_phases must be in [1, 50], got 51")
+
+    monkeypatch.setattr(VhMpc, "prepare", failing_prepare)
+    rt, _, _ = idle_lockstep(0.0, -0.1, 0.0, 0.0)
+    assert rt.answer_step(0.0).output is not None
+    rt.submit_mission(OTHER)
+    rt.on_odometry(0.01, at())
+    answer = rt.answer_step(0.01)  # mid-period: the mission is built (and refused) at once
+    assert answer.output is not None and answer.output.mission_status is not None
+    assert "mission 2 rejected: cannot be prepared: n_phases" in answer.output.mission_status.message
+    assert answer.setpoint is not None
+
+
+def test_a_cancel_in_lockstep_takes_effect_at_the_next_step() -> None:
+    rt, log, _ = idle_lockstep(0.0, -0.1, 0.0, 0.0)
+    assert rt.answer_step(0.0).output is not None
+    rt.submit_mission(OTHER)
+    assert rt.cancel().success
+    rt.on_odometry(0.01, at(0.2))
+    answer = rt.answer_step(0.01)  # mid-period: the cancel's cycle runs at once
+    assert answer.output is not None and answer.output.status.values["mission_pending"] == 0
+    assert infos(log)[-1] == "replanned from the current state at t = 0.010 s"
+
+
+# ---- cancel
+
+
+def test_cancel_holds_where_the_vehicle_is_now_without_a_fallback() -> None:
+    rt, log, _ = runtime()
+    rt.on_odometry(0.0, at(0.0, 0.0, 1.0))
+    rt.submit_mission(SHORT)  # realtime: waits for the builder (not running)
+    rt.on_odometry(0.01, at(1.0, 0.0, 1.0))
+    assert said(rt.cancel()) == (True, "cancelled mission 1 (waiting): hovering at [1.0, 0.0, 1.0] m")
+    u = rt.setpoint(0.01)  # before any cycle
+    np.testing.assert_allclose(u, HOVER, atol=1e-9)  # hovering at x = 1 m, not pulled back to 0
+    assert rt.counters["command_fallbacks"] == 0 and errors(log) == []
+
+
+def test_cancel_before_any_odometry_says_where_is_unknown() -> None:
+    rt, log, _ = runtime()
+    rt.submit_mission(SHORT)
+    answer = rt.cancel()
+    assert said(answer) == (True, "cancelled mission 1 (waiting): hovering at ? m")
+    assert infos(log)[-1] == "cancel: cancelled mission 1 (waiting): hovering at ? m"
+
+
+def test_cancelling_an_idle_hold_names_no_mission() -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.hold()
+    answer = rt.cancel()
+    assert answer.success and answer.message.endswith("hovering at [1.0, 2.0, 3.0] m")
+    assert "mission" not in answer.message  # there is no mission 0
+
+
+# ---- The runtime's fallbacks, hold and brake laws, threads and builds, exactly (survivors of `make mutate`).
+#
+# Pinned down here, each by what the operator or the vehicle sees, with a fake wall clock,
+# hand-made states and no mission solved:
+#
+# - the command fallback: a law whose command is not finite is replaced by braking in place
+#   once (counted once, logged once), and a brake that is not finite either sends nothing;
+# - the hold law: a hold is an idle hover toward the held point (it yields to another
+#   commander, pulls back to the point, reports ``command_source`` "brake"), also when the
+#   hold starts from braking;
+# - the brake law: odometry back after a gap while braking says "braking in place until the
+#   replan", never "holding";
+# - odometry back after a gap while idle holds where it came back and has nothing to replan;
+#   captured, it has nothing to replan either;
+# - the end of a conflict that an idle planner yielded to: it holds its point again, no replan;
+# - the stall limit taken from the planner parameters is three control periods at least;
+# - the solver and builder threads: their names, daemon threads, a failed publish logged once,
+#   and ``close`` that waits for them, stops every cycle, and works on a runtime never started;
+# - the builder: nothing requested returns False, a superseded build never waits to start, a
+#   failed build leaves nothing waiting (cancel then has nothing to cancel);
+# - ``prepare_all`` returns the NLPs built and the seconds they took.
+
+HOVER_N = DET.vehicle.hover_thrust_n
+CONFLICT = "another publisher on cmd_wrench"
+BRAKING = "braking in place (hover LQR) until the next plan"
+
+
+def held_at(point: np.ndarray, x: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+    """Return the setpoint of an idle planner that first saw the vehicle at ``point``, now at x."""
+    rt, _, _ = runtime(latency_compensation=False)
+    rt.on_odometry(t_s - 0.01, point)
+    rt.on_odometry(t_s, x)
+    return rt.setpoint(t_s)
+
+
+def broken(rt: PlannerRuntime) -> None:
+    """Put a law in effect whose command is not finite (an idle hold toward a point that is not finite)."""
+    rt._law = dataclasses.replace(rt.law, phase=Phase.IDLE, hold_state=np.full(12, np.nan))
+
+
+# ---- the command fallback
+
+
+def test_a_command_that_is_not_finite_brakes_in_place_once_counted_and_logged() -> None:
+    rt, log, wall = runtime(latency_compensation=False)
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    broken(rt)
+    schedule = rt.setpoint_schedule(0.0)
+    assert len(schedule) == 1 and schedule[0][0] == 0.0
+    np.testing.assert_allclose(schedule[0][1], [HOVER_N, 0, 0, 0], atol=1e-9)  # braking where it is
+    assert errors(log) == [f"command not finite at t = 0.000 s: {BRAKING}"]
+    assert rt.setpoint(0.01) is not None  # the brake is in effect now: no second fallback
+    assert rt.counters["command_fallbacks"] == 1
+    broken(rt)  # broken again, within the second: counted, not logged again
+    assert rt.setpoint(0.02) is not None
+    assert len(errors(log)) == 1
+    out = rt.run_cycle(0.02)
+    assert out.status.values["command_fallbacks"] == 2
+    assert "command not finite: braking in place" in out.status.message
+    wall.t_s += 1.0
+    broken(rt)
+    rt.setpoint(0.03)
+    assert errors(log)[-1] == f"command not finite at t = 0.030 s: {BRAKING}"
+
+
+def test_when_the_brake_is_not_finite_either_nothing_is_sent() -> None:
+    rt, _, _ = runtime(latency_compensation=False)
+    x = at(1.0, 0.0, 1.0)
+    x[3] = np.nan  # a velocity no law can act on
+    rt.on_odometry(0.0, x)
+    assert rt.setpoint_schedule(0.0) == []
+    assert rt.setpoint(0.0) is None
+    assert rt.counters["command_fallbacks"] == 2
+
+
+# ---- the hold law and the brake law
+
+
+def test_a_hold_reports_its_command_source_as_the_brake() -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at())
+    assert rt.run_cycle(0.0).status.values["command_source"] == "none"  # idle, nothing held
+    rt.hold()
+    assert rt.run_cycle(0.0).status.values["command_source"] == "brake"
+
+
+def test_a_hold_started_while_braking_is_an_idle_hover_toward_the_held_point() -> None:
+    rt, log, _ = runtime(latency_compensation=False)
+    a = at(1.0, 0.0, 1.0)
+    rt.on_odometry(0.0, a)
+    rt.hold()
+    rt.resume()  # braking in place until a replan
+    assert said(rt.hold())[0]  # held again, from braking
+    moved = at(1.5, 0.0, 1.0)
+    rt.on_odometry(0.01, moved)
+    u = rt.setpoint(0.01)
+    np.testing.assert_allclose(u, held_at(a, moved, 0.01), atol=1e-12)  # pulled back to a
+    assert np.linalg.norm(u[1:]) > 1e-3
+    rt.set_conflict(CONFLICT)
+    assert errors(log) == [f"{CONFLICT}: not commanding while it lasts"]  # idle: it yields
+    assert rt.setpoint(0.02) is None
+
+
+def test_odometry_back_while_braking_says_it_brakes_until_the_replan() -> None:
+    rt, log, _ = runtime(latency_compensation=False, odom_timeout_s=0.3)
+    rt.on_odometry(0.0, at())
+    rt.hold()
+    rt.resume()  # braking in place, nothing run since
+    assert rt.setpoint(0.5) is None  # stale
+    rt.on_odometry(0.6, at(0.5))
+    assert rt.setpoint(0.6) is not None
+    assert infos(log)[-1] == "odometry back after 0.10 s: braking in place until the replan"
+
+
+# ---- odometry back after a gap
+
+
+def test_idle_odometry_back_after_a_gap_holds_where_it_came_back_with_nothing_to_replan() -> None:
+    rt, log, _ = runtime(latency_compensation=False, odom_timeout_s=0.3)
+    rt.on_odometry(0.0, at(0.0, 0.0, 1.0))
+    assert rt.setpoint(0.5) is None  # stale
+    back = at(1.0, 0.0, 1.0)
+    rt.on_odometry(0.6, back)
+    assert rt.setpoint(0.6) is not None
+    assert infos(log)[-1] == "odometry back after 0.10 s: holding"
+    moved = at(1.5, 0.0, 1.0)
+    rt.on_odometry(0.61, moved)
+    u = rt.setpoint(0.61)
+    np.testing.assert_allclose(u, held_at(back, moved, 0.61), atol=1e-12)  # pulled back to where it came back
+    assert np.linalg.norm(u[1:]) > 1e-3
+    rt.run_cycle(0.61)
+    assert not any("replanned" in m for m in infos(log))  # idle: nothing to replan
+
+
+def test_captured_odometry_back_after_a_gap_has_nothing_to_replan() -> None:
+    rt, log, _ = runtime(latency_compensation=False, odom_timeout_s=0.3)
+    rt.on_odometry(0.0, at(2.0, 2.0, 2.0))
+    rest = brake_state(at(2.0, 2.0, 2.0))
+    captured = dict(phase=Phase.CAPTURED, source=CommandSource.REGULATOR, hold_state=rest)
+    rt._law = dataclasses.replace(rt.law, **captured)  # a mission's final state captured
+    assert rt.setpoint(0.5) is None  # stale
+    rt.on_odometry(0.6, at(2.1, 2.0, 2.0))
+    assert rt.setpoint(0.6) is not None
+    assert infos(log)[-1] == "odometry back after 0.10 s: holding"
+    rt.run_cycle(0.6)
+    assert not any("replanned" in m for m in infos(log))
+
+
+# ---- another commander
+
+
+def test_an_idle_planner_that_yielded_holds_its_point_again_when_the_other_leaves() -> None:
+    rt, log, _ = runtime(latency_compensation=False)
+    a = at(1.0, 0.0, 1.0)
+    rt.on_odometry(0.0, a)
+    rt.set_conflict(CONFLICT)
+    assert rt.setpoint(0.0) is None
+    rt.set_conflict(None)
+    moved = at(1.5, 0.0, 1.0)
+    rt.on_odometry(0.01, moved)
+    np.testing.assert_allclose(rt.setpoint(0.01), held_at(a, moved, 0.01), atol=1e-12)  # not braking
+    rt.run_cycle(0.01)
+    assert not any("replanned" in m for m in infos(log))
+
+
+def test_a_conflict_report_settles_the_graph_by_default() -> None:
+    rt, _, _ = runtime(await_graph=True)
+    rt.on_odometry(0.0, at())
+    assert rt.setpoint(0.0) is None
+    rt.set_conflict(None)
+    assert rt.setpoint(0.0) is not None
+
+
+# ---- the stall limit from the planner parameters
+
+
+def test_the_stall_limit_is_three_control_periods_at_least() -> None:
+    planner = dataclasses.replace(PlannerSettings(), command_stall_s=0.01, control_rate_hz=50.0)
+    log, wall = ListLog(), Wall()
+    settings = RuntimeSettings.from_planner(planner, lockstep=False)
+    rt = PlannerRuntime(DET, settings, clock=lambda: 0.0, log=log, wall=wall)
+    rt.on_odometry(0.0, at())
+    assert rt.setpoint(0.0) is not None
+    wall.t_s += 0.05
+    assert rt.setpoint(0.0) is not None  # 50 ms: within three 20 ms periods
+    wall.t_s += 0.07
+    assert rt.setpoint(0.0) is None  # 70 ms: a stall
+    assert errors(log)[-1].startswith("setpoint stream stalled (70 ms between ticks, limit 60 ms:")
+    slow = dataclasses.replace(PlannerSettings(), command_stall_s=0.2, control_rate_hz=100.0)
+    rt, log, wall = runtime()
+    rt.update_settings(command_stall_s=RuntimeSettings.from_planner(slow, lockstep=False).command_stall_s)
+    rt.on_odometry(0.0, at())
+    rt.setpoint(0.0)
+    wall.t_s += 0.21
+    assert rt.setpoint(0.0) is None
+    assert "limit 200 ms" in errors(log)[-1]  # a longer parameter wins
+
+
+# ---- threads
+
+
+def test_the_threads_are_named_daemons_and_close_waits_for_them() -> None:
+    entered = threading.Event()
+
+    def publish(output) -> None:
+        entered.set()
+        time.sleep(0.3)  # a slow publish under way when close() is called
+
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(), clock=lambda: 0.0, publish=publish, log=log, wall=Wall())
+    rt.on_odometry(0.0, at())
+    before = set(threading.enumerate())
+    rt.start()
+    new = [t for t in threading.enumerate() if t not in before]
+    try:
+        # The names say whose stack a dump or an "Exception in thread ..." line is; daemons never
+        # keep the process from exiting.
+        assert sorted((t.name, t.daemon) for t in new) == [("vhmpc_builder", True), ("vhmpc_solver", True)]
+        rt.request_cycle()
+        assert entered.wait(10.0), "the solver thread did not publish"
+    finally:
+        rt.close(timeout_s=2.0)
+    assert [t.name for t in new if t.is_alive()] == []  # close() returned once they had ended
+    assert rt.run_cycle(0.0) is None  # closed: no cycle any more
+
+
+def test_a_failed_publish_is_logged_once_a_second_and_the_solver_goes_on() -> None:
+    published = []
+
+    def publish(output) -> None:
+        published.append(output)
+        raise RuntimeError("link down")
+
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(), clock=lambda: 0.0, publish=publish, log=log, wall=Wall())
+    rt.on_odometry(0.0, at())
+    rt.start()
+    try:
+        for n in (1, 2):
+            rt.request_cycle()
+            deadline = time.monotonic() + 10.0
+            while len(published) < n and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert len(published) == n, "the solver thread stopped publishing"
+    finally:
+        rt.close(timeout_s=5.0)
+    assert errors(log) == ["publishing a cycle's output failed: RuntimeError('link down')"]
+
+
+def test_close_works_on_a_runtime_never_started() -> None:
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at())
+    rt.close()
+    assert rt.run_cycle(0.0) is None
+
+
+def test_close_gives_a_running_cycle_five_seconds_by_default() -> None:
+    class Running:
+        """A cycle token held by a cycle that does not end: records how long close() waits."""
+
+        waited = None
+
+        def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
+            self.waited = timeout
+            return False
+
+    rt, _, _ = runtime()
+    rt._cycle_token = token = Running()
+    rt.close()
+    assert token.waited == 5.0
+
+
+# ---- the builder
+
+
+def test_the_builder_has_nothing_to_do_until_a_mission_is_requested() -> None:
+    rt, _, _ = runtime()
+    assert rt.build_pending() is False
+
+
+def test_a_mission_superseded_while_it_was_built_never_waits(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at())
+    assert rt.submit_mission(SHORT).mission_id == 1
+
+    def prepare(self) -> None:
+        if self.mission is SHORT:
+            rt.submit_mission(OTHER)  # mission 2 arrives while mission 1 is being built
+
+    monkeypatch.setattr(VhMpc, "prepare", prepare)
+    assert rt.build_pending() is True
+    assert said(rt.cancel()) == (True, "cancelled mission 2 (waiting): hovering at [0.0, 0.0, 1.0] m")
+
+
+def test_a_mission_that_cannot_be_built_leaves_nothing_waiting(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, log, _ = runtime()
+    rt.on_odometry(0.0, at())
+    rt.submit_mission(SHORT)
+
+    def prepare(self) -> None:
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(VhMpc, "prepare", prepare)
+    assert rt.build_pending() is True
+    assert errors(log) == ["mission 1 rejected: cannot be prepared: out of memory; no mission change"]
+    assert rt.build_pending() is False
+    assert said(rt.cancel()) == (False, "no mission flying or waiting: nothing to cancel")
+    out = rt.run_cycle(0.0)
+    assert out.status.values["mission_pending"] == 0
+    assert said(rt.release()) == (True, "released 0 NLPs and no mission")
+
+
+# ---- prepare_all
+
+
+def test_prepare_all_returns_the_nlps_built_and_the_seconds(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, _, _ = runtime()
+    now = iter([10.0, 12.5])
+    monkeypatch.setattr(VhMpc, "prepare_any", lambda self: 7)
+    monkeypatch.setattr(time, "perf_counter", lambda: next(now))
+    assert rt.prepare_all() == (7, 2.5)
