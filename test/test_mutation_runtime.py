@@ -1302,10 +1302,33 @@ def test_wake_with_no_odometry_after_a_thread_restart_says_it_does_not_know_wher
         assert rt.setpoint(0.0) is None  # restarts the builder: braking in place, with no odometry
         assert errors(log)[0].startswith("vhmpc_builder thread died; restarted")
         assert said(rt.suspend()) == (True, "not commanding: no mission flying")
-        woke = rt.wake()
-        assert woke.success and woke.message.endswith(" replanned from ? m"), woke.message
+        assert said(rt.wake()) == (True, "commanding: braking at ? m, no mission to replan")
     finally:
         rt.close(5.0)
+
+
+def test_a_held_mission_is_named_by_suspend_and_release(started) -> None:
+    rt, _ = started
+    rt.hold()
+    assert said(rt.suspend()) == (True, "not commanding: mission 1 kept (held)")
+    assert said(rt.release()) == (True, "released 0 NLPs and mission 1")
+
+
+def test_a_cancel_with_only_a_hold_says_no_mission_was_cancelled() -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=(log := ListLog()), wall=Wall())
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.hold()
+    assert said(rt.cancel()) == (True, "no mission to cancel: hovering at [1.0, 2.0, 3.0] m")
+    assert infos(log)[-1] == "cancel: no mission to cancel: hovering at [1.0, 2.0, 3.0] m"
+
+
+def test_waking_a_brake_with_no_mission_says_there_is_none_to_replan() -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=ListLog(), wall=Wall())
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.hold()
+    rt.resume()  # braking in place, no mission
+    rt.suspend()
+    assert said(rt.wake()) == (True, "commanding: braking at [1.0, 2.0, 3.0] m, no mission to replan")
 
 
 def test_the_suspended_property_is_a_boolean() -> None:
@@ -1577,8 +1600,7 @@ def test_cancelling_an_idle_hold_names_no_mission() -> None:
     rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
     rt.hold()
     answer = rt.cancel()
-    assert answer.success and answer.message.endswith("hovering at [1.0, 2.0, 3.0] m")
-    assert "mission" not in answer.message  # there is no mission 0
+    assert (answer.success, answer.message) == (True, "no mission to cancel: hovering at [1.0, 2.0, 3.0] m")
 
 
 # ---- The runtime's fallbacks, hold and brake laws, threads and builds, exactly (survivors of `make mutate`).

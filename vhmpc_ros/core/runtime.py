@@ -741,7 +741,10 @@ class PlannerRuntime:
         at = np.round(latest.x[0:3], 2).tolist() if latest is not None else "?"
         dropped = [f"mission {mission}"] if flying and mission else []
         dropped += [f"mission {m} (waiting)" for m in pending]
-        message = f"cancelled {', '.join(dropped)}: hovering at {at} m"
+        if dropped:
+            message = f"cancelled {', '.join(dropped)}: hovering at {at} m"
+        else:  # a hold or a brake with no mission: it becomes the idle hover
+            message = f"no mission to cancel: hovering at {at} m"
         self._log.info(f"cancel: {message}")
         return VerbAnswer(True, message)
 
@@ -1303,8 +1306,11 @@ class PlannerRuntime:
             if self._suspended:
                 return VerbAnswer(False, "already suspended")
             self._suspended = True
-            mission, flying = self._mission_id, self._law.phase is Phase.FLYING
-        kept = f"mission {mission} kept" if flying and mission else "no mission flying"
+            mission, held = self._mission_id, self._held is not None
+            flying = self._law.phase is Phase.FLYING or held
+        kept = "no mission flying"
+        if flying and mission:
+            kept = f"mission {mission} kept" + (" (held)" if held else "")
         return VerbAnswer(True, f"not commanding: {kept}")
 
     def wake(self) -> VerbAnswer:
@@ -1326,8 +1332,10 @@ class PlannerRuntime:
             mission = self._mission_id
         self.request_cycle()
         at = np.round(latest.x[0:3], 2).tolist() if latest is not None else "?"
-        if replan:
+        if replan and mission:
             return VerbAnswer(True, f"commanding: mission {mission} replanned from {at} m")
+        if replan:  # braking with no mission (a restarted thread, a resume without one)
+            return VerbAnswer(True, f"commanding: braking at {at} m, no mission to replan")
         return VerbAnswer(True, f"commanding: holding at {at} m" if latest is not None else "commanding")
 
     def release(self, timeout_s: float = 5.0) -> VerbAnswer:
@@ -1339,9 +1347,10 @@ class PlannerRuntime:
             pending = [r.mission_id for r in (self._requested, self._building, self._ready) if r is not None]
             self._requested = self._building = self._ready = None  # a build under way is dropped
             self._last_accepted = None
+            held = self._held is not None  # a held mission's law is the (idle) hover
+            flying = self._mission_id if self._law.phase is not Phase.IDLE or held else 0
             self._held = None
             self._cancel_requested = self._restart_requested = False
-            flying = self._mission_id if self._law.phase is not Phase.IDLE else 0
         if not self._cycle_token.acquire(timeout=timeout_s):
             return VerbAnswer(False, f"a cycle still ran after {timeout_s:g} s: nothing released")
         try:
