@@ -560,3 +560,26 @@ def test_falling_and_sliding_in_the_hold_full_thrust_is_tilted_to_the_hold_bound
     a_max = LIM.thrust_max_n / M
     assert a[0] == pytest.approx(-a_max * math.tan(0.5), abs=1e-9) and a[1] == 0.0
     assert np.linalg.norm(a + [0.0, 0.0, G]) == pytest.approx(a_max, abs=1e-9)
+
+
+def arresting(gains: FailsafeGains) -> Failsafe:
+    f = Failsafe(VP, LIM, gains=gains)
+    f.reset(0.0)
+    return f
+
+
+def test_falling_at_full_thrust_the_side_demand_gets_only_the_horizontal_share() -> None:
+    # Falling at 10 m/s: the vertical asks 40 m/s^2, held to full thrust, so no thrust is left for
+    # the side; 0.8 m/s^2 asked there (0.2 m/s at 4 /s) gets the share, 0.05 g = 0.49 m/s^2, no more.
+    f = arresting(FailsafeGains(horizontal_share=0.05))
+    a = f.desired_acceleration(state(vx=0.2, vz=-10.0), 0.0)
+    side = 0.05 * G
+    np.testing.assert_allclose(a, [-side, 0.0, math.sqrt(A_MAX**2 - side**2) - G], atol=1e-9)
+
+
+def test_a_side_demand_past_the_whole_thrust_leaves_no_lift() -> None:
+    # A share of 3 g (more than the 2.5 g of full thrust) and a 1.5 rad tilt bound let the side
+    # demand reach 3 g: the thrust is a vector, so nothing is left to lift with (a_z = -g).
+    f = arresting(FailsafeGains(horizontal_share=3.0, arrest_tilt_max_rad=1.5))
+    a = f.desired_acceleration(state(vx=10.0), 0.0)
+    np.testing.assert_allclose(a, [-3.0 * G, 0.0, -G], atol=1e-9)
