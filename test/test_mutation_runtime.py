@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import threading
 import time
 
@@ -1924,3 +1925,296 @@ def test_prepare_all_returns_the_nlps_built_and_the_seconds(monkeypatch: pytest.
     monkeypatch.setattr(VhMpc, "prepare_any", lambda self: 7)
     monkeypatch.setattr(time, "perf_counter", lambda: next(now))
     assert rt.prepare_all() == (7, 2.5)
+
+
+# ---- A mission's start and the start time of each plan, exactly, without a solve (found by `make mutate`).
+#
+# What test_mutation_runtime.py left open in ``_start_mission``, ``_plan_start`` and
+# ``_feedback_delay_s``, pinned by what the operator and the diagnostics see: a new mission
+# starts after the median of the missions' first solves (not of the warm cycles'), from the
+# clock's now when the cycle began earlier, and its first solve is no warm cycle's; a later
+# plan never starts before the one flown, even as the expected solve time drops; a replan
+# after a resume is predicted under the brake; the latency compensated is from the odometry's
+# stamp, and none in lockstep or on a refusal; a mission planned longer than
+# ``max_mission_time_s`` (not one exactly that long) is refused with its number, and the same
+# list published again is a new mission; a new mission counts its deadline misses (a first
+# solve of exactly one cycle period is none) and odometry fallbacks from zero, its start time
+# is after the epoch, its start line says where it started from; a realtime plan allows for
+# the link's delay.
+#
+# No NLP is built or solved: the controller's ``prepare`` builds nothing and its ``cycle``
+# reports the solve time and T* the test scripts, leaving a plan that starts when it was asked
+# to (so the controller solves warm from then on).
+
+PERIOD_S = DET.mpc.cycle_period_s  # 0.1 s
+INITIAL_S = RuntimeSettings().initial_latency_s  # 0.05 s: expected before any solve
+
+
+class Solver:
+    """VhMpc with no NLP: each cycle 'solves' in the time the test scripts, leaving a plan.
+
+    ``solves``: the (solve time [s], T* [s]) of the next cycles (then 10 ms, 2 s); ``starts``:
+    the (start time, initial state) each cycle was asked to plan from. A controller with a plan
+    solves warm.
+    """
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.solves: list[tuple[float, float]] = []
+        self.starts: list[tuple[float, np.ndarray]] = []
+        monkeypatch.setattr(VhMpc, "prepare", lambda ctrl: None)
+        monkeypatch.setattr(VhMpc, "cycle", lambda ctrl, t_s, x: self._cycle(ctrl, t_s, x))
+        monkeypatch.setattr(VhMpc, "solves_cold", property(lambda ctrl: ctrl.plan is None))
+
+    def _cycle(self, ctrl: VhMpc, t_s: float, x: np.ndarray) -> CycleReport:
+        solve_s, horizon_s = self.solves.pop(0) if self.solves else (0.01, 2.0)
+        self.starts.append((t_s, np.array(x, dtype=float)))
+        ctrl.plan = ramp(t_s, np.array(x, dtype=float))
+        ctrl.source = CommandSource.SOLVED
+        return CycleReport(
+            t_s, SolveStatus.OPTIMAL, CommandSource.SOLVED, solve_s, 5, 1.0, horizon_s, 0, 1, False
+        )
+
+
+def lockstep(**settings) -> tuple[PlannerRuntime, ListLog]:
+    log = ListLog()
+    return PlannerRuntime(DET, RuntimeSettings(lockstep=True, **settings), log=log, wall=Wall()), log
+
+
+def start(rt: PlannerRuntime, mission: Mission, now_s: float):
+    """Submit a mission, build it (realtime: as the builder thread would) and run the cycle at now."""
+    assert rt.submit_mission(mission).verdict is Verdict.ACCEPTED
+    if not rt.lockstep:
+        assert rt.build_pending()
+    return rt.run_cycle(now_s)
+
+
+def odometry(rt: PlannerRuntime, clock: list[float], t_s: float, x: np.ndarray | None = None) -> None:
+    """Realtime odometry stamped t that arrives at once (the clock reads t)."""
+    clock[0] = t_s
+    rt.on_odometry(t_s, at(z=2.0) if x is None else x)
+
+
+# ---- when a plan starts (realtime, latency compensation on)
+
+
+def test_a_new_mission_allows_for_the_first_solves_median_and_its_first_solve_is_no_warm_ones(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    solver = Solver(monkeypatch)
+    clock = [1.0]
+    rt, log, _ = realtime_verbs(clock)
+    odometry(rt, clock, 1.0)
+    solver.solves = [(0.3, 2.0), (0.02, 2.0), (0.02, 2.0)]  # a slow first solve, then quick warm ones
+    v = start(rt, SHORT, 1.0).status.values
+    assert v["mission_id"] == 1 and v["cycle_exceptions"] == 0
+    assert v["mission_start_s"] == "1.060000"  # nothing solved yet: the initial 50 ms, then the lead
+    assert v["latency_compensation_ms"] == pytest.approx(60.0)
+    assert v["expected_latency_ms"] == pytest.approx(INITIAL_S * 1e3)  # a first solve is no warm cycle's
+    odometry(rt, clock, 1.1)
+    v = rt.run_cycle(1.1).status.values  # the first warm cycle: still the initial 50 ms
+    assert v["latency_compensation_ms"] == pytest.approx(60.0) and solver.starts[-1][0] == pytest.approx(1.16)
+    odometry(rt, clock, 1.2)
+    v = rt.run_cycle(1.2).status.values  # then the warm cycles' 20 ms
+    assert v["latency_compensation_ms"] == pytest.approx(30.0)
+    assert v["expected_latency_ms"] == pytest.approx(20.0)
+    odometry(rt, clock, 1.3)
+    v = start(rt, OTHER, 1.3).status.values  # a new mission's first solve: the first solves' 300 ms
+    assert v["mission_id"] == 2 and v["mission_start_s"] == "1.610000"
+    assert v["latency_compensation_ms"] == pytest.approx(310.0)
+    assert solver.starts[-1][0] == pytest.approx(1.61)
+    assert " m at t = 1.610 s (" in infos(log)[-1] and infos(log)[-1].startswith("mission 2 started from ")
+
+
+def test_a_mission_built_while_the_clock_moved_on_starts_from_the_clocks_now(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    solver = Solver(monkeypatch)
+    clock = [0.9]
+    rt, _, _ = realtime_verbs(clock)
+    odometry(rt, clock, 0.9)
+    rt.submit_mission(SHORT)
+    assert rt.build_pending()
+    clock[0] = 1.0  # the cycle was asked for at 0.9; the clock reads 1.0 as it starts the mission
+    v = rt.run_cycle(0.9).status.values
+    assert v["mission_id"] == 1 and v["mission_start_s"] == "1.060000"
+    assert v["latency_compensation_ms"] == pytest.approx(160.0)  # from the odometry's stamp, 0.9 s
+    assert solver.starts[-1][0] == pytest.approx(1.06)
+
+
+def test_a_later_plan_never_starts_before_the_one_flown_as_the_expected_solve_drops(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    solver = Solver(monkeypatch)
+    clock = [1.0]
+    rt, _, _ = realtime_verbs(clock)
+    odometry(rt, clock, 1.0)
+    solver.solves = [(0.001, 2.0), (0.001, 2.0), (0.001, 2.0)]
+    assert start(rt, SHORT, 1.0).status.values["mission_start_s"] == "1.060000"
+    odometry(rt, clock, 1.01)
+    out = rt.run_cycle(1.01)  # expects 50 ms: the plan starts at 1.07
+    assert solver.starts[-1][0] == pytest.approx(1.07)
+    odometry(rt, clock, 1.02)
+    out = rt.run_cycle(1.02)  # expects 1 ms now (1.031), but the plan flown starts at 1.07
+    v = out.status.values
+    assert (out.status.level, out.status.message) == (Level.OK, "solved (optimal)")
+    assert v["cycle_exceptions"] == 0 and v["expected_latency_ms"] == pytest.approx(1.0)
+    assert solver.starts[-1][0] == pytest.approx(1.07)
+    assert v["latency_compensation_ms"] == pytest.approx(50.0)  # 1.07 s - the odometry's stamp 1.02 s
+
+
+def test_a_replan_after_a_resume_starts_where_braking_takes_the_vehicle(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    solver = Solver(monkeypatch)
+    clock = [1.0]
+    rt, log, _ = realtime_verbs(clock)
+    moving = at(z=2.0)
+    moving[3] = 1.0  # 1 m/s along x
+    odometry(rt, clock, 1.0, moving)
+    start(rt, SHORT, 1.0)
+    assert rt.hold().success and rt.resume().success
+    out = rt.run_cycle(1.0)
+    assert (out.status.level, out.status.message) == (Level.OK, "solved (optimal)")
+    assert out.status.values["cycle_exceptions"] == 0 and errors(log) == []
+    t0, x0 = solver.starts[-1]
+    assert t0 == pytest.approx(1.06)
+    assert 0.0 < x0[3] < 1.0 and 1.0 * 0.06 > x0[0] > 0.0  # braking from 1 m/s for the 60 ms ahead
+
+
+def test_lockstep_and_uncompensated_plans_compensate_no_latency(monkeypatch: pytest.MonkeyPatch) -> None:
+    Solver(monkeypatch)
+    rt, _ = lockstep()
+    rt.on_odometry(2.0, at(z=2.0))
+    assert start(rt, SHORT, 2.0).status.values["latency_compensation_ms"] == 0.0
+    assert rt.run_cycle(2.1).status.values["latency_compensation_ms"] == 0.0
+    clock = [1.0]
+    rt, _, _ = realtime_verbs(clock, latency_compensation=False)
+    odometry(rt, clock, 1.0)
+    out = start(rt, SHORT, 1.0)
+    assert out.status.values["latency_compensation_ms"] == 0.0
+    assert out.status.values["mission_start_s"] == "1.000000"  # at the odometry's stamp
+
+
+def test_a_realtime_plan_allows_for_the_links_delay(monkeypatch: pytest.MonkeyPatch) -> None:
+    Solver(monkeypatch)
+    clock = [1.05]
+    rt, _, _ = realtime_verbs(clock)
+    rt.on_odometry(1.0, at(z=2.0))  # arrives 50 ms old
+    v = start(rt, SHORT, 1.05).status.values
+    assert v["mission_id"] == 1 and v["odom_age_ms"] == pytest.approx(50.0)
+    assert rt.controller.link_delay_s == pytest.approx(0.05)
+    assert rt.controller.tilt_limit_rad() == pytest.approx(DET.limits.tilt_max_rad - 2 * 2.5 * 0.02)
+
+
+# ---- the planned time at the start
+
+
+def test_a_mission_planned_exactly_max_mission_time_long_is_flown(monkeypatch: pytest.MonkeyPatch) -> None:
+    solver = Solver(monkeypatch)
+    rt, log = lockstep(max_mission_time_s=10.0)
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    solver.solves = [(0.01, 10.0)]
+    out = start(rt, SHORT, 0.0)
+    assert rt.mission_id == 1 and out.mission_status is None
+    assert out.status.values["missions_rejected"] == 0 and errors(log) == []
+
+
+def test_a_mission_planned_too_long_is_refused_by_number_and_can_be_published_again(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    solver = Solver(monkeypatch)
+    rt, log = lockstep(max_mission_time_s=10.0)
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    solver.solves = [(0.01, 2.0), (0.01, 12.0)]
+    start(rt, SHORT, 0.0)
+    out = start(rt, OTHER, 0.1)
+    said_ = (
+        "mission 2 rejected: planned total time 12.0 s exceeds max_mission_time_s = 10; "
+        "mission 1 keeps flying"
+    )
+    assert out.mission_status.message == said_ and errors(log) == [said_]
+    assert rt.mission_id == 1 and out.status.values["missions_rejected"] == 1
+    assert out.status.values["latency_compensation_ms"] == 0.0 and out.plan is None  # nothing new flown
+    again = rt.submit_mission(Mission(OTHER.waypoints_m.copy(), OTHER.final_position_m.copy()))
+    assert (again.verdict, again.mission_id) == (Verdict.ACCEPTED, 3)  # a new mission, not a copy
+    copy = rt.submit_mission(Mission(SHORT.waypoints_m.copy(), SHORT.final_position_m.copy()))
+    assert copy.verdict is Verdict.ACCEPTED  # the latest accepted is mission 3 now
+
+
+def test_a_refused_start_reports_no_latency_compensated(monkeypatch: pytest.MonkeyPatch) -> None:
+    solver = Solver(monkeypatch)
+    clock = [1.0]
+    rt, _, _ = realtime_verbs(clock, max_mission_time_s=10.0)
+    odometry(rt, clock, 1.0)
+    solver.solves = [(0.01, 12.0)]
+    out = start(rt, SHORT, 1.0)
+    assert out.mission_status.message.startswith("mission 1 rejected: planned total time 12.0 s")
+    assert out.status.values["latency_compensation_ms"] == 0.0 and rt.mission_id == 0
+
+
+# ---- what a new mission counts and says
+
+
+def test_a_new_mission_counts_its_deadline_misses_from_zero(monkeypatch: pytest.MonkeyPatch) -> None:
+    solver = Solver(monkeypatch)
+    rt, _ = lockstep()
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    solver.solves = [(PERIOD_S, 2.0), (0.2, 2.0), (0.2, 2.0), (0.01, 2.0)]
+    v = start(rt, SHORT, 0.0).status.values
+    assert (v["cycle"], v["deadline_misses"]) == (1, 0)  # a first solve of exactly one period is on time
+    rt.run_cycle(0.1)
+    v = rt.run_cycle(0.2).status.values
+    assert (v["cycle"], v["deadline_misses"]) == (3, 2)
+    v = start(rt, OTHER, 0.3).status.values
+    assert (v["mission_id"], v["cycle"], v["deadline_misses"]) == (2, 1, 0)
+
+
+def test_a_new_mission_counts_its_odometry_fallbacks_from_zero(monkeypatch: pytest.MonkeyPatch) -> None:
+    Solver(monkeypatch)
+    rt, _ = lockstep()
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    assert start(rt, SHORT, 0.0).status.values["odom_fallbacks"] == 0
+    rt.on_odometry_invalid(0.1, "nan in pose")
+    assert rt.run_cycle(0.1).status.values["odom_fallbacks"] == 1  # flying, no plan from bad odometry
+    rt.on_odometry(0.2, at(1.0, 2.0, 3.0))
+    v = start(rt, OTHER, 0.2).status.values
+    assert v["mission_id"] == 2 and v["odom_fallbacks"] == 0
+
+
+def test_a_mission_start_is_after_the_epoch_and_its_line_says_where_from(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    Solver(monkeypatch)
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=log, wall=Wall(), epoch_s=1765000000.0)
+    rt.on_odometry(2.5, at(1.0, 2.0, 3.0))
+    v = start(rt, SHORT, 2.5).status.values
+    assert v["mission_start_s"] == "1765000002.500000"
+    line = infos(log)[-1]
+    assert re.fullmatch(
+        r"mission 1 started from \[1\.0, 2\.0, 3\.0\] m at t = 1765000002\.500 s "
+        r"\(NLPs ready in \d+\.\d\d s, first solve 10 ms, T\* = 2\.00 s\)",
+        line,
+    ), line
+
+
+def test_a_mission_refused_at_its_start_after_a_gap_keeps_the_brake_until_the_replan(monkeypatch) -> None:
+    # After 0.5 s without odometry the vehicle brakes in place until the flying mission is replanned.
+    # A new mission refused at its first solve (12 s planned, 10 s allowed) in that cycle must not end
+    # the brake: the old plan, from before the gap, is not flown again; the next cycle replans it.
+    solver = Solver(monkeypatch)
+    rt, log = lockstep(max_mission_time_s=10.0, odom_timeout_s=0.3)
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    solver.solves = [(0.01, 2.0), (0.01, 12.0)]
+    start(rt, SHORT, 0.0)
+    plan_before = rt.law.plan
+    rt.on_odometry(0.5, at(1.5, 2.0, 3.0))
+    assert rt.law.source is CommandSource.HOVER  # braking after the gap
+    rt.submit_mission(OTHER)
+    rt.run_cycle(0.5)  # OTHER refused at its start
+    assert rt.mission_id == 1 and rt.law.source is CommandSource.HOVER and rt.law.plan is None
+    assert not [m for m in infos(log) if "replanned" in m]
+    rt.run_cycle(0.6)  # mission 1 replanned from where the vehicle is
+    assert rt.law.source is CommandSource.SOLVED and rt.law.plan is not plan_before
+    assert [round(t, 3) for t, _ in solver.starts] == [0.0, 0.5, 0.5]  # the replan: from the odometry at 0.5
+    assert [m for m in infos(log) if "replanned" in m] == ["replanned from the current state at t = 0.600 s"]

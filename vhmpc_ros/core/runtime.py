@@ -1070,6 +1070,7 @@ class PlannerRuntime:
             restart, self._restart_requested = self._restart_requested, False
         report: CycleReport | None = None
         latency = 0.0
+        refused = False  # a built mission refused at its first solve: the flying one goes on
         ctrl = self._controller
         try:
             if cancel:
@@ -1094,6 +1095,7 @@ class PlannerRuntime:
                     self._held = None  # a new mission is a new command: the hold ends
             if ready is not None:
                 report, latency = self._start_mission(now_s, ready)
+                refused = report is None
             elif held:
                 pass  # holding: no new plan until resume()
             elif ctrl.phase is Phase.FLYING and problem is None:
@@ -1116,6 +1118,8 @@ class PlannerRuntime:
         with self._lock:
             if self.counters["odom_losses"] != losses:
                 law = self._brake_law()  # odometry was lost during the cycle: its plan is from before
+            elif refused and replan:
+                law = self._brake_law()  # the flying mission was not replanned: brake until it is
             elif problem is None:
                 self._needs_replan = False
             if self._held is not None:
