@@ -13,6 +13,7 @@ import math
 import re
 import threading
 import time
+import types
 
 import numpy as np
 import pytest
@@ -577,7 +578,8 @@ def test_the_expected_latency_is_the_median_of_the_cycle_solves_not_the_first() 
     def report(solve_s: float) -> CycleReport:
         return CycleReport(0.0, None, CommandSource.SOLVED, solve_s, 1, 1.0, 1.0, 0, 1, False)
 
-    rt._record(dataclasses.replace(report(0.5), status=SolveStatus.OPTIMAL), first=True)
+    # a mission start: its own first solve, not counted as a cycle
+    rt._record(dataclasses.replace(report(0.5), status=SolveStatus.OPTIMAL), first=True, count=False)
     for solve_s in (0.02, 0.03, 0.04):
         rt._record(dataclasses.replace(report(solve_s), status=SolveStatus.OPTIMAL), first=False)
     rt._record(report(9.0), first=False)  # no status: not a solve, not counted
@@ -2218,3 +2220,231 @@ def test_a_mission_refused_at_its_start_after_a_gap_keeps_the_brake_until_the_re
     assert rt.law.source is CommandSource.SOLVED and rt.law.plan is not plan_before
     assert [round(t, 3) for t, _ in solver.starts] == [0.0, 0.5, 0.5]  # the replan: from the odometry at 0.5
     assert [m for m in infos(log) if "replanned" in m] == ["replanned from the current state at t = 0.600 s"]
+
+
+def test_cold_replans_in_flight_are_cycles_and_their_overruns_deadline_misses(monkeypatch) -> None:
+    # Every solve stays cold (as after a resume, a long gap or a refused late plan) and the three
+    # in flight take 0.5 s, five cycle periods: three more cycles, three deadline misses.
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    solves = iter([0.0, 0.5, 0.5, 0.5])
+    monkeypatch.setattr(VhMpc, "cycle", lambda self, t_s, x: solved(next(solves)))
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at(z=2.0))
+    rt.submit_mission(SHORT)
+    start = rt.run_cycle(0.0).status.values
+    assert (start["cycle"], start["deadline_misses"]) == (1, 0)
+    seen = [rt.run_cycle(0.1 * k).status.values for k in (1, 2, 3)]
+    assert [(v["cycle"], v["deadline_misses"]) for v in seen] == [(2, 1), (3, 2), (4, 3)]
+
+
+# ---- The runtime's door edges, its start and receipt lines, its deadline count and its threads' names.
+#
+# What test_mutation_runtime.py left open (survivors of `make mutate`, runtime group), pinned by
+# what the operator and the diagnostics see: a mission exactly at ``max_waypoints`` or exactly at
+# ``max_mission_time_s`` passes the door; a copy re-sent with its waypoints in another shape is a
+# copy, and one of a mission built but not started yet names that mission; the bound on the flight
+# time takes a start point in any shape; the receipt line gives the rest point to the millimetre and
+# the start line the start point to the centimetre, the time after the epoch and the seconds the
+# NLPs took (also in ``mission_build_s``); a cycle's solve over the cycle period is a deadline miss
+# and one of exactly the period is not; a setpoint for the odometry's own stamp is the law's command
+# for the measured state; ``setpoint`` sends nothing ahead of the one it returns; restarted threads
+# keep their names, and a restarted builder builds the mission that waits. No NLP is built or
+# solved: the controller's ``prepare`` and ``cycle`` are replaced by ones that return at once.
+
+
+def no_nlps(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Missions build no NLP and their controller's cycles solve nothing (a report with no status)."""
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    monkeypatch.setattr(VhMpc, "cycle", _unsolved)
+
+
+def perf_counter_ticking(monkeypatch: pytest.MonkeyPatch, step_s: float) -> None:
+    """The runtime's wall stopwatch reads 10 s, then step_s more at each reading."""
+    readings = iter(10.0 + step_s * k for k in range(1000))
+    fake = types.SimpleNamespace(perf_counter=lambda: next(readings), monotonic=time.monotonic)
+    monkeypatch.setattr(runtime_module, "time", fake)
+
+
+# ---- the door and its copies
+
+
+def test_a_mission_of_exactly_max_waypoints_poses_passes_the_door() -> None:
+    rt, _, _ = runtime(max_waypoints=2)
+    answer = rt.submit_mission(SHORT)  # one waypoint and the final point: 2 poses
+    assert (answer.verdict, answer.mission_id) == (Verdict.ACCEPTED, 1)
+    assert rt.counters["missions_rejected"] == 0
+
+
+def test_a_mission_needing_exactly_max_mission_time_s_passes_the_door() -> None:
+    t_min = 2 * math.sqrt(9.5 / A_MAX)  # 9.5 m straight up from the origin (no odometry yet)
+    rt, _, _ = runtime(max_mission_time_s=t_min)
+    answer = rt.submit_mission(Mission(np.zeros((0, 3)), np.array([0.0, 0.0, 9.5])))
+    assert (answer.verdict, answer.reason) == (Verdict.ACCEPTED, "")
+
+
+def test_the_time_bound_takes_a_start_point_as_a_column() -> None:
+    mission = Mission(np.zeros((0, 3)), np.zeros(3))
+    start = np.array([[3.0], [4.0], [12.0]])
+    assert minimum_mission_time_s(start, mission, CFG) == pytest.approx(2 * math.sqrt(13.0 / A_MAX))
+
+
+@pytest.mark.parametrize(
+    "first, again",
+    [
+        (np.zeros((0, 3)), np.zeros(0)),  # no waypoints: (0, 3) then flat
+        (np.array([[2.0, 0.0, 2.0]]), np.array([2.0, 0.0, 2.0])),  # one waypoint: a row then flat
+    ],
+)
+def test_a_copy_with_its_waypoints_in_another_shape_is_a_copy(first: np.ndarray, again: np.ndarray) -> None:
+    rt, log, _ = runtime()
+    final = np.array([1.0, 1.0, 2.0])
+    assert rt.submit_mission(Mission(first, final)).mission_id == 1
+    copy = rt.submit_mission(Mission(again, final.copy()))
+    assert (copy.verdict, copy.mission_id) == (Verdict.DUPLICATE, 1)
+    assert rt.counters["missions_accepted"] == 1 and rt.counters["missions_duplicate"] == 1
+    assert infos(log)[-1].startswith("waypoint list identical to mission 1: ignored")
+
+
+def test_a_copy_of_a_mission_built_but_not_started_names_that_mission(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    no_nlps(monkeypatch)
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=False), clock=lambda: 0.0, log=log, wall=Wall())
+    rt.submit_mission(SHORT)
+    assert rt.build_pending()  # as the builder thread: mission 1 waits for the next cycle
+    assert rt.mission_id == 0
+    copy = rt.submit_mission(Mission(SHORT.waypoints_m.copy(), SHORT.final_position_m.copy()))
+    assert (copy.verdict, copy.mission_id) == (Verdict.DUPLICATE, 1)
+    assert infos(log)[-1] == (
+        "waypoint list identical to mission 1: ignored (further copies are ignored without a log line)"
+    )
+
+
+def test_the_receipt_line_gives_the_rest_point_to_the_millimetre() -> None:
+    rt, log, _ = runtime()
+    rt.submit_mission(Mission(np.zeros((0, 3)), np.array([1.23456, -2.0, 3.5])))
+    assert infos(log) == ["mission 1 received: 0 waypoints, final rest point [1.235, -2.0, 3.5] m"]
+
+
+# ---- the start of a mission
+
+
+def started_at(monkeypatch: pytest.MonkeyPatch, x: np.ndarray, t_s: float, epoch_s: float):
+    """A lockstep runtime whose mission 1 started from odometry (t, x), its NLPs ready in 0.25 s."""
+    no_nlps(monkeypatch)
+    perf_counter_ticking(monkeypatch, 0.25)
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=log, wall=Wall(), epoch_s=epoch_s)
+    rt.on_odometry(t_s, x)
+    rt.submit_mission(SHORT)
+    out = rt.run_cycle(t_s)
+    assert rt.mission_id == 1
+    return rt, log, out
+
+
+def test_the_start_line_gives_where_when_and_how_long_the_nlps_took(monkeypatch: pytest.MonkeyPatch) -> None:
+    _, log, _ = started_at(monkeypatch, at(1.2371, -2.3449, 3.4567), t_s=0.5, epoch_s=1000.0)
+    assert [m for m in infos(log) if "started from" in m] == [
+        "mission 1 started from [1.24, -2.34, 3.46] m at t = 1000.500 s "
+        "(NLPs ready in 0.25 s, first solve 0 ms, T* = nan s)"
+    ]
+
+
+def test_the_diagnostics_give_the_seconds_the_flying_missions_nlps_took(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    _, _, out = started_at(monkeypatch, at(z=2.0), t_s=0.0, epoch_s=0.0)
+    assert out.status.values["mission_build_s"] == pytest.approx(0.25)
+
+
+def test_a_solve_over_the_cycle_period_is_a_deadline_miss_one_of_exactly_the_period_is_not(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    solves = iter([0.0, PERIOD_S, 1.5 * PERIOD_S, 0.2 * PERIOD_S])  # the start, then three cycles
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    monkeypatch.setattr(VhMpc, "cycle", lambda self, t_s, x: solved(next(solves)))
+    monkeypatch.setattr(VhMpc, "solves_cold", property(lambda self: False))  # warm after the start
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at(z=2.0))
+    rt.submit_mission(SHORT)
+    assert rt.run_cycle(0.0).status.values["deadline_misses"] == 0
+    values = [rt.run_cycle(0.1 * k).status.values for k in (1, 2, 3)]
+    assert [v["deadline_misses"] for v in values] == [0, 1, 1]
+    assert [v["cycle"] for v in values] == [2, 3, 4]
+
+
+# ---- setpoints
+
+
+def test_a_setpoint_for_the_odometrys_own_stamp_is_the_laws_command_for_the_measured_state() -> None:
+    rt, _, _ = runtime(lockstep=True)
+    x = moving()  # moving and rotating: a prediction over any time would change it
+    rt.on_odometry(1.0, x)
+    t_s = 1.0 + STAMP_EPS_S  # the same stamp, to the stamp resolution
+    assert np.array_equal(rt.setpoint(t_s), rt.law.command(t_s, x))
+
+
+def test_a_setpoint_sends_nothing_ahead_of_itself() -> None:
+    """``setpoint`` (one setpoint, command_ahead_s 50 ms) must not count as sent the setpoints it did not
+    return: the next setpoint is predicted from the next odometry under the law, not under those."""
+    clock = [1.0]
+    rt = realtime(clock, ahead_s=0.05)
+    twin = realtime(clock, ahead_s=0.05)  # the same odometry, no setpoint asked at 1.0
+    x = moving()
+    rt.on_odometry(1.0, x)
+    twin.on_odometry(1.0, x)
+    u0 = rt.setpoint(1.0)
+    assert np.array_equal(u0, rt.law.command(1.0, x))
+    later = rk4_step(x, u0, 0.01, CFG.vehicle)  # the rates flown as sent: the setpoints stay
+    later[0] += 0.5  # half a metre off where the nominal model put it
+    clock[0] = 1.01
+    rt.on_odometry(1.01, later)
+    twin.on_odometry(1.01, later)
+    assert rt.counters["unflown_setpoints"] == 0
+    clock[0] = 1.03
+    u = rt.setpoint(1.03)
+    np.testing.assert_array_equal(u, twin.setpoint(1.03))
+
+
+# ---- threads
+
+
+def dead_thread() -> threading.Thread:
+    dead = threading.Thread(target=lambda: None)
+    dead.start()
+    dead.join()
+    return dead
+
+
+def test_restarted_threads_keep_their_names() -> None:
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=False), clock=lambda: 0.0, log=ListLog(), wall=Wall())
+    rt.on_odometry(0.0, at(z=2.0))
+    rt._solver_thread = rt._builder_thread = dead_thread()  # as threads that died would be
+    before = set(threading.enumerate())
+    try:
+        rt.setpoint(0.0)  # the watchdog runs with every setpoint
+        new = [t for t in threading.enumerate() if t not in before]
+        assert sorted((t.name, t.daemon) for t in new) == [("vhmpc_builder", True), ("vhmpc_solver", True)]
+    finally:
+        rt.close(5.0)
+
+
+def test_a_restarted_builder_alone_builds_the_mission_that_waits(monkeypatch: pytest.MonkeyPatch) -> None:
+    no_nlps(monkeypatch)
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=False), clock=lambda: 0.0, log=log, wall=Wall())
+    rt.on_odometry(0.0, at(z=2.0))
+    rt.submit_mission(SHORT)  # waits: no builder thread runs yet
+    rt._build_due.clear()  # as a builder that took the request and died would have left it
+    rt._builder_thread = dead_thread()  # the solver thread is fine (none here)
+    try:
+        rt.setpoint(0.0)
+        assert rt.counters["thread_restarts"] == 1
+        deadline = time.monotonic() + 10.0
+        while rt.mission_id != 1 and time.monotonic() < deadline:
+            rt.run_cycle(0.0)  # starts the mission once the restarted builder has built it
+            time.sleep(0.01)
+        assert rt.mission_id == 1, "the restarted builder never built the waiting mission"
+    finally:
+        rt.close(5.0)

@@ -1239,7 +1239,7 @@ class PlannerRuntime:
         t0, x0, latency = self._plan_start(now_s, first=True)
         new.set_link_delay(self._feedback_delay_s())
         report = new.cycle(t0, x0)
-        self._record(report, first=True)
+        self._record(report, first=True, count=False)
         limit = self._settings.max_mission_time_s
         if report.source is CommandSource.SOLVED and report.horizon_s > limit:
             reason = f"planned total time {report.horizon_s:.1f} s exceeds max_mission_time_s = {limit:g}"
@@ -1269,11 +1269,16 @@ class PlannerRuntime:
         )
         return report, latency
 
-    def _record(self, report: CycleReport, first: bool) -> None:
+    def _record(self, report: CycleReport, first: bool, count: bool = True) -> None:
+        """Keep a solve's time (among the first, cold, solves or the warm ones); count it as a cycle.
+
+        A mission's start is not counted here (``count`` False): it resets the counters itself.
+        A cold replan in flight is one cycle like any other, and a deadline miss if it overran.
+        """
         if report.status is None:
             return
         (self._first_solve_times if first else self._solve_times).append(report.solve_time_s)
-        if not first:
+        if count:
             self._count("cycles")
             self._count("deadline_misses", int(report.solve_time_s > self.cfg.mpc.cycle_period_s))
 
