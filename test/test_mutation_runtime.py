@@ -2448,3 +2448,323 @@ def test_a_restarted_builder_alone_builds_the_mission_that_waits(monkeypatch: py
         assert rt.mission_id == 1, "the restarted builder never built the waiting mission"
     finally:
         rt.close(5.0)
+
+
+# ---- The runtime's cycle and setpoint stream at their edges, exactly (survivors of `make mutate`, group w4).
+#
+# What test_mutation_runtime.py left open, pinned by what the operator and the diagnostics see: a
+# plan that is not finite is braked in place, counted, said in the report and logged once a second,
+# whatever phase the controller's law was in, and a captured law keeps its own rest point; an idle
+# cycle compensates no latency; a flying planner with bad odometry counts an odometry fallback; a
+# hold plans nothing; odometry lost during a cycle ends it braking; a mission superseded while it was
+# built inline (lockstep) never starts; a realtime mission waits for the graph to settle, and starts
+# once it has; realtime replans start after the expected latency of their kind (cold: the first
+# solves', warm: the warm ones'), a gap of exactly ``plan_max_age_s`` keeps the warm start and only
+# the replan after a longer one is cold; lockstep sends no setpoint ahead; the stall warning is past
+# 100 ms and gives its milliseconds; a law that raises is braked in place with the exception said,
+# and the brake it sent is what later setpoints are predicted under; a link found too slow says so
+# when fast enough again, and one slow only while odometry was stale is not judged then. No NLP
+# is built or solved: the controller's ``prepare`` and ``cycle`` are replaced by ones that return
+# at once.
+
+NOT_FINITE = "the controller returned a plan that is not finite: braking in place"
+
+
+def law_from_controller(rt: PlannerRuntime, **changes) -> None:
+    """Make the controller's law the runtime's idle law with these changes (read by every cycle)."""
+    law = dataclasses.replace(rt.law, **changes)
+    rt.controller.command_law = lambda: law
+
+
+def broken_plan(rt: PlannerRuntime, phase: Phase = Phase.FLYING) -> None:
+    law_from_controller(rt, phase=phase, source=CommandSource.SOLVED, plan=ramp(0.0, at(), broken_from=0))
+
+
+# ---- a plan that is not finite
+
+
+def test_a_plan_not_finite_brakes_in_place_is_counted_reported_and_logged_once_a_second() -> None:
+    rt, log, wall = runtime(latency_compensation=False)
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    broken_plan(rt)
+    out = rt.run_cycle(0.0)
+    v = out.status.values
+    assert (v["nonfinite_plans"], v["cycle_exceptions"], v["command_source"]) == (1, 0, "brake")
+    assert out.status.message.split("; ")[0] == "the new plan is not finite: braking in place"
+    assert errors(log) == [NOT_FINITE]
+    np.testing.assert_allclose(rt.setpoint(0.0), HOVER_U, atol=1e-9)  # braking where it is: at rest
+    assert rt.counters["command_fallbacks"] == 0
+    assert rt.run_cycle(0.1).status.values["nonfinite_plans"] == 2
+    assert errors(log) == [NOT_FINITE]  # within the second: counted, not logged
+    wall.t_s += 1.0
+    assert rt.run_cycle(0.2).status.values["nonfinite_plans"] == 3
+    assert errors(log) == [NOT_FINITE, NOT_FINITE]
+
+
+def test_an_idle_law_with_a_plan_not_finite_brakes_where_the_vehicle_is_not_toward_the_hold() -> None:
+    rt, _, _ = runtime(latency_compensation=False)
+    rt.on_odometry(0.0, at(1.0, 0.0, 1.0))  # the idle hold point
+    rt.on_odometry(0.01, at(1.5, 0.0, 1.0))  # at rest half a metre on
+    broken_plan(rt, Phase.IDLE)
+    rt.run_cycle(0.01)
+    np.testing.assert_allclose(rt.setpoint(0.01), HOVER_U, atol=1e-9)  # braking in place, not pulled back
+
+
+def test_a_captured_law_holds_its_rest_point_not_the_idle_one() -> None:
+    rt, _, _ = runtime(latency_compensation=False)
+    rt.on_odometry(0.0, at(1.0, 0.0, 1.0))  # the idle hold point
+    rest = at(2.0, 2.0, 2.0)
+    rt.on_odometry(0.01, rest)
+    captured = dict(phase=Phase.CAPTURED, source=CommandSource.REGULATOR, hold_state=brake_state(rest))
+    law_from_controller(rt, **captured)
+    rt.run_cycle(0.01)
+    np.testing.assert_allclose(rt.setpoint(0.01), HOVER_U, atol=1e-9)  # holding at the final state
+
+
+# ---- what a cycle reports and does
+
+
+def test_an_idle_cycle_compensates_no_latency() -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at())
+    assert rt.run_cycle(0.0).status.values["latency_compensation_ms"] == 0.0
+
+
+def lockstep_started(monkeypatch: pytest.MonkeyPatch, cycle=_unsolved, **settings):
+    """A lockstep runtime flying SHORT as mission 1 from (1, 2, 3), no NLP built."""
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    monkeypatch.setattr(VhMpc, "cycle", cycle)
+    rt, log, wall = runtime(lockstep=True, **settings)
+    rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
+    rt.submit_mission(SHORT)
+    rt.run_cycle(0.0)
+    assert rt.mission_id == 1 and rt.controller.phase is Phase.FLYING
+    return rt, log, wall
+
+
+def test_flying_with_invalid_odometry_counts_an_odometry_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, _, _ = lockstep_started(monkeypatch)
+    rt.on_odometry_invalid(0.1, "covariance not finite")
+    v = rt.run_cycle(0.1).status.values
+    assert (v["odom_fallbacks"], v["cycle_exceptions"]) == (1, 0)
+
+
+def test_a_hold_plans_nothing_until_resumed(monkeypatch: pytest.MonkeyPatch) -> None:
+    asked = []
+
+    def cycle(self: VhMpc, t_s: float, x: np.ndarray) -> CycleReport:
+        asked.append(t_s)
+        return solved(0.01)
+
+    rt, _, _ = lockstep_started(monkeypatch, cycle)
+    rt.on_odometry(0.1, at(1.0, 2.0, 3.0))
+    assert rt.run_cycle(0.1).status.values["status"] == "optimal"
+    rt.hold()
+    for t in (0.2, 0.3):
+        rt.on_odometry(t, at(1.0, 2.0, 3.0))
+        assert rt.run_cycle(t).status.values["status"] == "none"
+    assert asked == [0.0, 0.1]  # nothing planned while held
+
+
+def test_odometry_lost_during_a_cycle_ends_it_braking(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+
+    def cycle(self: VhMpc, t_s: float, x: np.ndarray) -> CycleReport:
+        calls.append(t_s)
+        if len(calls) == 2:  # odometry comes back from a 0.5 s gap while this cycle solves
+            rt.on_odometry(t_s + 0.5, at(1.0, 2.0, 3.0))
+        return solved(0.01)
+
+    rt, _, _ = lockstep_started(monkeypatch, cycle, odom_timeout_s=0.3)
+    v = rt.run_cycle(0.1).status.values
+    assert (v["odom_losses"], v["command_source"], v["cycle_exceptions"]) == (1, "brake", 0)
+
+
+def test_a_mission_superseded_while_built_inline_never_starts(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(VhMpc, "cycle", _unsolved)
+    rt, log, _ = runtime(lockstep=True)
+    superseded = []
+
+    def prepare(self: VhMpc) -> None:
+        if not superseded:  # OTHER arrives while SHORT is built
+            superseded.append(rt.submit_mission(OTHER).mission_id)
+
+    monkeypatch.setattr(VhMpc, "prepare", prepare)
+    rt.on_odometry(0.0, at())
+    assert rt.submit_mission(SHORT).mission_id == 1
+    rt.run_cycle(0.0)
+    assert superseded == [2] and rt.mission_id == 0
+    rt.run_cycle(0.1)
+    assert rt.mission_id == 2
+    assert not [m for m in infos(log) if m.startswith("mission 1 started")]
+
+
+def test_a_realtime_mission_waits_for_the_graph_and_starts_once_it_settled(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    monkeypatch.setattr(VhMpc, "cycle", _unsolved)
+    clock = [0.0]
+    rt, _, _ = realtime_verbs(clock, await_graph=True)
+    rt.on_odometry(0.0, at())
+    assert rt.submit_mission(SHORT).verdict is Verdict.ACCEPTED
+    assert rt.build_pending()
+    rt.run_cycle(0.0)
+    assert rt.mission_id == 0  # not while the graph was not watched
+    rt.set_conflict(None, settled=True)
+    rt.run_cycle(0.1)
+    assert rt.mission_id == 1
+
+
+# ---- realtime replans: when they start
+
+
+class Planner:
+    """VhMpc with no NLP: each cycle 'solves' in the scripted time and leaves a plan and a warm start."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch, solves_s: list[float]) -> None:
+        self.solves_s = list(solves_s)
+        monkeypatch.setattr(VhMpc, "prepare", lambda ctrl: None)
+        monkeypatch.setattr(VhMpc, "cycle", lambda ctrl, t_s, x: self._cycle(ctrl, t_s, x))
+
+    def _cycle(self, ctrl: VhMpc, t_s: float, x: np.ndarray) -> CycleReport:
+        solve_s = self.solves_s.pop(0) if self.solves_s else 0.01
+        ctrl.plan = ramp(t_s, np.array(x, dtype=float))
+        ctrl.source = CommandSource.SOLVED
+        ctrl._seed = "warm"  # the next solve is warm (what solves_cold reads)
+        return CycleReport(t_s, SolveStatus.OPTIMAL, CommandSource.SOLVED, solve_s, 5, 1.0, 2.0, 0, 1, False)
+
+
+def realtime_flying(monkeypatch, solves_s, **settings):
+    """Realtime, latency compensated: SHORT started at 0 with a first solve of solves_s[0]."""
+    Planner(monkeypatch, solves_s)
+    clock = [0.0]
+    rt, log, wall = realtime_verbs(clock, latency_compensation=True, **settings)
+    rt.on_odometry(0.0, at(z=2.0))  # arrives at once: the lead is the 10 ms margin
+    assert rt.submit_mission(SHORT).verdict is Verdict.ACCEPTED
+    assert rt.build_pending()
+    rt.run_cycle(0.0)
+    assert rt.mission_id == 1
+    return rt, clock, log, wall
+
+
+def replan(rt: PlannerRuntime, clock: list[float], t_s: float) -> dict:
+    odometry(rt, clock, t_s)
+    return rt.run_cycle(t_s).status.values
+
+
+def test_cold_and_warm_replans_allow_for_their_own_kind_of_solve(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, clock, _, _ = realtime_flying(monkeypatch, [0.2, 0.01, 0.3, 0.01])
+    warm = replan(rt, clock, 0.1)  # no warm solve timed yet: the initial 50 ms + the 10 ms lead
+    assert warm["latency_compensation_ms"] == pytest.approx(60.0)
+    assert (warm["cycle_exceptions"], warm["late_plans"], warm["command_source"]) == (0, 0, "solved")
+    rt.controller.abandon_plan()  # as a refused late plan: the next solve is cold
+    cold = replan(rt, clock, 0.2)  # the first solves' median (200 ms) + the lead
+    assert cold["latency_compensation_ms"] == pytest.approx(210.0)
+    assert cold["expected_latency_ms"] == pytest.approx(10.0)  # the cold 300 ms is no warm solve
+    assert cold["cycle_exceptions"] == 0
+
+
+@pytest.mark.parametrize("gap_s, replan_ms, next_ms", [(0.5, 60.0, 20.0), (0.75, 210.0, 60.0)])
+def test_only_a_gap_longer_than_the_plan_age_makes_the_replan_and_only_it_cold(
+    monkeypatch: pytest.MonkeyPatch, gap_s: float, replan_ms: float, next_ms: float
+) -> None:
+    rt, clock, _, _ = realtime_flying(monkeypatch, [0.2], odom_timeout_s=0.3)
+    assert rt.cfg.mpc.plan_max_age_s == 0.5
+    clock[0] = 1.0
+    assert rt.setpoint(1.0) is None  # stale since 0.0: the gap starts at 1.0
+    back_s = 1.0 + gap_s
+    odometry(rt, clock, back_s)
+    assert rt.setpoint(back_s) is not None  # back: the gap ends, braking until the replan
+    after = rt.run_cycle(back_s).status.values
+    # 0.5 s: warm (the initial 50 ms + the 10 ms lead); 0.75 s: cold (the first solve's 200 ms + the lead)
+    assert after["latency_compensation_ms"] == pytest.approx(replan_ms)
+    # The next is warm either way: its own 10 ms after a warm replan, the initial 50 ms after a cold one.
+    assert replan(rt, clock, back_s + 0.5)["latency_compensation_ms"] == pytest.approx(next_ms)
+
+
+# ---- the setpoint stream
+
+
+def test_lockstep_sends_no_setpoint_ahead_whatever_command_ahead_s_says() -> None:
+    for lockstep, n in ((True, 1), (False, 11)):
+        rt, _, _ = runtime(lockstep=lockstep, command_ahead_s=0.1, latency_compensation=False)
+        rt.on_odometry(0.0, at())
+        assert len(rt.setpoint_schedule(0.0)) == n
+
+
+def test_the_stall_warning_is_past_100_ms_and_gives_the_milliseconds() -> None:
+    rt, log, wall = runtime()
+    rt.on_odometry(0.0, at())
+    wall.t_s = 0.0
+    rt.setpoint(0.0)
+    wall.t_s = 0.1  # exactly 100 ms
+    rt.setpoint(0.0)
+    assert warnings(log) == []
+    wall.t_s = 1.1
+    rt.setpoint(0.0)
+    assert warnings(log) == ["setpoint stream stalled for 1000 ms"]
+
+
+def test_a_law_that_raises_brakes_in_place_says_why() -> None:
+    rt, log, _ = runtime(latency_compensation=False)
+    x = at(1.0, 2.0, 3.0)
+    rt.on_odometry(0.0, x)
+    fly(rt, BreaksAt(ramp(0.0, x), 0.0))
+    schedule = rt.setpoint_schedule(0.0)
+    assert len(schedule) == 1 and schedule[0][0] == 0.0
+    np.testing.assert_allclose(schedule[0][1], HOVER_U, atol=1e-9)
+    assert errors(log) == [
+        "command raised FloatingPointError('plan evaluated past its end') at t = 0.000 s: "
+        "braking in place (hover LQR) until the next plan"
+    ]
+    assert rt.counters["command_fallbacks"] == 1
+
+
+def test_after_a_fallback_the_next_setpoint_is_predicted_under_the_brake_sent() -> None:
+    rt, _, _ = runtime(latency_compensation=False)
+    x = moving()
+    rt.on_odometry(0.0, x)
+    fly(rt, BreaksAt(ramp(0.0, x), 0.0))
+    [(_, u0)] = rt.setpoint_schedule(0.0)  # the brake, sent for 0.0
+    brake = rt.law
+
+    def flown(t_s: float, x_t: np.ndarray) -> np.ndarray:
+        return u0 if t_s < 0.01 - 1e-9 else brake.command(t_s, x_t)
+
+    x_then = predict_state(flown, DET.vehicle, x, 0.0, 0.02)  # u0 held 10 ms, the brake after
+    u = rt.setpoint(0.02)
+    np.testing.assert_allclose(u, brake.command(0.02, x_then), atol=1e-9)
+    assert np.linalg.norm(u - brake.command(0.02, x)) > 1e-6  # not the brake at the measured state
+    assert rt.counters["command_fallbacks"] == 1
+
+
+# ---- the link
+
+
+def test_a_link_found_too_slow_says_so_when_fast_enough_again() -> None:
+    clock = [0.25]
+    rt, log, _ = realtime_verbs(clock, link_delay_max_s=0.2, odom_timeout_s=1.0, latency_compensation=False)
+    rt.on_odometry(0.0, at())  # 250 ms old on arrival
+    assert rt.setpoint(0.25) is None
+    assert rt.counters["link_too_slow"] == 1
+    for t_s in (0.5, 0.6):  # two on time: the median is 0
+        clock[0] = t_s
+        rt.on_odometry(t_s, at())
+    assert rt.setpoint(0.6) is not None
+    assert infos(log)[-1] == "link fast enough again after 0.35 s: holding"
+
+
+def test_a_link_slow_only_while_odometry_was_stale_is_not_found_too_slow() -> None:
+    # Odometry 250 ms then 180 ms old on arrival is stale (timeout 100 ms): the link is not judged
+    # then. Fresh again, the median (180 ms) is under the 200 ms limit: it commands at once.
+    clock = [0.25]
+    rt, log, _ = realtime_verbs(clock, link_delay_max_s=0.2, odom_timeout_s=0.1, latency_compensation=False)
+    rt.on_odometry(0.0, at())
+    assert rt.setpoint(0.25) is None  # stale
+    for stamp_s, arrival_s in ((0.3, 0.48), (0.4, 0.58), (0.6, 0.6)):
+        clock[0] = arrival_s
+        rt.on_odometry(stamp_s, at())
+    assert rt.setpoint(0.6) is not None
+    assert rt.counters["link_too_slow"] == 0 and rt.counters["odom_losses"] == 1
+    assert infos(log)[-1] == "odometry back after 0.35 s: holding"
