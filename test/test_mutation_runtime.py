@@ -2768,3 +2768,200 @@ def test_a_link_slow_only_while_odometry_was_stale_is_not_found_too_slow() -> No
     assert rt.setpoint(0.6) is not None
     assert rt.counters["link_too_slow"] == 0 and rt.counters["odom_losses"] == 1
     assert infos(log)[-1] == "odometry back after 0.35 s: holding"
+
+
+# ---- The planner runtime's diagnostics values, word for word and number for number (`make mutate`).
+#
+# What each cycle's status carries: the solve's own figures (its status, source, time, iterations,
+# cost, solve time), whether the command is a fallback (with and without a cycle), the counters
+# (odometry fallbacks and errors, refusals, late plans, stream stalls) also before they first count,
+# the link's delay and the setpoints' lead in milliseconds, the stalled stream named in the status,
+# the plan published only when the cycle solved one, and the capture: its time after the epoch and
+# its line logged once. No mission is solved: the controller's cycle is replaced by a hand-made report.
+
+AT_REST = Mission(np.zeros((0, 3)), np.array([1.0, 2.0, 3.0]))  # no waypoint, its rest point where it starts
+
+
+def reporting(source: CommandSource = CommandSource.SOLVED, solve_s: float = 0.0123, fallback: bool = False):
+    """A controller cycle that solves nothing and reports these figures (a SOLVED one hands over a plan)."""
+
+    def cycle(self: VhMpc, t_s: float, x: np.ndarray) -> CycleReport:
+        if source is CommandSource.SOLVED:
+            self.plan = ramp(t_s, x)
+        self.source = source
+        return CycleReport(
+            t_s, SolveStatus.OPTIMAL, source, solve_s, 7, 3.25, 1.5, 0, 2, fallback, "fell back"
+        )
+
+    return cycle
+
+
+def lockstep_flying(
+    monkeypatch: pytest.MonkeyPatch, cycle, mission: Mission = SHORT, t_s: float = 0.0, epoch_s: float = 0.0
+):
+    """A lockstep runtime that started mission 1 from (1, 2, 3) at t with this controller cycle."""
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    monkeypatch.setattr(VhMpc, "cycle", cycle)
+    log = ListLog()
+    rt = PlannerRuntime(DET, RuntimeSettings(lockstep=True), log=log, wall=Wall(), epoch_s=epoch_s)
+    rt.on_odometry(t_s, at(1.0, 2.0, 3.0))
+    assert rt.submit_mission(mission).verdict is Verdict.ACCEPTED
+    out = rt.run_cycle(t_s)
+    assert rt.mission_id == 1
+    return rt, log, out
+
+
+# ---- a cycle's own figures
+
+
+def test_a_solved_cycle_reports_its_solves_figures_and_publishes_its_plan(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rt, _, _ = lockstep_flying(monkeypatch, reporting())
+    rt.on_odometry(0.02, at(1.0, 2.0, 3.0))
+    out = rt.run_cycle(0.05)  # lockstep: the plan is for the odometry's stamp, not the cycle's time
+    v = out.status.values
+    assert (v["status"], v["source"], v["iterations"], v["cost_J"]) == ("optimal", "solved", 7, 3.25)
+    assert v["solve_ms"] == pytest.approx(12.3, abs=1e-9)
+    assert v["time_s"] == "0.020000"
+    assert v["fallback"] is False
+    assert out.status.level is Level.OK and out.status.message == "solved (optimal)"
+    assert out.plan is not None and out.plan is rt.controller.plan
+
+
+def test_a_fallback_to_the_previous_plan_says_so_and_publishes_no_plan(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rt, _, _ = lockstep_flying(monkeypatch, reporting())
+    monkeypatch.setattr(VhMpc, "cycle", reporting(CommandSource.PREVIOUS_PLAN, fallback=True))
+    out = rt.run_cycle(0.1)
+    assert rt.controller.plan is not None  # the previous plan is flown on
+    v = out.status.values
+    assert v["fallback"] is True and v["source"] == "previous_plan"
+    assert out.status.level is Level.WARN and out.status.message == "fell back"
+    assert out.plan is None  # nothing new to publish
+
+
+def test_an_unsolved_cycle_is_a_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, _, _ = lockstep_flying(monkeypatch, _unsolved)
+    v = rt.run_cycle(0.1).status.values
+    assert v["fallback"] is True and v["source"] == "hover" and v["status"] == "none"
+
+
+def test_a_late_plan_still_reports_its_solve_the_command_brakes_and_no_plan_is_published(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    clock = [0.0]
+    solve = reporting()
+
+    def starved(self: VhMpc, t_s: float, x: np.ndarray) -> CycleReport:
+        report = solve(self, t_s, x)
+        clock[0] += 1.0  # the process was starved during the solve
+        return report
+
+    monkeypatch.setattr(VhMpc, "prepare", lambda self: None)
+    monkeypatch.setattr(VhMpc, "cycle", starved)
+    rt, _, _ = realtime_verbs(clock)
+    rt.on_odometry(0.0, at(z=2.0))
+    rt.set_conflict(None, settled=True)
+    assert rt.submit_mission(SHORT).verdict is Verdict.ACCEPTED
+    assert rt.build_pending()
+    rt.run_cycle(0.0)  # the start: a late first plan is no late plan
+    assert rt.mission_id == 1
+    rt.on_odometry(clock[0], at(z=2.0))
+    out = rt.run_cycle(clock[0])
+    v = out.status.values
+    assert (v["source"], v["status"], v["command_source"], v["late_plans"]) == (
+        "solved",
+        "optimal",
+        "brake",
+        1,
+    )
+    assert out.plan is None
+
+
+# ---- whether the command is a fallback when no cycle ran
+
+
+def test_flying_on_invalid_odometry_is_a_fallback_counted_with_the_odometry_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rt, _, _ = lockstep_flying(monkeypatch, _unsolved)
+    rt.on_odometry_invalid(0.05, "nan in pose")
+    v = rt.run_cycle(0.05).status.values
+    assert v["phase"] == "flying" and v["fallback"] is True
+    assert (v["odom_fallbacks"], v["odom_errors"]) == (1, 1)
+
+
+def test_a_held_mission_is_no_fallback_and_publishes_no_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, _, _ = lockstep_flying(monkeypatch, reporting())
+    assert rt.controller.plan is not None
+    rt.hold()
+    out = rt.run_cycle(0.1)
+    v = out.status.values
+    assert (v["phase"], v["held"], v["fallback"]) == ("flying", True, False)
+    assert out.plan is None
+
+
+def test_idle_on_invalid_odometry_is_no_fallback() -> None:
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at())
+    rt.on_odometry_invalid(0.01, "nan in pose")
+    v = rt.run_cycle(0.01).status.values
+    assert (v["phase"], v["fallback"], v["odom_fallbacks"], v["odom_errors"]) == ("idle", False, 0, 1)
+
+
+# ---- counters
+
+
+def test_late_plans_and_stream_stalls_read_zero_before_any() -> None:
+    rt, _, _ = runtime()
+    rt.on_odometry(0.0, at())
+    v = rt.run_cycle(0.0).status.values
+    assert (v["late_plans"], v["stream_stalls"]) == (0, 0)
+    assert type(v["late_plans"]) is int and type(v["stream_stalls"]) is int
+
+
+def test_a_refused_waypoint_message_is_counted_in_the_cycles_diagnostics() -> None:
+    rt, _, _ = runtime(lockstep=True)
+    rt.on_odometry(0.0, at())
+    rt.reject_waypoints("waypoints: the pose list is empty")
+    assert rt.run_cycle(0.0).status.values["missions_rejected"] == 1
+
+
+# ---- the stream, the link
+
+
+def test_a_stalled_stream_is_an_error_naming_its_gap_until_resumed() -> None:
+    rt, _, wall = runtime(command_stall_s=0.05, command_resume_s=1.0)
+    rt.on_odometry(0.0, at())
+    rt.setpoint(0.0)
+    wall.t_s += 0.9
+    assert rt.setpoint(0.0) is None
+    out = rt.run_cycle(0.0)
+    assert out.status.level is Level.ERROR
+    assert out.status.message == "setpoint stream stalled (900 ms): not commanding"
+    assert (out.status.values["commanding"], out.status.values["stream_stalls"]) == (False, 1)
+
+
+def test_the_links_delay_and_the_setpoints_lead_are_reported_in_milliseconds() -> None:
+    clock = [0.02]
+    rt, _, _ = realtime_verbs(clock)
+    rt.on_odometry(0.0, at())  # measured at 0, here 20 ms later
+    v = rt.run_cycle(0.02).status.values
+    assert v["odom_age_ms"] == pytest.approx(20.0)
+    assert v["setpoint_lead_ms"] == pytest.approx(30.0)  # the delay and the 10 ms margin
+
+
+# ---- the capture
+
+
+def test_the_capture_is_said_once_and_timed_after_the_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt, log, _ = lockstep_flying(monkeypatch, _unsolved, AT_REST, t_s=0.5, epoch_s=1000.0)
+    rt.run_cycle(0.6)
+    out = rt.run_cycle(0.7)
+    assert out.status.values["phase"] == "captured"
+    assert out.status.values["capture_time_s"] == "1000.500000"
+    assert [m for m in infos(log) if "complete" in m] == [
+        "mission 1 complete: final state captured, holding hover"
+    ]
