@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from ros_harness import ProcessGroup, executable
 from vhmpc_ros.tools.record import (
+    DRAIN_MAX_S,
     SEPARATOR,
     McapRecord,
     RecordError,
@@ -181,7 +183,12 @@ def test_record_of_nodes_started_by_hand_closes_cleanly_on_sigint(
     recorder = procs.start("record", [executable("vhmpc"), "record", "--out", out])
     procs.wait_for_output("record", "recording every topic", timeout=60)
     procs.wait_for(lambda: out.stat().st_size > 20_000, timeout=60, what="odometry in the record")
+    stopped_ns = time.time_ns()
     assert recorder.stop() == 0, procs.report()
+    # The plant goes on publishing at 100 Hz: the stop takes what was published before it and does not
+    # wait for the rest (it once recorded DRAIN_MAX_S = 10 s more, and Ctrl-C took that long).
+    published_after_s = max(m.publish_time_ns for m in read_messages(out)) * 1e-9 - stopped_ns * 1e-9
+    assert published_after_s < DRAIN_MAX_S / 2, published_after_s
     msgs = rosbags_messages(out)  # a summary was written: the seeking reader opens it
     stamps = [stamp_s(m) for m in msgs["/odom"]]
     assert len(stamps) > 1 and all(math.isfinite(s) for s in stamps) and stamps == sorted(stamps)

@@ -31,7 +31,7 @@ from typing import Any
 
 DISCOVERY_PERIOD_S = 0.2  # how often the graph is searched for new topics
 RECORD_DEPTH = 1000  # subscription history: a burst is queued, not dropped
-DRAIN_QUIET_S = 0.5  # on a stop, recording ends once nothing arrived for this long
+DRAIN_QUIET_S = 0.5  # on a stop, recording ends once nothing published before it arrived for this long
 DRAIN_MAX_S = 10.0
 PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
@@ -241,6 +241,9 @@ class Recorder:
         self.exclude = set(exclude)
         self._subscriptions: dict[str, Any] = {}
         self.skipped: dict[str, str] = {}  # topic -> why it is not recorded
+        # On a stop: messages published up to cutoff_ns (wall clock) still taken; new ones not waited for.
+        self.cutoff_ns: int | None = None
+        self.taken_before_cutoff = 0
         self.node.create_timer(DISCOVERY_PERIOD_S, self.discover)
         self.discover()
 
@@ -293,7 +296,10 @@ class Recorder:
 
         def on_message(data: bytes, info: dict[str, int]) -> None:
             received = int(info.get("received_timestamp", 0)) or time.time_ns()
-            record.write(channel, topic, data, received, int(info.get("source_timestamp", received)))
+            published = int(info.get("source_timestamp", received))
+            record.write(channel, topic, data, received, published)
+            if self.cutoff_ns is None or published <= self.cutoff_ns:
+                self.taken_before_cutoff += 1
 
         return on_message
 
@@ -303,7 +309,7 @@ def record_graph(out: Path, duration_s: float | None = None, say=print) -> dict[
 
     The node is named ``vhmpc_recorder``; it uses the process's ROS environment
     (``ROS_DOMAIN_ID`` and discovery settings). On a stop it first takes what
-    is still queued (until nothing arrived for ``DRAIN_QUIET_S``, at most
+    is still queued (until nothing published before the stop arrived for ``DRAIN_QUIET_S``, at most
     ``DRAIN_MAX_S``): a recorder behind a busy flight loses no message it got.
     """
     record = McapRecord(out)
@@ -341,7 +347,8 @@ def run_recorder(sink: Any, duration_s: float | None, say=print, started: str = 
         deadline = math.inf if duration_s is None else time.monotonic() + duration_s
         while not stop.is_set() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
-        _drain(executor, sink)
+        recorder.cutoff_ns = time.time_ns()
+        _drain(executor, recorder)
     finally:
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
@@ -351,15 +358,19 @@ def run_recorder(sink: Any, duration_s: float | None, say=print, started: str = 
     return dict(sink.counts)
 
 
-def _drain(executor: Any, record: Any) -> None:
-    """Take queued messages until none arrived for DRAIN_QUIET_S (at most DRAIN_MAX_S)."""
+def _drain(executor: Any, recorder: Recorder) -> None:
+    """Take the messages published before the stop until none came for DRAIN_QUIET_S (at most DRAIN_MAX_S).
+
+    Messages published after the stop (``recorder.cutoff_ns``, the publishers' wall clock) are
+    recorded as they come but not waited for: a publisher that keeps going (a plant at 100 Hz)
+    once kept the drain busy for the whole DRAIN_MAX_S, so Ctrl-C took 10 s to end the record.
+    """
     end = time.monotonic() + DRAIN_MAX_S
-    total, quiet_since = sum(record.counts.values()), time.monotonic()
+    total, quiet_since = recorder.taken_before_cutoff, time.monotonic()
     while time.monotonic() < end and time.monotonic() - quiet_since < DRAIN_QUIET_S:
         executor.spin_once(timeout_sec=0.02)
-        now_total = sum(record.counts.values())
-        if now_total != total:
-            total, quiet_since = now_total, time.monotonic()
+        if recorder.taken_before_cutoff != total:
+            total, quiet_since = recorder.taken_before_cutoff, time.monotonic()
 
 
 # ---- reading
