@@ -98,9 +98,9 @@ def _arm_exit_timer(limit_s: float, status: int) -> ctypes.c_void_p | None:
     return timer
 
 
-# Interpreter finalization after a ROS process's main returned: CI saw `vhmpc live` and
-# `vhmpc record` still inside Py_FinalizeEx's garbage collection 10 s after their mains
-# had returned (gdb: gc_collect_main under finalize_modules), so the exit is bounded too.
+# Interpreter finalization after a ROS process's main returned is bounded too: it ends in
+# Fast DDS's static destructors (DomainParticipantFactory's sleeps, seen under gdb), which a
+# process cannot bound otherwise.
 FINALIZE_LIMIT_S = 3.0
 
 
