@@ -72,7 +72,12 @@ GROUPS = (
     Group(
         "runtime",
         ("vhmpc_ros/core/runtime.py",),
-        ("test/test_runtime.py", "test/test_mutation_runtime.py"),
+        (
+            "test/test_runtime.py",
+            "test/test_mutation_runtime.py",
+            "test/test_mutation_runtime_start.py",
+            "test/test_mutation_runtime_io.py",
+        ),
         # All 2100 mutants would take 1-2 h here (1.8-3.0 s each at nice 19, load 3-6): a
         # sample keeps `make mutate` near an hour (docs/testing.md).
         sample=0.1,

@@ -2129,7 +2129,9 @@ def test_a_mission_planned_too_long_is_refused_by_number_and_can_be_published_ag
     rt.on_odometry(0.0, at(1.0, 2.0, 3.0))
     solver.solves = [(0.01, 2.0), (0.01, 12.0)]
     start(rt, SHORT, 0.0)
-    out = start(rt, OTHER, 0.1)
+    out = start(rt, OTHER, 0.1)  # its first solve plans 12 s: refused, mission 1 not replanned
+    assert (out.status.level, out.status.message) == (Level.WARN, "no cycle")
+    assert out.status.values["phase"] == "flying" and out.status.values["status"] == "none"
     said_ = (
         "mission 2 rejected: planned total time 12.0 s exceeds max_mission_time_s = 10; "
         "mission 1 keeps flying"
