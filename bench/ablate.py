@@ -10,7 +10,8 @@ that budget counts the process' CPU time instead of wall time (IPOPT's
 ``max_cpu_time`` and the controller's deadlines on ``time.process_time``), so that
 other jobs on the machine delay a flight but do not decide its stopped cycles. Each variant is
 ``FAST_PROFILE`` with some fields replaced, or with solver options added
-(``ipopt.NAME=value`` for IPOPT, ``nlp.NAME=value`` for CasADi's nlpsol); every
+(``ipopt.NAME=value`` for IPOPT, ``nlp.NAME=value`` for CasADi's nlpsol), or with
+MPC settings changed (``mpc.NAME=value``, a field of ``cfg.mpc``); every
 variant flies W = 0 and W = 1, 2 (random, all components) at the given seeds.
 
     .venv/bin/python -m bench.ablate --out runs/ablate.json \\
@@ -36,6 +37,8 @@ from typing import Any
 import numpy as np
 
 OPTION_PREFIXES = ("ipopt.", "nlp.")  # solver options a variant may add to extra_options
+MPC_PREFIX = "mpc."  # a field of cfg.mpc a variant changes
+MPC_KEY = "mpc"  # the overrides' entry holding those fields
 
 
 def _value(text: str) -> bool | int | float | str:
@@ -54,17 +57,26 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     """Return (name, profile overrides) of 'name:field=value,ipopt.option=value,...'.
 
     Solver options (``ipopt.NAME``, ``nlp.NAME``: an nlpsol option such as ``jit``) go
-    to the profile's ``extra_options``, after those it has.
+    to the profile's ``extra_options``, after those it has; ``mpc.NAME`` fields to
+    ``overrides["mpc"]`` (applied to ``cfg.mpc``).
     """
     from vhmpc_ros.core.controller import FAST_PROFILE
+    from vhmpc_ros.core.params import MpcParams
 
     name, _, body = text.partition(":")
     overrides: dict[str, Any] = {}
     options: list[tuple[str, Any]] = []
+    mpc: dict[str, Any] = {}
     for item in filter(None, body.split(",")):
         field, _, value = item.partition("=")
         if field.startswith(OPTION_PREFIXES):
             options.append((field.removeprefix("nlp."), _value(value)))
+            continue
+        if field.startswith(MPC_PREFIX):
+            key = field.removeprefix(MPC_PREFIX)
+            if key not in {f.name for f in dataclasses.fields(MpcParams)}:
+                raise ValueError(f"{key!r} is not a field of cfg.mpc")
+            mpc[key] = _value(value)
             continue
         if not hasattr(FAST_PROFILE, field):
             raise ValueError(f"{field!r} is not a SolverProfile field (nor ipopt.* / nlp.*)")
@@ -75,6 +87,8 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
             overrides[field] = type(default)(float(value))
     if options:
         overrides["extra_options"] = FAST_PROFILE.extra_options + tuple(options)
+    if mpc:
+        overrides[MPC_KEY] = mpc
     return name, overrides
 
 
@@ -112,8 +126,10 @@ def fly_variant(
     from vhmpc_ros.core.params import load_config
     from vhmpc_ros.tools.simulation import disturbance_from_args, run_closed_loop
 
+    overrides = dict(overrides)
+    mpc = {**overrides.pop(MPC_KEY, {}), "solve_budget_s": budget_s}
     cfg = load_config()
-    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_budget_s=budget_s))
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, **mpc))
     cap = {"max_iter": max_iter} if max_iter > 0 else {}
     profile = dataclasses.replace(FAST_PROFILE, **{**cap, **overrides})
     flights = [(w, s) for w in bounds for s in ([0] if w == 0 else seeds)] * repeats

@@ -46,6 +46,7 @@
       # (chattering arcs) and IPOPT needs 3-10x more iterations (README, Solver).
       torque_regularization: 0.1
       solver_backend: ipopt        # NLP solver of every cycle (docs/performance.md)
+      next_target_box_m: 0.0       # 0: the next target exactly; > 0: a box, at most rho/(2 sqrt 3) (docs/performance.md)
 
 planner:
   ros__parameters:

@@ -382,3 +382,36 @@ def test_a_flown_controller_is_freed_without_the_cyclic_garbage_collector():
         assert all(r() is None for r in refs)
     finally:
         gc.enable()
+
+
+def _stopped_cycles(result) -> int:
+    """Warm cycles whose solve ended without a converged plan (the iteration cap or a failure)."""
+    warm = [r for r in result.reports if r.status is not None and not r.cold]
+    return sum(r.fallback or not r.status.usable for r in warm)
+
+
+def test_a_next_target_box_flies_the_mission_through_every_waypoint_with_fewer_stopped_cycles(
+    disturbed_flight,
+):
+    """``mpc.next_target_box_m``: each plan may reach the next target anywhere in a small box.
+
+    The cycles just before a passage, whose plan must still reach the waypoint's centre, are the
+    ones that end at the iteration cap; a box of 0.1 m (corners 0.17 m off, within rho / 2)
+    makes them converge. Same disturbed flight as above (budget off, so it is deterministic).
+    """
+    exact = disturbed_flight[0]
+    cfg = deterministic_config(next_target_box_m=0.1)
+    disturbance = make_disturbance("random", ADMISSIBLE_W, "all", seed=1, resample_period_s=0.5)
+    with audit_plans(cfg.limits, DURATIONS_S) as audit:
+        boxed = run_closed_loop(cfg, cfg.mission, disturbance, max_time_s=20.0)
+    verdict = judge(boxed.times_s, boxed.states, cfg.mission, RHO_M, cfg.mpc.capture_speed_mps)
+    assert verdict.success, verdict
+    # Measured closest approaches 15.9 / 12.2 / 9.7 / 11.4 cm (the box's corners: 17.3 cm).
+    assert max(verdict.closest_m) < 0.5 * RHO_M, verdict.closest_m
+    # Measured 13 stopped cycles exactly, 2 with the box.
+    assert _stopped_cycles(exact) >= 10 and _stopped_cycles(boxed) <= 4
+    # Measured 10.025 s against 10.070 s: within 1 %.
+    flight_s, exact_s = boxed.summary()["flight_time_s"], exact.summary()["flight_time_s"]
+    assert abs(flight_s - exact_s) <= 0.01 * exact_s, (flight_s, exact_s)
+    assert audit.checked >= 100  # measured 104 plans, each within the bounds at its nodes
+    assert_commands_within_bounds(boxed.commands, CFG.limits)

@@ -37,6 +37,9 @@ def write(tmp_path: Path, text: str) -> Path:
         ("/**", "mpc: {phase_duration_min_s: 5.0, phase_duration_max_s: 4.0}",
          r"^need mpc\.phase_duration_min_s < mpc\.phase_duration_max_s$"),
         ("/**", "limits: {thrust_min_n: 4.7}", r"0 <= thrust_min_n < m g < thrust_max_n"),
+        ("/**", "mpc: {next_target_box_m: 0.15}",
+         r"^mpc\.next_target_box_m = 0\.15 m puts the box's corners past rho / 2: at most "
+         r"waypoint_tolerance_m / \(2 sqrt 3\) = 0\.1443 m$"),
         ("/**", "mission: {waypoints_m: [1, 2]}", r"^mission: cannot reshape"),
         ("/**", "mission: {final_position_m: [1, 2, 3, 4]}", r"^mission: cannot reshape"),
         ("/**", "mission: {final_yaw_rad: north}", r"^mission: could not convert string to float"),

@@ -159,6 +159,29 @@ def test_the_bounds_pin_the_start_the_knots_and_the_end(ocp3: WaypointOcp) -> No
     np.testing.assert_array_equal(x_lo[1, 6:8], [-TILT, -TILT])  # a level start: the bound itself
 
 
+def test_a_next_target_box_frees_only_the_next_targets_position_within_it(ocp3: WaypointOcp) -> None:
+    """``next_target_box_m``: the first knot (or, one phase left, the final position) in a box."""
+    interior = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    final = np.arange(12.0) + 100.0
+    boxed = WaypointOcp(VP, LIM, OcpSettings(n_phases=3, nodes_per_phase=4, next_target_box_m=0.125))
+    exact_lo, exact_hi = ocp3.bounds(np.zeros(12), interior, final)
+    lbx, ubx = boxed.bounds(np.zeros(12), interior, final)
+    (_, x_lo, _), (_, x_hi, _) = split(boxed, lbx), split(boxed, ubx)
+    np.testing.assert_array_equal(x_lo[4, 0:3], interior[0] - 0.125)
+    np.testing.assert_array_equal(x_hi[4, 0:3], interior[0] + 0.125)
+    changed = np.flatnonzero((lbx != exact_lo) | (ubx != exact_hi))
+    assert changed.tolist() == [3 + 4 * NX + i for i in range(3)]  # nothing else moved
+    last = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, next_target_box_m=0.125))
+    lbx, ubx = last.bounds(np.zeros(12), np.zeros((0, 3)), final)
+    (_, x_lo, _), (_, x_hi, _) = split(last, lbx), split(last, ubx)
+    np.testing.assert_array_equal(x_lo[-1, 0:3], final[0:3] - 0.125)
+    np.testing.assert_array_equal(x_hi[-1, 0:3], final[0:3] + 0.125)
+    np.testing.assert_array_equal(x_lo[-1, 3:], final[3:])  # still at rest there
+    np.testing.assert_array_equal(x_hi[-1, 3:], final[3:])
+    with pytest.raises(ValueError, match="next_target_box_m must be >= 0"):
+        OcpSettings(n_phases=1, next_target_box_m=-0.1)
+
+
 @pytest.mark.parametrize("terminal", ["stop", "position"])
 def test_the_other_terminals_free_what_they_say(terminal: str) -> None:
     ocp = WaypointOcp(VP, LIM, OcpSettings(n_phases=1, nodes_per_phase=3, terminal=terminal))

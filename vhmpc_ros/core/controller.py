@@ -347,6 +347,7 @@ class VhMpc:
                 max_wall_time_s=budget,
                 deadline_stop=budgets_on and self.backend.takes_deadline,
                 extra_options=(() if warm else prof.cold_options) + prof.extra_options,
+                next_target_box_m=self.mpc.next_target_box_m,
             )
             ocp = self.backend.build(self.cfg, settings)
             self._solvers[key] = ocp

@@ -197,6 +197,9 @@ class OcpSettings:
     # IPOPT stops at the first iteration past the deadline a solve is given (``solve(deadline_s=...)``).
     deadline_stop: bool = False
     torque_regularization: float = 0.0  # weight of (T/2) sum w_i ||tau_i / tau_max||^2
+    # The next target's position (the first interior knot, or the final position when one
+    # phase is left) within a box of this half-width around it instead of exactly on it.
+    next_target_box_m: float = 0.0
     extra_options: tuple = ()  # further (name, value) solver options
 
     @classmethod
@@ -225,6 +228,8 @@ class OcpSettings:
             raise ValueError(f"terminal must be one of {TERMINALS}, got {self.terminal!r}")
         if not 0 < self.duration_min_s < self.duration_max_s:
             raise ValueError("need 0 < duration_min_s < duration_max_s")
+        if not self.next_target_box_m >= 0:
+            raise ValueError(f"next_target_box_m must be >= 0, got {self.next_target_box_m}")
 
     @property
     def phase_nodes(self) -> tuple[int, ...]:
@@ -373,6 +378,10 @@ class WaypointOcp:
             x_lo[_STOP_STATES, -1] = x_hi[_STOP_STATES, -1] = final_state[_STOP_STATES]
         else:
             x_lo[0:3, -1] = x_hi[0:3, -1] = final_state[0:3]
+        if s.next_target_box_m > 0:
+            col = self._x_start[1] if k_ph > 1 else -1
+            centre = x_lo[0:3, col].copy()
+            x_lo[0:3, col], x_hi[0:3, col] = centre - s.next_target_box_m, centre + s.next_target_box_m
         u_lo, u_hi = lim.input_bounds()
         u_lo = np.repeat(u_lo[:, None], self.n_control_cols, axis=1)
         u_hi = np.repeat(u_hi[:, None], self.n_control_cols, axis=1)

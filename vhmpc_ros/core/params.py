@@ -289,6 +289,14 @@ class MpcParams:
     solver_backend: str = param(
         "ipopt", "NLP solver backend of every cycle (vhmpc_ros.core.backends)", choices=SOLVER_BACKENDS
     )
+    next_target_box_m: float = param(
+        0.0,
+        "each cycle's plan may reach the next target anywhere in a box of this half-width around it "
+        "(0 = exactly on it, as the thesis); at most rho / (2 sqrt 3), so the box lies within rho / 2",
+        "m",
+        0.0,
+        10.0,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -662,6 +670,12 @@ def validate(cfg: Config) -> None:
         raise ConfigError("limits must satisfy 0 <= thrust_min_n < m g < thrust_max_n")
     if not mpc.phase_duration_min_s < mpc.phase_duration_max_s:
         raise ConfigError("need mpc.phase_duration_min_s < mpc.phase_duration_max_s")
+    box_max = mpc.waypoint_tolerance_m / (2.0 * math.sqrt(3.0))
+    if mpc.next_target_box_m > box_max:
+        raise ConfigError(
+            f"mpc.next_target_box_m = {mpc.next_target_box_m:g} m puts the box's corners past rho / 2: "
+            f"at most waypoint_tolerance_m / (2 sqrt 3) = {box_max:.4g} m"
+        )
     wps = cfg.mission.waypoints_m
     if wps.ndim != 2 or wps.shape[1] != 3 or not np.all(np.isfinite(wps)):
         raise ConfigError("mission.waypoints_m must be finite x,y,z triples")
