@@ -4,7 +4,10 @@ Methods (each run in a fresh subprocess, so its peak resident memory is its own)
 
 - ``vhmpc``: the product's default controller, the full mission at W = 0, at
   the admissible random disturbance W = 1 (all components, seed 1) and at W = 2
-  (success only is asked there; its solve times are pooled all the same);
+  (success only is asked there; its solve times are pooled all the same), and on two
+  16-waypoint random missions at W = 0;
+- ``vhmpc-box``: the same flights with the next target in a box of ``BOX_M``
+  (``mpc.next_target_box_m``, opt-in);
 - ``reference``: look-ahead over all remaining waypoints, every phase at N nodes,
   solved to full convergence (tol 1e-8, no wall-time budget) every cycle; W = 0, 1;
 - ``naive`` and ``rockit`` (bench/baselines.py): W = 0, capped at ``--cycles``
@@ -34,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-METHODS = ("vhmpc", "reference", "naive", "rockit", "fatrop")
+METHODS = ("vhmpc", "vhmpc-box", "reference", "naive", "rockit", "fatrop")
+BOX_M = 0.1  # vhmpc-box: mpc.next_target_box_m (docs/performance.md, "The next target in a box")
 BASELINE_CYCLES = 40
 DISTURBANCE_SEED = 1
 ADMISSIBLE_W = 1.0
@@ -51,6 +55,14 @@ RUNS = {
         (0.0, False, "random16-2"),
     ),
     "reference": ((0.0, False, "thesis"), (ADMISSIBLE_W, False, "thesis")),
+    # The same flights with the next target in a box (opt-in).
+    "vhmpc-box": (
+        (0.0, False, "thesis"),
+        (ADMISSIBLE_W, False, "thesis"),
+        (SUCCESS_W, False, "thesis"),
+        (0.0, False, "random16-1"),
+        (0.0, False, "random16-2"),
+    ),
     "naive": ((0.0, True, "thesis"),),
     "rockit": ((0.0, True, "thesis"),),
     "fatrop": ((0.0, True, "thesis"),),
@@ -86,6 +98,8 @@ def run_method(method: str, cycles: int) -> dict[str, Any]:
     cfg = load_config()
     if method == "reference":  # every remaining phase, however many
         cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, lookahead_phases=50))
+    elif method == "vhmpc-box":
+        cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, next_target_box_m=BOX_M))
     runs, all_ms, all_iters, all_cpu, cold_ms = [], [], [], [], []
     stopped = [0, 0]  # warm cycles stopped, warm cycles
     steal0 = _steal_s()
@@ -280,6 +294,9 @@ def derived(methods: dict[str, Any], cycles: int, cycle_ms: float) -> tuple[dict
         if v and b:
             ratios[f"{base}_over_vhmpc_median"] = _ratio(b["solve_ms"]["median"], v["solve_ms"]["median"])
             ratios[f"{base}_over_vhmpc_median_same_cycles"] = _ratio(b[first]["median"], v[first]["median"])
+    box = methods.get("vhmpc-box")
+    if box and ref:
+        ratios["flight_time_box_vs_reference"] = _ratio(box["flight_time_s"], ref["flight_time_s"])
     if v and ref:
         ratios["flight_time_vs_reference"] = _ratio(v["flight_time_s"], ref["flight_time_s"])
         ratios["reference_over_vhmpc_median"] = _ratio(ref["solve_ms"]["median"], v["solve_ms"]["median"])
@@ -352,6 +369,7 @@ def run(out_dir: Path, methods: tuple[str, ...], cycles: int, log: Any = sys.std
         "notes": {
             "runs": "vhmpc: thesis mission at W=0, 1, 2 (random, all components, seed 1) and two "
             "16-waypoint random missions (bench.length_sweep.random_mission, seeds 1, 2) at W=0; "
+            f"vhmpc-box: the same flights with mpc.next_target_box_m = {BOX_M} m; "
             f"reference: W=0, 1; naive, rockit, fatrop: W=0, first {cycles} cycles only",
             "stopped_pct": "warm cycles whose solve ended without a converged plan (budget, iteration "
             "cap or failure), pooled over the method's runs",
