@@ -55,18 +55,11 @@ RUNS = {
         (0.0, False, "random16-2"),
     ),
     "reference": ((0.0, False, "thesis"), (ADMISSIBLE_W, False, "thesis")),
-    # The same flights with the next target in a box (opt-in).
-    "vhmpc-box": (
-        (0.0, False, "thesis"),
-        (ADMISSIBLE_W, False, "thesis"),
-        (SUCCESS_W, False, "thesis"),
-        (0.0, False, "random16-1"),
-        (0.0, False, "random16-2"),
-    ),
     "naive": ((0.0, True, "thesis"),),
     "rockit": ((0.0, True, "thesis"),),
     "fatrop": ((0.0, True, "thesis"),),
 }
+RUNS["vhmpc-box"] = RUNS["vhmpc"]  # the same flights with the next target in a box (opt-in)
 
 
 def mission_of(name: str, cfg: Any) -> Any:
