@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -196,7 +194,7 @@ def variant_rows(flights: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the variants and write the JSON; print one line per variant and bound."""
-    from bench.run_bench import machine_info
+    from bench.run_bench import machine_info, write_record
 
     parser = argparse.ArgumentParser(prog="bench.ablate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True)
@@ -247,9 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"deadline misses {row['deadline_misses']}",
                 flush=True,
             )
-    record["machine"]["load_average_end"] = list(os.getloadavg())
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=1) + "\n")
+    write_record(record, args.out)
     return 0
 
 

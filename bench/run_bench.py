@@ -238,6 +238,13 @@ def _worker(method: str, cycles: int, out: Path) -> int:
     return 0
 
 
+def write_record(record: dict[str, Any], out: Path) -> None:
+    """Stamp ``record["machine"]`` with the load average at the end and write it to out as JSON."""
+    record["machine"]["load_average_end"] = list(os.getloadavg())
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1) + "\n")
+
+
 def machine_info() -> dict[str, Any]:
     """Return what the numbers were measured on."""
     import casadi

@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -127,7 +125,7 @@ def fly(waypoints: int, seed: int, presolve: bool, lead_s: float, budget_s: floa
 
 def main(argv: list[str] | None = None) -> int:
     """Fly both variants on every seed; write the JSON and print a line per flight."""
-    from bench.run_bench import machine_info
+    from bench.run_bench import machine_info, write_record
 
     parser = argparse.ArgumentParser(prog="bench.slide_presolve", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True)
@@ -160,9 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     record["flights"] = flights
-    record["machine"]["load_average_end"] = list(os.getloadavg())
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=1) + "\n")
+    write_record(record, args.out)
     return 0
 
 
