@@ -45,6 +45,13 @@ def test_ablation_variants_parse_into_profile_overrides():
     assert over["max_iter"] == 9
     added = (("ipopt.mu_init", 1e-5), ("ipopt.nlp_scaling_method", "none"), ("jit", True))
     assert over["extra_options"][-3:] == added
+    # MPC settings go to cfg.mpc, by their field names.
+    assert parse_variant("b:mpc.next_target_box_m=0.1,max_iter=9") == (
+        "b",
+        {"max_iter": 9, "mpc": {"next_target_box_m": 0.1}},
+    )
+    with pytest.raises(ValueError, match="'no_such' is not a field of cfg.mpc"):
+        parse_variant("bad:mpc.no_such=1")
 
 
 def test_the_length_sweep_writes_its_json_and_figure(tmp_path):
