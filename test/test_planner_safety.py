@@ -163,10 +163,9 @@ def test_refused_and_repeated_lists_leave_the_flying_mission_alone(
     assert procs.stop_all() == {"plant": 0, "planner": 0}, procs.report()
 
 
-# One rerun: in one of three full fresh-clone runs (load average about 5) planner2's
-# "not commanding" statuses were missing from the record although it logged the conflict;
-# not diagnosed. Passes in isolation (3 of 3) and in the other two full runs.
-@pytest.mark.flaky(reruns=1)
+SETTLING_TILT_MARGIN_RAD = 0.15  # 1.35 rad: a mission started while the vehicle settles
+
+
 def test_a_second_planner_is_detected_and_yields(procs: ProcessGroup, ros_node: ProbeNode) -> None:
     """A second planner comes up while mission 1 flies; mission 2 then reaches both."""
     start_nodes(procs)
@@ -189,16 +188,25 @@ def test_a_second_planner_is_detected_and_yields(procs: ProcessGroup, ros_node: 
     procs.wait_for_output("planner2", r"mission 1 received", STARTUP_TIMEOUT_S)  # its own numbering
     procs.wait_for(lambda: rec.captured(2) and rec.odom[-1][0] > float(rec.status(2)["capture_time_s"]) + 0.5,
                    150.0, "mission 2 captured", spin=ros_node)  # fmt: skip
+    # planner2 builds its first NLPs for it while planner 1 (NLPs built) answers every lockstep
+    # step: it starts flying later, and its statuses come after mission 2's capture (the one
+    # failure in three full runs, then 3 in 15 runs of this test alone: the record ended first).
+    silent = lambda: [v for _, m, v in rec.planner if v["phase"] != "idle" and "not commanding" in m]  # noqa: E731
+    procs.wait_for(lambda: silent(), 60.0, "planner2's statuses of mission 2", spin=ros_node)
 
     # Each planner numbers its own missions: planner2 calls the second mission its first.
     mine = [v for level, m, v in rec.planner if v["mission_id"] == "2" and "keeps flying" in m]
-    theirs = [v for level, m, v in rec.planner if v["phase"] != "idle" and "not commanding" in m]
+    theirs = silent()
     seen = collections.Counter((v["mission_id"], v["phase"], m.split(": ")[-1]) for _, m, v in rec.planner)
     assert mine and all(v["commanding"] == "true" for v in mine), (seen, procs.report())
     # planner2 flew it silently
     assert theirs and all(v["commanding"] == "false" for v in theirs), (seen, procs.report())
     assert all(level == ERROR for level, m, _ in rec.planner if "another" in m)
-    assert_flown(rec, second, mission_id=2)
+    # Mission 2 starts at a step that depends on when the test's message arrives (wall time), up
+    # to 0.4 s after mission 1's capture, from a vehicle still settling into its hold: measured
+    # 1.131-1.241 rad in 10 runs (6 beside a busy core), and 1.274 rad once (the nominal margin
+    # allows 1.25 rad).
+    assert_flown(rec, second, mission_id=2, tilt_margin_rad=SETTLING_TILT_MARGIN_RAD)
     assert procs.stop("planner2") == 0, procs.report()
     # planner2 was stopped on purpose: only the other two may not exit meanwhile.
     procs.wait_for_output("planner", r"no other publisher any more", 30.0, fail_on_exit=["planner", "plant"])
