@@ -1996,16 +1996,24 @@ def odometry(rt: PlannerRuntime, clock: list[float], t_s: float, x: np.ndarray |
     rt.on_odometry(t_s, at(z=2.0) if x is None else x)
 
 
+def realtime_scripted(
+    monkeypatch: pytest.MonkeyPatch, t_s: float, x: np.ndarray | None = None, **settings: object
+) -> tuple[Solver, list[float], PlannerRuntime, ListLog]:
+    """Return (solver, clock, runtime, log): realtime, the cycles scripted, odometry at t."""
+    solver = Solver(monkeypatch)
+    clock = [t_s]
+    rt, log, _ = realtime_verbs(clock, **settings)
+    odometry(rt, clock, t_s, x)
+    return solver, clock, rt, log
+
+
 # ---- when a plan starts (realtime, latency compensation on)
 
 
 def test_a_new_mission_allows_for_the_first_solves_median_and_its_first_solve_is_no_warm_ones(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    solver = Solver(monkeypatch)
-    clock = [1.0]
-    rt, log, _ = realtime_verbs(clock)
-    odometry(rt, clock, 1.0)
+    solver, clock, rt, log = realtime_scripted(monkeypatch, 1.0)
     solver.solves = [(0.3, 2.0), (0.02, 2.0), (0.02, 2.0)]  # a slow first solve, then quick warm ones
     v = start(rt, SHORT, 1.0).status.values
     assert v["mission_id"] == 1 and v["cycle_exceptions"] == 0
@@ -2030,10 +2038,7 @@ def test_a_new_mission_allows_for_the_first_solves_median_and_its_first_solve_is
 def test_a_mission_built_while_the_clock_moved_on_starts_from_the_clocks_now(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    solver = Solver(monkeypatch)
-    clock = [0.9]
-    rt, _, _ = realtime_verbs(clock)
-    odometry(rt, clock, 0.9)
+    solver, clock, rt, _ = realtime_scripted(monkeypatch, 0.9)
     rt.submit_mission(SHORT)
     assert rt.build_pending()
     clock[0] = 1.0  # the cycle was asked for at 0.9; the clock reads 1.0 as it starts the mission
@@ -2046,10 +2051,7 @@ def test_a_mission_built_while_the_clock_moved_on_starts_from_the_clocks_now(
 def test_a_later_plan_never_starts_before_the_one_flown_as_the_expected_solve_drops(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    solver = Solver(monkeypatch)
-    clock = [1.0]
-    rt, _, _ = realtime_verbs(clock)
-    odometry(rt, clock, 1.0)
+    solver, clock, rt, _ = realtime_scripted(monkeypatch, 1.0)
     solver.solves = [(0.001, 2.0), (0.001, 2.0), (0.001, 2.0)]
     assert start(rt, SHORT, 1.0).status.values["mission_start_s"] == "1.060000"
     odometry(rt, clock, 1.01)
@@ -2067,12 +2069,9 @@ def test_a_later_plan_never_starts_before_the_one_flown_as_the_expected_solve_dr
 def test_a_replan_after_a_resume_starts_where_braking_takes_the_vehicle(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    solver = Solver(monkeypatch)
-    clock = [1.0]
-    rt, log, _ = realtime_verbs(clock)
     moving = at(z=2.0)
     moving[3] = 1.0  # 1 m/s along x
-    odometry(rt, clock, 1.0, moving)
+    solver, clock, rt, log = realtime_scripted(monkeypatch, 1.0, moving)
     start(rt, SHORT, 1.0)
     assert rt.hold().success and rt.resume().success
     out = rt.run_cycle(1.0)
@@ -2146,10 +2145,7 @@ def test_a_mission_planned_too_long_is_refused_by_number_and_can_be_published_ag
 
 
 def test_a_refused_start_reports_no_latency_compensated(monkeypatch: pytest.MonkeyPatch) -> None:
-    solver = Solver(monkeypatch)
-    clock = [1.0]
-    rt, _, _ = realtime_verbs(clock, max_mission_time_s=10.0)
-    odometry(rt, clock, 1.0)
+    solver, clock, rt, _ = realtime_scripted(monkeypatch, 1.0, max_mission_time_s=10.0)
     solver.solves = [(0.01, 12.0)]
     out = start(rt, SHORT, 1.0)
     assert out.mission_status.message.startswith("mission 1 rejected: planned total time 12.0 s")

@@ -22,12 +22,12 @@ from test_mutation_runtime import (
     OTHER,
     SHORT,
     Planner,
-    Solver,
     _unsolved,
     at,
     lockstep_flying,
     lockstep_started,
     odometry,
+    realtime_scripted,
     realtime_verbs,
     runtime,
     said,
@@ -94,11 +94,8 @@ def test_the_expected_latency_is_the_median_of_the_latest_latency_window_warm_so
 def test_a_new_mission_allows_for_the_median_of_the_latest_latency_window_first_solves(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    solver = Solver(monkeypatch)
-    clock = [1.0]
-    rt, _, _ = realtime_verbs(clock, latency_window=1)
+    solver, clock, rt, _ = realtime_scripted(monkeypatch, 1.0, latency_window=1)
     solver.solves = [(0.3, 2.0), (0.1, 2.0), (0.01, 2.0)]
-    odometry(rt, clock, 1.0)
     assert start(rt, SHORT, 1.0).status.values["latency_compensation_ms"] == pytest.approx(60.0)
     odometry(rt, clock, 1.3)
     assert start(rt, OTHER, 1.3).status.values["latency_compensation_ms"] == pytest.approx(310.0)
